@@ -1,0 +1,32 @@
+# One entry point per job. Every target sets up .venv first (torch's CPU build before anything
+# that depends on torch, or pip would fetch a multi-GB CUDA build).
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.hope-installed
+
+.PHONY: setup test demo train bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev,backbone]'
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest tests
+
+demo: $(STAMP)
+	$(PY) -m hope_model.demo --out demo_out
+
+train: $(STAMP)
+	$(VENV)/bin/hope-train configs/paper.yaml
+
+bench: $(STAMP)
+	$(PY) benchmarks/run_all.py --out bench_out
+
+clean:
+	rm -rf demo_out bench_out .pytest_cache

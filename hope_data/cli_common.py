@@ -1,0 +1,59 @@
+"""Option types shared by every `hope-convert SOURCE` command, and the one way to run a converter
+from the command line (so no source repeats resume/parts/packing/exit-code logic)."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from hope_data.errors import HopeError
+
+ManoDir = Annotated[Optional[Path], typer.Option("--mano-dir", help="Folder with your licensed MANO_RIGHT.pkl / "
+                                                 "MANO_LEFT.pkl (or set HOPE_MANO_DIR).", show_default=False)]
+Workers = Annotated[int, typer.Option("--workers", min=1, help="Worker processes (sequences convert in parallel).")]
+Limit = Annotated[Optional[int], typer.Option("--limit", min=1, help="Convert only the first N sequences.")]
+Resume = Annotated[bool, typer.Option("--resume", help="Continue an interrupted conversion after its last "
+                                      "completed sequence.")]
+Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace an existing complete store.")]
+Part = Annotated[Optional[str], typer.Option("--part", help="I/N: convert a deterministic 1/N of the sequences "
+                                             "into OUT/part-I-of-N (a folder of parts opens as one dataset).")]
+Strict = Annotated[bool, typer.Option("--strict", help="Exit 1 if any sequence failed (they are skipped and "
+                                      "reported either way).")]
+Format = Annotated[str, typer.Option("--format", help="zarr | wds | both (wds and both also pack shards).")]
+Split = Annotated[Optional[str], typer.Option("--split", help="Convert only this split.")]
+ClipLen = Annotated[int, typer.Option("--clip-len", min=1, help="Frames per webdataset clip (packing).")]
+Stride = Annotated[int, typer.Option("--stride", min=1, help="Frames between clip starts (packing).")]
+
+
+def run_cli(converter, out: Path, *, workers: int = 1, limit: int | None = None, resume: bool = False,
+            overwrite: bool = False, part: str | None = None, strict: bool = False, fmt: str = "zarr",
+            clip_len: int = 10, stride: int = 5) -> int:
+    """Run a conversion and print its summary; returns the process exit code."""
+    from hope_data.convert import run_conversion
+
+    if fmt not in ("zarr", "wds", "both"):
+        raise HopeError(f"--format: expected zarr, wds or both, got {fmt!r}")
+    pack = {"clip_len": clip_len, "stride": stride} if fmt in ("wds", "both") else None
+    report = run_conversion(converter, out, workers=workers, limit=limit, resume=resume, overwrite=overwrite,
+                            part=part, pack=pack)
+    typer.echo(f"{report.out}: {report.units_converted} of {report.units_total} sequences converted "
+               f"({report.units_skipped_resume} already done), {report.tracks} tracks, {report.frames} frames")
+    if report.failed:
+        typer.echo(f"{len(report.failed)} sequence(s) failed (listed in manifest.json under failed_units):", err=True)
+        for unit, why in sorted(report.failed.items()):
+            typer.echo(f"  {unit}: {why}", err=True)
+        if strict:
+            return 1
+    return 0
+
+
+def exit_with(code: int) -> None:
+    if code:
+        raise typer.Exit(code)
+
+
+def fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    sys.exit(1)

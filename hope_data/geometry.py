@@ -1,0 +1,523 @@
+"""Geometry kernels shared by the converters, the model and the renderer.
+
+Everything is in metres. Meshes are ``verts (V, 3)`` float and ``faces (F, 3)`` int arrays.
+
+- ``vertex_areas``: a third of the incident triangle areas, so force [N] = sum(kPa * 1000 * m^2).
+- ``geodesic_distances`` / ``gaussian_smoothing_operator``: edge-graph geodesics and the sparse
+  Gaussian smoothing operator built from them (OpenTouch lifting, sigma = 5 mm, K = 2).
+- ``palmar_vertex_mask``: palm-side vertices of a flat-hand template from its own normals.
+- ``PointMeshDistance`` / ``point_triangle_distance``: exact unsigned point-to-triangle distance
+  (the HACO contact rule), with an acceleration structure built once per mesh.
+"""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "triangle_areas",
+    "vertex_areas",
+    "vertex_normals",
+    "mesh_edges",
+    "geodesic_distances",
+    "gaussian_smoothing_operator",
+    "estimate_palm_normal",
+    "palm_normal_from_joints",
+    "palmar_vertex_mask",
+    "point_triangle_distance",
+    "PointMeshDistance",
+]
+
+
+def _check_mesh(verts, faces) -> tuple[np.ndarray, np.ndarray]:
+    verts = np.asarray(verts, dtype=np.float64)
+    faces = np.asarray(faces)
+    if verts.ndim != 2 or verts.shape[1] != 3:
+        raise ValueError(f"verts must have shape (V, 3), got {verts.shape}")
+    if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"faces must be an integer array of shape (F, 3), got {faces.dtype} {faces.shape}")
+    faces = faces.astype(np.int64, copy=False)
+    if faces.size and (faces.min() < 0 or faces.max() >= len(verts)):
+        raise ValueError(f"faces index vertices outside 0..{len(verts) - 1}")
+    return verts, faces
+
+
+def _is_torch(x) -> bool:
+    torch = sys.modules.get("torch")  # never import torch just to find out
+    return torch is not None and isinstance(x, torch.Tensor)
+
+
+# ----------------------------------------------------------------------------------------------
+# Areas and normals
+
+
+def triangle_areas(verts, faces):
+    """Area of each triangle, (..., F), for verts (..., V, 3) numpy or torch."""
+    if _is_torch(verts):
+        import torch
+
+        f = torch.as_tensor(np.asarray(faces), dtype=torch.long, device=verts.device)
+        tri = verts[..., f, :]
+        return 0.5 * torch.linalg.vector_norm(
+            torch.linalg.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :]), dim=-1
+        )
+    verts = np.asarray(verts, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    tri = verts[..., faces, :]
+    return 0.5 * np.linalg.norm(np.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :]), axis=-1)
+
+
+def vertex_areas(verts, faces):
+    """One third of the incident triangle areas per vertex [m^2]: (V,) for (V, 3), (B, V) for (B, V, 3).
+
+    Accepts numpy or torch (differentiable) vertices. The areas sum to the mesh's surface area,
+    so an aggregate force is ``sum(pressure_kpa * 1000 * vertex_areas)`` in newtons.
+    """
+    faces_np = np.asarray(faces.cpu() if _is_torch(faces) else faces, dtype=np.int64)
+    areas = triangle_areas(verts, faces_np)  # (..., F)
+    n_verts = verts.shape[-2]
+    if _is_torch(verts):
+        import torch
+
+        corner = torch.as_tensor(faces_np.reshape(-1), dtype=torch.long, device=verts.device)
+        per_corner = (areas / 3.0).unsqueeze(-1).expand(*areas.shape, 3).reshape(*areas.shape[:-1], -1)
+        out = torch.zeros(*areas.shape[:-1], n_verts, dtype=areas.dtype, device=verts.device)
+        return out.index_add_(out.dim() - 1, corner, per_corner)
+    incidence = sp.csr_matrix(
+        (np.full(faces_np.size, 1.0 / 3.0), (faces_np.reshape(-1), np.repeat(np.arange(len(faces_np)), 3))),
+        shape=(n_verts, len(faces_np)),
+    )
+    flat = areas.reshape(-1, areas.shape[-1])  # (B, F)
+    return np.asarray(incidence @ flat.T).T.reshape(*areas.shape[:-1], n_verts)
+
+
+def vertex_normals(verts, faces) -> np.ndarray:
+    """Unit area-weighted vertex normals (V, 3) following the face winding; zero for unused vertices."""
+    verts, faces = _check_mesh(verts, faces)
+    tri = verts[faces]
+    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area: area weighting
+    normals = np.zeros_like(verts)
+    for k in range(3):
+        np.add.at(normals, faces[:, k], face_n)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
+
+
+def mesh_edges(faces) -> np.ndarray:
+    """Unique undirected edges (E, 2), each as (low, high) vertex index."""
+    faces = np.asarray(faces, dtype=np.int64)
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e.sort(axis=1)
+    return np.unique(e, axis=0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Geodesics and smoothing
+
+
+def _edge_graph(verts: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
+    edges = mesh_edges(faces)
+    length = np.linalg.norm(verts[edges[:, 0]] - verts[edges[:, 1]], axis=1)
+    # a zero weight would read as "no edge" in a sparse graph; coincident vertices stay joined
+    length = np.maximum(length, np.finfo(np.float64).tiny)
+    n = len(verts)
+    return sp.csr_matrix((length, (edges[:, 0], edges[:, 1])), shape=(n, n))
+
+
+def geodesic_distances(verts, faces, max_distance: float, *, chunk_entries: int = 4_000_000) -> sp.csr_matrix:
+    """Shortest-path distances along mesh edges [m], as a symmetric (V, V) csr matrix.
+
+    Only pairs within ``max_distance`` are stored; an absent entry means "farther". The diagonal
+    (distance 0) is stored as explicit zeros, so do not call ``eliminate_zeros`` on the result.
+    Paths run along triangle edges only (Dijkstra on the edge graph), so they overestimate the
+    true surface geodesic: exact along an edge chain, up to about 8% on a well-shaped triangle
+    mesh (up to sqrt(2) in the worst direction of a regular grid split by parallel diagonals).
+    Vertices that are only coincident, not joined by a face, are not connected.
+    """
+    verts, faces = _check_mesh(verts, faces)
+    if not max_distance >= 0:
+        raise ValueError(f"max_distance must be >= 0, got {max_distance}")
+    graph = _edge_graph(verts, faces)
+    n = len(verts)
+    step = max(1, chunk_entries // max(n, 1))  # bounds the dense (step, V) Dijkstra block
+    indptr = [np.zeros(1, dtype=np.int64)]
+    indices, data = [], []
+    for start in range(0, n, step):
+        rows = np.arange(start, min(n, start + step))
+        block = dijkstra(graph, directed=False, indices=rows, limit=max_distance)
+        r, c = np.nonzero(np.isfinite(block))
+        indices.append(c)
+        data.append(block[r, c])
+        indptr.append(indptr[-1][-1] + np.cumsum(np.bincount(r, minlength=len(rows))))
+    return sp.csr_matrix(
+        (np.concatenate(data), np.concatenate(indices), np.concatenate(indptr)), shape=(n, n)
+    )
+
+
+def gaussian_smoothing_operator(
+    verts, faces, sigma: float = 0.005, iterations: int = 2, truncate: float = 3.0
+) -> sp.csr_matrix:
+    """Sparse (V, V) smoothing operator S: smoothing a per-vertex field x (V,) or (V, N) is ``S @ x``.
+
+    One pass is the row-normalised Gaussian of the edge-graph geodesic distance,
+    ``w_ij = exp(-d_ij^2 / (2 sigma^2))`` for ``d_ij <= truncate * sigma``; ``iterations`` passes
+    are the operator's power. Rows sum to 1, so a constant field is preserved. Build it once per
+    mesh (template) and reuse it for every frame.
+    """
+    if not sigma > 0:
+        raise ValueError(f"sigma must be > 0, got {sigma}")
+    if iterations < 0:
+        raise ValueError(f"iterations must be >= 0, got {iterations}")
+    dist = geodesic_distances(verts, faces, truncate * sigma)
+    weights = dist.copy()
+    weights.data = np.exp(-0.5 * (dist.data / sigma) ** 2)
+    one_pass = sp.diags(1.0 / np.asarray(weights.sum(axis=1)).ravel()) @ weights
+    operator = sp.identity(dist.shape[0], format="csr")
+    for _ in range(iterations):
+        operator = operator @ one_pass
+    return sp.csr_matrix(operator)
+
+
+# ----------------------------------------------------------------------------------------------
+# Palm side
+
+
+def _outward_sign(verts: np.ndarray, faces: np.ndarray) -> float:
+    """+1 if the winding's normals point out of the enclosed volume, -1 if inward."""
+    tri = verts[faces] - verts.mean(axis=0)
+    volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()
+    return -1.0 if volume < 0 else 1.0
+
+
+def estimate_palm_normal(verts, faces) -> np.ndarray:
+    """Unit palm normal of a flat-hand mesh, pointing out of the palm, from its geometry alone.
+
+    Axis: the smallest-variance principal axis of the surface (area-weighted vertices), i.e. the
+    normal of the hand's best-fit plane. Sign: towards the long tail of the surface's distribution
+    along that axis (positive third central moment): the thumb, which in the rest pose stands
+    off the palm plane on the palm side, and any flexion of the fingers both put surface on the
+    palm side only. This is a heuristic; raises ValueError when the mesh is too symmetric to tell
+    (then pass ``palm_normal``, e.g. from ``palm_normal_from_joints``).
+    """
+    verts, faces = _check_mesh(verts, faces)
+    w = vertex_areas(verts, faces)
+    w = w / w.sum()
+    centred = verts - w @ verts
+    cov = (centred * w[:, None]).T @ centred
+    axis = np.linalg.eigh(cov)[1][:, 0]
+    h = centred @ axis
+    spread = np.sqrt(w @ h**2)
+    skew = (w @ h**3) / max(spread, 1e-300) ** 3
+    if not abs(skew) > 1e-3:
+        raise ValueError("cannot tell the palm side of this mesh from its shape; pass palm_normal")
+    return axis * np.sign(skew)
+
+
+def palm_normal_from_joints(wrist, index_mcp, pinky_mcp, side: str = "right") -> np.ndarray:
+    """Unit palm normal (out of the palm) from three joint positions of a flat hand.
+
+    A right palm seen face-on with the fingers up has the index side on the right, so the normal
+    towards the viewer is (index - wrist) x (pinky - wrist); a left hand is the mirror image.
+    """
+    wrist = np.asarray(wrist, dtype=np.float64)
+    n = np.cross(np.asarray(index_mcp, dtype=np.float64) - wrist, np.asarray(pinky_mcp, dtype=np.float64) - wrist)
+    if side == "left":
+        n = -n
+    elif side != "right":
+        raise ValueError(f"side must be 'right' or 'left', got {side!r}")
+    return n / np.linalg.norm(n)
+
+
+def palmar_vertex_mask(verts, faces, palm_normal=None, *, min_cosine: float = 0.0) -> np.ndarray:
+    """Boolean (V,) mask of palm-side vertices of a flat-hand template.
+
+    A vertex is palmar when its outward unit normal n satisfies ``n . palm_normal > min_cosine``.
+    Normals follow the face winding, flipped as a whole if the mesh's signed volume is negative
+    (inward winding), so the mask does not depend on the winding convention (left files reverse
+    it). ``palm_normal`` points out of the palm in the template's frame; when None it is estimated
+    with ``estimate_palm_normal``. Compute it once on the template and index any posed frame with it.
+    """
+    verts, faces = _check_mesh(verts, faces)
+    if palm_normal is None:
+        palm_normal = estimate_palm_normal(verts, faces)
+    palm_normal = np.asarray(palm_normal, dtype=np.float64)
+    palm_normal = palm_normal / np.linalg.norm(palm_normal)
+    normals = vertex_normals(verts, faces) * _outward_sign(verts, faces)
+    return normals @ palm_normal > min_cosine
+
+
+# ----------------------------------------------------------------------------------------------
+# Point-to-triangle distance
+#
+# Triangles are packed once as rows of 16 numbers so that a kernel call gathers one array:
+# a (3), ab (3), ac (3), |ab|^2, |ac|^2, ab.ac, 1/|ab|^2, 1/|ac|^2, 1/|bc|^2, 1/|ab x ac|^2.
+# In Ericson's region test (Real-Time Collision Detection, 5.1.5) every denominator is one of
+# these per-triangle constants, so per pair only ap.ab, ap.ac and ap.ap are computed.
+
+_A, _AB, _AC = slice(0, 3), slice(3, 6), slice(6, 9)
+_AA, _BB, _ABAC, _INV_AA, _INV_BB, _INV_BC, _INV_CROSS = range(9, 16)
+
+
+def _pack_triangles(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    a = tris[:, 0]
+    ab = tris[:, 1] - a
+    ac = tris[:, 2] - a
+    aa = np.einsum("ij,ij->i", ab, ab)
+    bb = np.einsum("ij,ij->i", ac, ac)
+    abac = np.einsum("ij,ij->i", ab, ac)
+    bc2 = aa + bb - 2.0 * abac
+    cross2 = np.einsum("ij,ij->i", *(2 * [np.cross(ab, ac)]))
+    longest2 = np.maximum(np.maximum(aa, bb), bc2)
+    # a near-zero area makes the interior formula unstable: such triangles are treated as segments
+    degenerate = cross2 <= 1e-14 * longest2**2
+
+    def inv(x):
+        return np.divide(1.0, x, out=np.zeros_like(x), where=x > 0)
+
+    packed = np.column_stack([a, ab, ac, aa, bb, abac, inv(aa), inv(bb), inv(bc2), inv(cross2)])
+    packed[degenerate, _INV_CROSS] = 0.0
+    return packed, degenerate
+
+
+def _barycentric_vw(d1, d2, t):
+    """Ericson's closest point as a + v*ab + w*ac, for ap.ab = d1, ap.ac = d2 and packed rows t."""
+    aa, bb, abac = t[:, _AA], t[:, _BB], t[:, _ABAC]
+    d3, d4 = d1 - aa, d2 - abac  # bp.ab, bp.ac
+    d5, d6 = d1 - abac, d2 - bb  # cp.ab, cp.ac
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    # interior, then the regions from lowest to highest priority, so the first region that holds wins
+    v = vb * t[:, _INV_CROSS]
+    w = vc * t[:, _INV_CROSS]
+    m = (va <= 0) & (d4 >= d3) & (d5 >= d6)  # edge BC
+    s = (d4 - d3) * t[:, _INV_BC]
+    v = np.where(m, 1.0 - s, v)
+    w = np.where(m, s, w)
+    m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)  # edge AC
+    v = np.where(m, 0.0, v)
+    w = np.where(m, d2 * t[:, _INV_BB], w)
+    m = (d6 >= 0) & (d5 <= d6)  # vertex C
+    v = np.where(m, 0.0, v)
+    w = np.where(m, 1.0, w)
+    m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)  # edge AB
+    v = np.where(m, d1 * t[:, _INV_AA], v)
+    w = np.where(m, 0.0, w)
+    m = (d3 >= 0) & (d4 <= d3)  # vertex B
+    v = np.where(m, 1.0, v)
+    w = np.where(m, 0.0, w)
+    m = (d1 <= 0) & (d2 <= 0)  # vertex A
+    v = np.where(m, 0.0, v)
+    w = np.where(m, 0.0, w)
+    return v, w
+
+
+def _closest_on_segments(p: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Closest point on the union of a degenerate triangle's three edges (the triangle itself)."""
+    a = t[:, _A]
+    b = a + t[:, _AB]
+    c = a + t[:, _AC]
+    best, best_sq = None, None
+    for s0, s1 in ((a, b), (a, c), (b, c)):
+        d = s1 - s0
+        dd = np.einsum("ij,ij->i", d, d)
+        u = np.divide(np.einsum("ij,ij->i", p - s0, d), dd, out=np.zeros_like(dd), where=dd > 0)
+        q = s0 + np.clip(u, 0.0, 1.0)[:, None] * d
+        sq = np.einsum("ij,ij->i", p - q, p - q)
+        if best is None:
+            best, best_sq = q, sq
+        else:
+            closer = sq < best_sq
+            best = np.where(closer[:, None], q, best)
+            best_sq = np.where(closer, sq, best_sq)
+    return best
+
+
+def _closest_points(p: np.ndarray, t: np.ndarray, degenerate: np.ndarray) -> np.ndarray:
+    """Closest point on triangle t[i] to point p[i], (M, 3)."""
+    ap = p - t[:, _A]
+    v, w = _barycentric_vw(
+        np.einsum("ij,ij->i", ap, t[:, _AB]), np.einsum("ij,ij->i", ap, t[:, _AC]), t
+    )
+    closest = t[:, _A] + v[:, None] * t[:, _AB] + w[:, None] * t[:, _AC]
+    if degenerate.any():
+        closest[degenerate] = _closest_on_segments(p[degenerate], t[degenerate])
+    return closest
+
+
+def _squared_distances(p: np.ndarray, t: np.ndarray, degenerate: np.ndarray) -> np.ndarray:
+    """Squared distance from p[i] to triangle t[i] without forming the closest point (ranking only)."""
+    ap = p - t[:, _A]
+    d1 = np.einsum("ij,ij->i", ap, t[:, _AB])
+    d2 = np.einsum("ij,ij->i", ap, t[:, _AC])
+    v, w = _barycentric_vw(d1, d2, t)
+    sq = (
+        np.einsum("ij,ij->i", ap, ap)
+        - 2.0 * (v * d1 + w * d2)
+        + v * v * t[:, _AA]
+        + 2.0 * v * w * t[:, _ABAC]
+        + w * w * t[:, _BB]
+    )
+    if degenerate.any():
+        q = _closest_on_segments(p[degenerate], t[degenerate])
+        sq[degenerate] = np.einsum("ij,ij->i", p[degenerate] - q, p[degenerate] - q)
+    return np.maximum(sq, 0.0)
+
+
+def point_triangle_distance(points, tris, *, return_closest: bool = False):
+    """Exact unsigned distance from points (..., 3) to the paired triangles (..., 3, 3).
+
+    Ericson's region-based closest point; degenerate (zero-area) triangles are measured as the
+    segments or point they collapse to, never NaN. Returns distance (...,), and with
+    ``return_closest`` also the closest points (..., 3).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    tris = np.asarray(tris, dtype=np.float64)
+    points, tris = np.broadcast_arrays(points[..., None, :], tris)
+    shape = points.shape[:-2]
+    p = points[..., 0, :].reshape(-1, 3)
+    packed, degenerate = _pack_triangles(tris.reshape(-1, 3, 3))
+    closest = _closest_points(p, packed, degenerate)
+    distance = np.linalg.norm(p - closest, axis=1).reshape(shape)
+    if return_closest:
+        return distance, closest.reshape(*shape, 3)
+    return distance
+
+
+class PointMeshDistance:
+    """Exact unsigned distance from many points to one triangle mesh.
+
+    Built once per mesh (pose the query points into the mesh's frame rather than rebuilding for
+    a rigidly moving object). Triangles are binned by bounding radius r_t about their centroid
+    (factor-4 bins, so a few huge triangles do not slow the rest) with a KD-tree of centroids per
+    bin. A point's distance is at most u = its distance to any one triangle, and a triangle can
+    only be closer if its centroid lies within u + r_t, so only those triangles get the exact
+    kernel. ``query_within`` also caps u at the bound and rejects points whose distance to the
+    mesh's bounding box, or whose nearest centroid, already proves them farther.
+    """
+
+    def __init__(self, verts, faces, *, neighbours: int = 12):
+        verts, faces = _check_mesh(verts, faces)
+        if len(faces) == 0:
+            raise ValueError("PointMeshDistance needs at least one face")
+        tris = verts[faces]
+        self._packed, self._degenerate = _pack_triangles(tris)
+        centroids = tris.mean(axis=1)
+        radius = np.linalg.norm(tris - centroids[:, None, :], axis=2).max(axis=1)
+        self._radius_padded = np.append(radius, np.inf)  # index F = "no neighbour" from cKDTree
+        used = verts[np.unique(faces)]
+        self._box = (used.min(axis=0), used.max(axis=0))
+        self._max_radius = float(radius.max())
+        self._tree = cKDTree(centroids)
+        self._neighbours = int(neighbours)
+        scale = np.median(radius)
+        if scale <= 0:
+            scale = max(self._max_radius, 1e-300)
+        level = np.floor(np.log(np.maximum(radius / scale, 1.0)) / np.log(4.0)).astype(np.int64)
+        self._bins = []
+        for lev in np.unique(level):
+            members = np.flatnonzero(level == lev)
+            self._bins.append((members, cKDTree(centroids[members]), float(radius[members].max())))
+
+    @property
+    def num_faces(self) -> int:
+        return len(self._packed)
+
+    def query(self, points):
+        """Exact (distance (...,), closest point (..., 3), face index (...,)) for points (..., 3)."""
+        return self._run(points, np.inf)
+
+    def query_within(self, points, bound: float):
+        """Like ``query``, but exact only below ``bound`` [m].
+
+        Points at distance >= bound get distance == bound, closest point NaN and face -1, and
+        mostly skip the exact work. Use it for clamped distances (e.g. 0.05 m) and contact tests.
+        """
+        bound = float(bound)
+        if not bound > 0:
+            raise ValueError(f"bound must be > 0, got {bound}")
+        return self._run(points, bound)
+
+    def _run(self, points, bound: float):
+        points = np.asarray(points, dtype=np.float64)
+        if points.shape[-1:] != (3,):
+            raise ValueError(f"points must have shape (..., 3), got {points.shape}")
+        shape = points.shape[:-1]
+        p = points.reshape(-1, 3)
+        n = len(p)
+        distance = np.full(n, bound)
+        closest = np.full((n, 3), np.nan)
+        face = np.full(n, -1, dtype=np.int64)
+        if n == 0:
+            return distance.reshape(shape), closest.reshape(*shape, 3), face.reshape(shape)
+
+        todo = np.arange(n)
+        if np.isfinite(bound):
+            lo, hi = self._box
+            gap = np.maximum(np.maximum(lo - p, p - hi), 0.0)
+            todo = np.flatnonzero(np.einsum("ij,ij->i", gap, gap) < bound * bound)
+        if len(todo):
+            limit = bound + self._max_radius if np.isfinite(bound) else np.inf
+            d0, i0 = self._tree.query(p[todo], k=1, distance_upper_bound=limit)
+            keep = np.isfinite(d0)
+            todo, i0 = todo[keep], i0[keep]
+        if len(todo):
+            best_face = self._nearest_faces(p[todo], i0, bound)
+            found = best_face >= 0
+            todo, best_face = todo[found], best_face[found]
+            q = _closest_points(p[todo], self._packed[best_face], self._degenerate[best_face])
+            d = np.linalg.norm(p[todo] - q, axis=1)
+            inside = d < bound
+            todo = todo[inside]
+            distance[todo], closest[todo], face[todo] = d[inside], q[inside], best_face[inside]
+        return distance.reshape(shape), closest.reshape(*shape, 3), face.reshape(shape)
+
+    def _nearest_faces(self, p: np.ndarray, seed_face: np.ndarray, bound: float) -> np.ndarray:
+        """Index of a closest face per point, or -1 where none is closer than ``bound``."""
+        best_sq = _squared_distances(p, self._packed[seed_face], self._degenerate[seed_face])
+        best_face = seed_face.copy()
+        best_sq = np.minimum(best_sq, bound * bound)
+        for members, tree, bin_radius in self._bins:
+            k = min(self._neighbours, len(members))
+            reach = np.sqrt(best_sq) + bin_radius
+            dd, ii = tree.query(p, k=k, distance_upper_bound=float(reach.max()) * (1 + 1e-12))
+            dd, ii = dd.reshape(len(p), k), ii.reshape(len(p), k)
+            self._take_candidates(p, np.arange(len(p)), members, dd, ii, best_sq, best_face)
+            # rows whose k-th neighbour is still within reach may hide closer faces: take them all
+            reach = np.sqrt(best_sq) + bin_radius
+            open_rows = np.flatnonzero(dd[:, -1] <= reach) if k < len(members) else np.empty(0, np.int64)
+            if len(open_rows):
+                lists = tree.query_ball_point(p[open_rows], reach[open_rows] * (1 + 1e-12))
+                counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
+                rows = np.repeat(open_rows, counts)
+                cols = np.fromiter((j for x in lists for j in x), dtype=np.int64, count=int(counts.sum()))
+                dist_c = np.linalg.norm(p[rows] - tree.data[cols], axis=1)
+                self._take_pairs(p, rows, members[cols], dist_c, best_sq, best_face)
+        best_face[best_sq >= bound * bound] = -1
+        return best_face
+
+    def _take_candidates(self, p, rows, members, dd, ii, best_sq, best_face):
+        valid = ii < len(members)
+        r, c = np.nonzero(valid)
+        faces = members[ii[r, c]]
+        self._take_pairs(p, rows[r], faces, dd[r, c], best_sq, best_face)
+
+    def _take_pairs(self, p, rows, faces, centroid_dist, best_sq, best_face):
+        """Exact distances for (row, face) pairs that can still beat the row's best; keep the minima."""
+        can_win = centroid_dist - self._radius_padded[faces] <= np.sqrt(best_sq[rows])
+        rows, faces = rows[can_win], faces[can_win]
+        if len(rows) == 0:
+            return
+        sq = _squared_distances(p[rows], self._packed[faces], self._degenerate[faces])
+        order = np.lexsort((sq, rows))
+        rows, faces, sq = rows[order], faces[order], sq[order]
+        first = np.ones(len(rows), dtype=bool)
+        first[1:] = rows[1:] != rows[:-1]
+        rows, faces, sq = rows[first], faces[first], sq[first]
+        better = sq < best_sq[rows]
+        best_sq[rows[better]] = sq[better]
+        best_face[rows[better]] = faces[better]

@@ -1,0 +1,120 @@
+"""The paper's metrics as streaming accumulators over (frame, vertex) arrays.
+
+Convention for every ratio: an undefined value (zero denominator) is reported as 0.0, the rule
+HACO uses for its per-sample means; the accompanying counts show when a set was empty.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def _ratio(num: float, den: float) -> float:
+    return float(num) / float(den) if den > 0 else 0.0
+
+
+def precision_recall_f1(tp: float, fp: float, fn: float) -> dict[str, float]:
+    p, r = _ratio(tp, tp + fp), _ratio(tp, tp + fn)
+    return {"precision": p, "recall": r, "f1": _ratio(2 * p * r, p + r)}
+
+
+def haco_sample_prf(gt: np.ndarray, pred: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Per-sample precision, recall, F1 as HACO's compute_contact_metrics (None -> 0): (S, 3)."""
+    gt, pred = gt & valid, pred & valid
+    tp = (gt & pred).sum(-1).astype(np.float64)
+    n_pred, n_gt = pred.sum(-1), gt.sum(-1)
+    p = np.divide(tp, n_pred, out=np.zeros_like(tp), where=n_pred > 0)
+    r = np.divide(tp, n_gt, out=np.zeros_like(tp), where=n_gt > 0)
+    defined = (n_pred > 0) & (n_gt > 0) & (p + r > 0)
+    f1 = np.divide(2 * p * r, p + r, out=np.zeros_like(tp), where=defined)
+    return np.stack([p, r, f1], axis=-1)
+
+
+class ContactPressureMetrics:
+    """Frame-level, pooled vertex-level and HACO per-sample contact scores; pressure MAE/RMSE.
+
+    update() takes (F, 778) arrays (any leading shape is flattened to frames): predicted contact
+    probability and pressure, ground-truth contact/pressure and their validity masks. A sample
+    (HACO) and a frame (frame-level) count only when it has at least one contact-valid vertex.
+    """
+
+    def __init__(self, threshold: float = 0.5):
+        self.threshold = threshold
+        self.frame_counts = np.zeros(3)  # tp, fp, fn
+        self.vertex_counts = np.zeros(3)
+        self.haco_sum = np.zeros(3)
+        self.haco_samples = 0
+        # pressure: [all, contact, non_contact] x (count, abs sum, sq sum)
+        self.pressure = np.zeros((3, 3))
+
+    def update(self, prob, pressure_pred, contact, contact_valid, pressure, pressure_valid) -> None:
+        v = np.shape(prob)[-1]
+        prob = np.asarray(prob, dtype=np.float64).reshape(-1, v)
+        pressure_pred = np.asarray(pressure_pred, dtype=np.float64).reshape(-1, v)
+        contact = np.asarray(contact, dtype=bool).reshape(-1, v)
+        cvalid = np.asarray(contact_valid, dtype=bool).reshape(-1, v)
+        pressure = np.asarray(pressure, dtype=np.float64).reshape(-1, v)
+        pvalid = np.asarray(pressure_valid, dtype=bool).reshape(-1, v)
+
+        pred = (prob >= self.threshold) & cvalid
+        gt = contact & cvalid
+        self.vertex_counts += [(pred & gt).sum(), (pred & ~gt).sum(), (~pred & gt).sum()]
+        labelled = cvalid.any(-1)
+        frame_pred, frame_gt = pred.any(-1)[labelled], gt.any(-1)[labelled]
+        self.frame_counts += [
+            (frame_pred & frame_gt).sum(), (frame_pred & ~frame_gt).sum(), (~frame_pred & frame_gt).sum()
+        ]
+        if labelled.any():
+            self.haco_sum += haco_sample_prf(gt[labelled], pred[labelled], cvalid[labelled]).sum(0)
+            self.haco_samples += int(labelled.sum())
+
+        err = pressure_pred - pressure
+        for row, mask in enumerate((pvalid, pvalid & contact, pvalid & ~contact)):
+            e = err[mask]
+            self.pressure[row] += [e.size, np.abs(e).sum(), (e * e).sum()]
+
+    def compute(self) -> dict[str, float]:
+        out: dict[str, float] = {}
+        for name, counts in (("frame", self.frame_counts), ("vertex", self.vertex_counts)):
+            for key, value in precision_recall_f1(*counts).items():
+                out[f"{name}_{key}"] = value
+        haco = self.haco_sum / self.haco_samples if self.haco_samples else np.zeros(3)
+        out.update(haco_precision=float(haco[0]), haco_recall=float(haco[1]), haco_f1=float(haco[2]))
+        out["contact_samples"] = self.haco_samples
+        for row, name in enumerate(("all", "contact", "non_contact")):
+            n, abs_sum, sq_sum = self.pressure[row]
+            out[f"mae_{name}"] = _ratio(abs_sum, n)
+            out[f"rmse_{name}"] = float(np.sqrt(_ratio(sq_sum, n)))
+            out[f"pressure_vertices_{name}"] = int(n)
+        return out
+
+
+class PadMapIoU:
+    """PressureVision's pooled pixel contact IoU (> threshold kPa, strict) and volumetric IoU.
+
+    Both are one ratio over every pixel of every evaluated map (not a mean of per-map IoUs).
+    """
+
+    def __init__(self, contact_threshold: float = 1.0):
+        self.contact_threshold = contact_threshold
+        self.intersection = self.union = 0.0
+        self.volume_min = self.volume_max = 0.0
+        self.maps = 0
+
+    def update(self, pred_maps, gt_maps) -> None:
+        pred = np.asarray(pred_maps, dtype=np.float64)
+        gt = np.asarray(gt_maps, dtype=np.float64)
+        if pred.shape != gt.shape:
+            raise ValueError(f"pad maps differ in shape: {pred.shape} vs {gt.shape}")
+        pc, gc = pred > self.contact_threshold, gt > self.contact_threshold
+        self.intersection += float((pc & gc).sum())
+        self.union += float((pc | gc).sum())
+        self.volume_min += float(np.minimum(pred, gt).sum())
+        self.volume_max += float(np.maximum(pred, gt).sum())
+        self.maps += 1 if pred.ndim == 2 else int(np.prod(pred.shape[:-2]))
+
+    def compute(self) -> dict[str, float]:
+        return {
+            "pad_contact_iou": _ratio(self.intersection, self.union),
+            "pad_volumetric_iou": _ratio(self.volume_min, self.volume_max),
+            "pad_maps": self.maps,
+        }

@@ -1,0 +1,177 @@
+"""VertexFormer: 778 vertex tokens carry the hand state, image patches are a key-value memory.
+
+Each block interleaves vertex self-attention (per frame), vertex-to-patch cross-attention (per
+frame) and temporal attention (per vertex over the T frames), all pre-norm with a residual MLP.
+A contact head (logit) and a non-negative force head (softplus) give pressure = sigmoid(c) * f.
+
+Orientation enters as the 6D rotation representation (first two columns of the rotation matrix,
+continuous, unlike axis-angle near pi), computed from the schema's axis-angle.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from hope_model.config import ModelConfig
+
+NUM_VERTICES = 778
+
+
+def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
+    """Rodrigues' formula, (..., 3) -> (..., 3, 3); exact at zero angle (Taylor terms)."""
+    theta2 = (axis_angle * axis_angle).sum(-1, keepdim=True).unsqueeze(-1)  # (..., 1, 1)
+    theta = theta2.clamp_min(1e-12).sqrt()
+    small = theta2 < 1e-8
+    sin_over = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)
+    cos_term = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / theta2.clamp_min(1e-12))
+    x, y, z = axis_angle.unbind(-1)
+    zero = torch.zeros_like(x)
+    skew = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(*axis_angle.shape[:-1], 3, 3)
+    eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device).expand_as(skew)
+    return eye + sin_over * skew + cos_term * (skew @ skew)
+
+
+def rotation_6d(axis_angle: torch.Tensor) -> torch.Tensor:
+    """(..., 3) axis-angle -> (..., 6): the first two columns of the rotation matrix."""
+    rot = axis_angle_to_matrix(axis_angle)
+    return rot[..., :, :2].transpose(-1, -2).reshape(*axis_angle.shape[:-1], 6)
+
+
+class SelfAttention(nn.Module):
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (N, S, d)
+        n, s, d = x.shape
+        q, k, v = self.qkv(x).view(n, s, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        out = F.scaled_dot_product_attention(q, k, v)  # (N, h, S, dh)
+        return self.proj(out.transpose(1, 2).reshape(n, s, d))
+
+
+class CrossAttention(nn.Module):
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:  # (N,S,d), (N,P,d)
+        n, s, d = x.shape
+        h = self.heads
+        q = self.q(x).view(n, s, h, d // h).transpose(1, 2)
+        k, v = self.kv(memory).view(n, memory.shape[1], 2, h, d // h).permute(2, 0, 3, 1, 4)
+        out = F.scaled_dot_product_attention(q, k, v)
+        return self.proj(out.transpose(1, 2).reshape(n, s, d))
+
+
+class Block(nn.Module):
+    def __init__(self, cfg: ModelConfig, self_attention=SelfAttention, cross_attention=CrossAttention):
+        super().__init__()
+        d = cfg.dim
+        self.use_rgb, self.use_temporal = cfg.use_rgb, cfg.use_temporal
+        self.norm_spatial = nn.LayerNorm(d)
+        self.spatial = self_attention(d, cfg.heads)
+        if cfg.use_rgb:
+            self.norm_cross = nn.LayerNorm(d)
+            self.cross = cross_attention(d, cfg.heads)
+        if cfg.use_temporal:
+            self.norm_temporal = nn.LayerNorm(d)
+            self.temporal = self_attention(d, cfg.heads)
+        hidden = int(d * cfg.mlp_ratio)
+        self.norm_mlp = nn.LayerNorm(d)
+        self.mlp = nn.Sequential(nn.Linear(d, hidden), nn.GELU(), nn.Linear(hidden, d))
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor | None) -> torch.Tensor:
+        b, t, v, d = x.shape
+        x = x + self.spatial(self.norm_spatial(x).reshape(b * t, v, d)).view(b, t, v, d)
+        if self.use_rgb:
+            x = x + self.cross(self.norm_cross(x).reshape(b * t, v, d), memory).view(b, t, v, d)
+        if self.use_temporal:
+            y = self.norm_temporal(x).transpose(1, 2).reshape(b * v, t, d)
+            x = x + self.temporal(y).view(b, v, t, d).transpose(1, 2)
+        return x + self.mlp(self.norm_mlp(x))
+
+
+class VertexFormer(nn.Module):
+    """batch: verts_local (B,T,778,3) m, global_orient (B,T,3) axis-angle, transl (B,T,3) m,
+    patch_tokens (B,T,P,C) (only when use_rgb). Returns contact_logit, force, pressure (B,T,778).
+
+    use_pose=False replaces the posed vertices by the fixed `canonical_vertices` buffer (the
+    flat, zero-shape template; set it with `set_canonical_vertices`) and keeps phi and tau, which
+    are the global transform, not the hand pose.
+    """
+
+    def __init__(self, cfg: ModelConfig, self_attention=SelfAttention, cross_attention=CrossAttention):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.dim
+        self.vertex_embed = nn.Parameter(torch.randn(NUM_VERTICES, d) * 0.02)  # e_v
+        self.vertex_proj = nn.Linear(3, d)  # W_v
+        self.orient_proj = nn.Linear(6, d)  # W_phi
+        self.transl_proj = nn.Linear(3, d)  # W_tau
+        self.register_buffer("canonical_vertices", torch.zeros(NUM_VERTICES, 3))
+        if cfg.use_temporal:
+            self.time_embed = nn.Parameter(torch.randn(cfg.max_frames, d) * 0.02)
+        if cfg.use_rgb:
+            self.patch_norm = nn.LayerNorm(cfg.patch_dim)
+            self.patch_proj = nn.Linear(cfg.patch_dim, d)
+        self.blocks = nn.ModuleList(Block(cfg, self_attention, cross_attention) for _ in range(cfg.layers))
+        self.norm_out = nn.LayerNorm(d)
+        self.contact_head = nn.Linear(d, 1)
+        self.force_head = nn.Linear(d, 1)
+
+    def set_canonical_vertices(self, verts: torch.Tensor) -> None:
+        self.canonical_vertices.copy_(torch.as_tensor(verts, dtype=torch.float32).reshape(NUM_VERTICES, 3))
+
+    def tokens(self, batch: dict) -> torch.Tensor:
+        orient, transl = batch["global_orient"], batch["transl"]
+        b, t = orient.shape[:2]
+        if self.cfg.use_pose:
+            verts = batch["verts_local"]
+        else:
+            verts = self.canonical_vertices.expand(b, t, NUM_VERTICES, 3)
+        z = self.vertex_embed + self.vertex_proj(verts * self.cfg.vertex_scale)
+        z = z + (self.orient_proj(rotation_6d(orient)) + self.transl_proj(transl)).unsqueeze(2)
+        if self.cfg.use_temporal:
+            if t > self.cfg.max_frames:
+                raise ValueError(f"clip of {t} frames exceeds model.max_frames={self.cfg.max_frames}")
+            z = z + self.time_embed[:t, None, :]
+        return z
+
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        x = self.tokens(batch)
+        b, t, v, d = x.shape
+        memory = None
+        if self.cfg.use_rgb:
+            patches = batch["patch_tokens"]
+            patches = patches.reshape(b * t, patches.shape[2], patches.shape[3]).to(x.dtype)
+            memory = self.patch_proj(self.patch_norm(patches))
+        for block in self.blocks:
+            x = block(x, memory)
+        x = self.norm_out(x)
+        contact_logit = self.contact_head(x).squeeze(-1).float()
+        force = F.softplus(self.force_head(x).squeeze(-1).float())
+        pressure = torch.sigmoid(contact_logit) * force
+        return {"contact_logit": contact_logit, "force": force, "pressure": pressure}
+
+
+def training_flops_per_clip(cfg: ModelConfig, frames: int, patches: int = 196) -> float:
+    """Matmul FLOPs of one forward pass for one clip (x3 for forward + backward)."""
+    v, d, t, p = NUM_VERTICES, cfg.dim, frames, patches
+    hidden = int(d * cfg.mlp_ratio)
+    per_block = 2 * t * v * d * 3 * d + 2 * t * v * d * d  # spatial qkv + out
+    per_block += 4 * t * v * v * d  # spatial scores + weighted sum
+    if cfg.use_rgb:
+        per_block += 2 * t * v * d * d * 2 + 2 * t * p * d * 2 * d + 4 * t * v * p * d
+    if cfg.use_temporal:
+        per_block += 2 * t * v * d * 4 * d + 4 * v * t * t * d
+    per_block += 2 * t * v * d * hidden * 2
+    total = cfg.layers * per_block + 2 * t * v * 3 * d + 2 * t * v * d * 2
+    if cfg.use_rgb:
+        total += 2 * t * p * cfg.patch_dim * d
+    return float(total)
