@@ -180,8 +180,16 @@ class DexYCBConverter(Converter):
     def units(self) -> list[str]:
         if not self.raw.is_dir():
             raise HopeError(f"{self.raw}: DexYCB root folder not found")
-        subjects = sorted(p.name for p in self.raw.iterdir() if p.is_dir() and _SUBJECTS_OK(p.name))
-        return [f"{s}/{q}" for s in subjects for q in self._sequences(s)]
+        subjects = sorted(p.name for p in self.raw.iterdir() if p.is_dir() and _is_subject_dir(p.name))
+        units = []
+        for s in subjects:
+            for i, q in enumerate(self._sequences(s)):
+                # s0, s1 and s3 do not depend on the camera: drop whole sequences outside --split
+                if (self.split is not None and self.setup != "s2" and s in SUBJECTS and i < SEQUENCES_PER_SUBJECT
+                        and dexycb_split(self.setup, SUBJECTS.index(s), 0, i) != self.split):
+                    continue
+                units.append(f"{s}/{q}")
+        return units
 
     def store_attrs(self) -> dict:
         from hope_data.mano import load_mano_arrays
@@ -307,7 +315,7 @@ class DexYCBConverter(Converter):
             )
 
 
-def _SUBJECTS_OK(name: str) -> bool:
+def _is_subject_dir(name: str) -> bool:
     return bool(_SUBJECT_RE.match(name))
 
 
@@ -316,8 +324,7 @@ def _mano_vertices(layer, global_orient, hand_pose, betas, transl) -> np.ndarray
     import torch
 
     n = len(global_orient)
-    dtype = next(iter(layer.buffers())).dtype if any(True for _ in layer.buffers()) else torch.float32
-    as_t = lambda a: torch.as_tensor(np.asarray(a), dtype=dtype)  # noqa: E731
+    as_t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)  # noqa: E731
     with torch.no_grad():
         out = layer(as_t(global_orient), as_t(hand_pose), as_t(np.broadcast_to(betas, (n, 10))), as_t(transl))
     return out.vertices.double().numpy()

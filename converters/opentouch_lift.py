@@ -176,10 +176,14 @@ def mean_operator(w: sp.csr_matrix, taxel_mask: np.ndarray, *, weighting: str = 
 class LiftingOperator:
     """Precomputed taxel -> vertex lifting: L = S^K A per live-taxel mask (cached)."""
 
-    def __init__(self, w: sp.csr_matrix, smoothing: sp.csr_matrix, *, weighting: str = "coverage"):
+    def __init__(self, w: sp.csr_matrix, smoothing: sp.csr_matrix, *, weighting: str = "coverage",
+                 support_min_weight: float = 0.0):
         self.w = w
         self.smoothing = smoothing.tocsr()
         self.weighting = weighting
+        # support = vertices whose lifted value draws more than this fraction of its smoothing mass
+        # from taxel-covered vertices; 0 keeps the exact support of the lifted field
+        self.support_min_weight = float(support_min_weight)
         self._cache: dict[bytes, tuple[sp.csr_matrix, np.ndarray]] = {}
 
     def operator(self, taxel_mask: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
@@ -188,7 +192,10 @@ class LiftingOperator:
         if key not in self._cache:
             lift = (self.smoothing @ mean_operator(self.w, taxel_mask, weighting=self.weighting)).tocsr()
             lift.eliminate_zeros()
-            support = np.diff(lift.indptr) > 0
+            support = np.asarray(lift.sum(1)).ravel() > self.support_min_weight
+            if self.support_min_weight > 0:
+                lift = (sp.diags(support.astype(np.float64)) @ lift).tocsr()
+                lift.eliminate_zeros()
             self._cache[key] = (lift.astype(np.float32), support)
         return self._cache[key]
 
@@ -199,7 +206,7 @@ class LiftingOperator:
         return np.ascontiguousarray((lift @ q.T).T), support
 
     def __getstate__(self):  # the cache is rebuilt in each worker
-        return {"w": self.w, "smoothing": self.smoothing, "weighting": self.weighting, "_cache": {}}
+        return {**self.__dict__, "_cache": {}}
 
 
 def left_grid_as_right(grid: np.ndarray) -> np.ndarray:

@@ -11,6 +11,8 @@ Everything is in metres. Meshes are ``verts (V, 3)`` float and ``faces (F, 3)`` 
 """
 from __future__ import annotations
 
+import itertools
+import itertools
 import sys
 
 import numpy as np
@@ -253,16 +255,17 @@ def palmar_vertex_mask(verts, faces, palm_normal=None, *, min_cosine: float = 0.
 # ----------------------------------------------------------------------------------------------
 # Point-to-triangle distance
 #
-# Triangles are packed once as rows of 16 numbers so that a kernel call gathers one array:
-# a (3), ab (3), ac (3), |ab|^2, |ac|^2, ab.ac, 1/|ab|^2, 1/|ac|^2, 1/|bc|^2, 1/|ab x ac|^2.
-# In Ericson's region test (Real-Time Collision Detection, 5.1.5) every denominator is one of
-# these per-triangle constants, so per pair only ap.ab, ap.ac and ap.ap are computed.
+# Arrays are laid out component-first, (k, M), so every per-pair quantity is contiguous.
+# Triangles are packed once as 16 rows: a (3), ab (3), ac (3), |ab|^2, |ac|^2, ab.ac,
+# 1/|ab|^2, 1/|ac|^2, 1/|bc|^2, 1/|ab x ac|^2. In Ericson's region test (Real-Time Collision
+# Detection, 5.1.5) every denominator is one of these per-triangle constants, so per pair only
+# ap.ab, ap.ac and ap.ap are computed.
 
-_A, _AB, _AC = slice(0, 3), slice(3, 6), slice(6, 9)
 _AA, _BB, _ABAC, _INV_AA, _INV_BB, _INV_BC, _INV_CROSS = range(9, 16)
 
 
 def _pack_triangles(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(16, F) packed triangles and a (F,) mask of degenerate (near zero-area) ones."""
     a = tris[:, 0]
     ab = tris[:, 1] - a
     ac = tris[:, 2] - a
@@ -270,42 +273,42 @@ def _pack_triangles(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     bb = np.einsum("ij,ij->i", ac, ac)
     abac = np.einsum("ij,ij->i", ab, ac)
     bc2 = aa + bb - 2.0 * abac
-    cross2 = np.einsum("ij,ij->i", *(2 * [np.cross(ab, ac)]))
+    cross = np.cross(ab, ac)
+    cross2 = np.einsum("ij,ij->i", cross, cross)
     longest2 = np.maximum(np.maximum(aa, bb), bc2)
-    # a near-zero area makes the interior formula unstable: such triangles are treated as segments
+    # a near-zero area makes the interior formula unstable: such triangles are measured as segments
     degenerate = cross2 <= 1e-14 * longest2**2
 
     def inv(x):
         return np.divide(1.0, x, out=np.zeros_like(x), where=x > 0)
 
-    packed = np.column_stack([a, ab, ac, aa, bb, abac, inv(aa), inv(bb), inv(bc2), inv(cross2)])
-    packed[degenerate, _INV_CROSS] = 0.0
-    return packed, degenerate
+    packed = np.vstack([a.T, ab.T, ac.T, aa, bb, abac, inv(aa), inv(bb), inv(bc2), inv(cross2)])
+    packed[_INV_CROSS, degenerate] = 0.0
+    return np.ascontiguousarray(packed), degenerate
 
 
 def _barycentric_vw(d1, d2, t):
-    """Ericson's closest point as a + v*ab + w*ac, for ap.ab = d1, ap.ac = d2 and packed rows t."""
-    aa, bb, abac = t[:, _AA], t[:, _BB], t[:, _ABAC]
-    d3, d4 = d1 - aa, d2 - abac  # bp.ab, bp.ac
-    d5, d6 = d1 - abac, d2 - bb  # cp.ab, cp.ac
+    """Ericson's closest point as a + v*ab + w*ac, for ap.ab = d1, ap.ac = d2 and packed t (16, M)."""
+    d3, d4 = d1 - t[_AA], d2 - t[_ABAC]  # bp.ab, bp.ac
+    d5, d6 = d1 - t[_ABAC], d2 - t[_BB]  # cp.ab, cp.ac
     va = d3 * d6 - d5 * d4
     vb = d5 * d2 - d1 * d6
     vc = d1 * d4 - d3 * d2
     # interior, then the regions from lowest to highest priority, so the first region that holds wins
-    v = vb * t[:, _INV_CROSS]
-    w = vc * t[:, _INV_CROSS]
+    v = vb * t[_INV_CROSS]
+    w = vc * t[_INV_CROSS]
     m = (va <= 0) & (d4 >= d3) & (d5 >= d6)  # edge BC
-    s = (d4 - d3) * t[:, _INV_BC]
+    s = (d4 - d3) * t[_INV_BC]
     v = np.where(m, 1.0 - s, v)
     w = np.where(m, s, w)
     m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)  # edge AC
     v = np.where(m, 0.0, v)
-    w = np.where(m, d2 * t[:, _INV_BB], w)
+    w = np.where(m, d2 * t[_INV_BB], w)
     m = (d6 >= 0) & (d5 <= d6)  # vertex C
     v = np.where(m, 0.0, v)
     w = np.where(m, 1.0, w)
     m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)  # edge AB
-    v = np.where(m, d1 * t[:, _INV_AA], v)
+    v = np.where(m, d1 * t[_INV_AA], v)
     w = np.where(m, 0.0, w)
     m = (d3 >= 0) & (d4 <= d3)  # vertex B
     v = np.where(m, 1.0, v)
@@ -317,54 +320,48 @@ def _barycentric_vw(d1, d2, t):
 
 
 def _closest_on_segments(p: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Closest point on the union of a degenerate triangle's three edges (the triangle itself)."""
-    a = t[:, _A]
-    b = a + t[:, _AB]
-    c = a + t[:, _AC]
+    """Closest points (3, M) on the three edges of degenerate triangles, i.e. on the triangles."""
+    a = t[0:3]
+    b = a + t[3:6]
+    c = a + t[6:9]
     best, best_sq = None, None
     for s0, s1 in ((a, b), (a, c), (b, c)):
         d = s1 - s0
-        dd = np.einsum("ij,ij->i", d, d)
-        u = np.divide(np.einsum("ij,ij->i", p - s0, d), dd, out=np.zeros_like(dd), where=dd > 0)
-        q = s0 + np.clip(u, 0.0, 1.0)[:, None] * d
-        sq = np.einsum("ij,ij->i", p - q, p - q)
+        dd = (d * d).sum(axis=0)
+        u = np.divide(((p - s0) * d).sum(axis=0), dd, out=np.zeros_like(dd), where=dd > 0)
+        q = s0 + np.clip(u, 0.0, 1.0) * d
+        sq = ((p - q) ** 2).sum(axis=0)
         if best is None:
             best, best_sq = q, sq
         else:
             closer = sq < best_sq
-            best = np.where(closer[:, None], q, best)
+            best = np.where(closer, q, best)
             best_sq = np.where(closer, sq, best_sq)
     return best
 
 
 def _closest_points(p: np.ndarray, t: np.ndarray, degenerate: np.ndarray) -> np.ndarray:
-    """Closest point on triangle t[i] to point p[i], (M, 3)."""
-    ap = p - t[:, _A]
-    v, w = _barycentric_vw(
-        np.einsum("ij,ij->i", ap, t[:, _AB]), np.einsum("ij,ij->i", ap, t[:, _AC]), t
-    )
-    closest = t[:, _A] + v[:, None] * t[:, _AB] + w[:, None] * t[:, _AC]
+    """Closest point (3, M) on triangle t[:, i] to point p[:, i]."""
+    ap = p - t[0:3]
+    d1 = ap[0] * t[3] + ap[1] * t[4] + ap[2] * t[5]
+    d2 = ap[0] * t[6] + ap[1] * t[7] + ap[2] * t[8]
+    v, w = _barycentric_vw(d1, d2, t)
+    closest = t[0:3] + v * t[3:6] + w * t[6:9]
     if degenerate.any():
-        closest[degenerate] = _closest_on_segments(p[degenerate], t[degenerate])
+        closest[:, degenerate] = _closest_on_segments(p[:, degenerate], t[:, degenerate])
     return closest
 
 
 def _squared_distances(p: np.ndarray, t: np.ndarray, degenerate: np.ndarray) -> np.ndarray:
-    """Squared distance from p[i] to triangle t[i] without forming the closest point (ranking only)."""
-    ap = p - t[:, _A]
-    d1 = np.einsum("ij,ij->i", ap, t[:, _AB])
-    d2 = np.einsum("ij,ij->i", ap, t[:, _AC])
+    """Squared distance (M,) from p[:, i] to triangle t[:, i], without forming the closest point."""
+    ap = p - t[0:3]
+    d1 = ap[0] * t[3] + ap[1] * t[4] + ap[2] * t[5]
+    d2 = ap[0] * t[6] + ap[1] * t[7] + ap[2] * t[8]
     v, w = _barycentric_vw(d1, d2, t)
-    sq = (
-        np.einsum("ij,ij->i", ap, ap)
-        - 2.0 * (v * d1 + w * d2)
-        + v * v * t[:, _AA]
-        + 2.0 * v * w * t[:, _ABAC]
-        + w * w * t[:, _BB]
-    )
+    sq = (ap * ap).sum(axis=0) - 2.0 * (v * d1 + w * d2) + v * (v * t[_AA] + 2.0 * w * t[_ABAC]) + w * w * t[_BB]
     if degenerate.any():
-        q = _closest_on_segments(p[degenerate], t[degenerate])
-        sq[degenerate] = np.einsum("ij,ij->i", p[degenerate] - q, p[degenerate] - q)
+        q = _closest_on_segments(p[:, degenerate], t[:, degenerate])
+        sq[degenerate] = ((p[:, degenerate] - q) ** 2).sum(axis=0)
     return np.maximum(sq, 0.0)
 
 
@@ -379,53 +376,84 @@ def point_triangle_distance(points, tris, *, return_closest: bool = False):
     tris = np.asarray(tris, dtype=np.float64)
     points, tris = np.broadcast_arrays(points[..., None, :], tris)
     shape = points.shape[:-2]
-    p = points[..., 0, :].reshape(-1, 3)
+    p = np.ascontiguousarray(points[..., 0, :].reshape(-1, 3).T)
     packed, degenerate = _pack_triangles(tris.reshape(-1, 3, 3))
     closest = _closest_points(p, packed, degenerate)
-    distance = np.linalg.norm(p - closest, axis=1).reshape(shape)
+    distance = np.sqrt(((p - closest) ** 2).sum(axis=0)).reshape(shape)
     if return_closest:
-        return distance, closest.reshape(*shape, 3)
+        return distance, closest.T.reshape(*shape, 3)
     return distance
+
+
+def _split_to_radius(tris: np.ndarray, target: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bisect triangles at their longest edge until every piece's bounding radius is <= target.
+
+    Returns (parent face, centroid, radius) per piece. Pieces are only search proxies: distances
+    are always measured to the whole parent triangle.
+    """
+    parent = np.arange(len(tris))
+    out_parent, out_centroid, out_radius = [], [], []
+    while len(tris):
+        centroid = tris.mean(axis=1)
+        radius = np.linalg.norm(tris - centroid[:, None, :], axis=2).max(axis=1)
+        small = radius <= target
+        out_parent.append(parent[small])
+        out_centroid.append(centroid[small])
+        out_radius.append(radius[small])
+        tris, parent = tris[~small], parent[~small]
+        if not len(tris):
+            break
+        edge = np.linalg.norm(tris[:, [1, 2, 0]] - tris, axis=2)  # edges 01, 12, 20
+        order = (np.argmax(edge, axis=1)[:, None] + np.arange(3)) % 3  # longest edge -> corners 0, 1
+        t = np.take_along_axis(tris, order[:, :, None], axis=1)
+        mid = 0.5 * (t[:, 0] + t[:, 1])
+        tris = np.concatenate([np.stack([t[:, 0], mid, t[:, 2]], axis=1), np.stack([mid, t[:, 1], t[:, 2]], axis=1)])
+        parent = np.concatenate([parent, parent])
+    return np.concatenate(out_parent), np.concatenate(out_centroid), np.concatenate(out_radius)
 
 
 class PointMeshDistance:
     """Exact unsigned distance from many points to one triangle mesh.
 
     Built once per mesh (pose the query points into the mesh's frame rather than rebuilding for
-    a rigidly moving object). Triangles are binned by bounding radius r_t about their centroid
-    (factor-4 bins, so a few huge triangles do not slow the rest) with a KD-tree of centroids per
-    bin. A point's distance is at most u = its distance to any one triangle, and a triangle can
-    only be closer if its centroid lies within u + r_t, so only those triangles get the exact
-    kernel. ``query_within`` also caps u at the bound and rejects points whose distance to the
-    mesh's bounding box, or whose nearest centroid, already proves them farther.
+    a rigidly moving object). Search proxies: each triangle, bisected where it is much larger than
+    the typical one (slivers and huge faces would otherwise loosen every bound), is a centroid
+    with a bounding radius r in one KD-tree. A point's distance is at most u = its distance to the
+    nearest proxy centroid (which lies on a face), and a face can only be closer if one of its
+    proxies' centroids lies within u + r. Those faces pass a second, tighter bound (distance to
+    the face's plane combined with the in-plane distance to its bounding disc) before the exact
+    kernel, nearest first, so u keeps shrinking. ``query_within`` also caps u at the bound and
+    first rejects points whose distance to the mesh's bounding box already proves them farther.
     """
 
-    def __init__(self, verts, faces, *, neighbours: int = 12):
+    def __init__(self, verts, faces, *, neighbours: int = 16, max_proxies_per_face: float = 3.0):
         verts, faces = _check_mesh(verts, faces)
         if len(faces) == 0:
             raise ValueError("PointMeshDistance needs at least one face")
         tris = verts[faces]
         self._packed, self._degenerate = _pack_triangles(tris)
-        centroids = tris.mean(axis=1)
-        radius = np.linalg.norm(tris - centroids[:, None, :], axis=2).max(axis=1)
-        self._radius_padded = np.append(radius, np.inf)  # index F = "no neighbour" from cKDTree
+        centroid = tris.mean(axis=1)
+        radius = np.linalg.norm(tris - centroid[:, None, :], axis=2).max(axis=1)
+        normal = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+        length = np.linalg.norm(normal, axis=1, keepdims=True)
+        normal = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+        normal[self._degenerate] = 0.0  # the bound then falls back to the bounding sphere
+        self._disc = np.ascontiguousarray(np.vstack([centroid.T, normal.T, radius]))  # (7, F)
+        target = max(2.0 * float(np.median(radius)), 1e-12)
+        while True:  # loosen the target until the proxies stay few
+            self._proxy_face, proxy_centroid, self._proxy_radius = _split_to_radius(tris, target)
+            if len(self._proxy_face) <= max_proxies_per_face * len(faces):
+                break
+            target *= 1.5
+        self._max_radius = float(self._proxy_radius.max())
+        self._tree = cKDTree(proxy_centroid)
         used = verts[np.unique(faces)]
         self._box = (used.min(axis=0), used.max(axis=0))
-        self._max_radius = float(radius.max())
-        self._tree = cKDTree(centroids)
         self._neighbours = int(neighbours)
-        scale = np.median(radius)
-        if scale <= 0:
-            scale = max(self._max_radius, 1e-300)
-        level = np.floor(np.log(np.maximum(radius / scale, 1.0)) / np.log(4.0)).astype(np.int64)
-        self._bins = []
-        for lev in np.unique(level):
-            members = np.flatnonzero(level == lev)
-            self._bins.append((members, cKDTree(centroids[members]), float(radius[members].max())))
 
     @property
     def num_faces(self) -> int:
-        return len(self._packed)
+        return self._packed.shape[1]
 
     def query(self, points):
         """Exact (distance (...,), closest point (..., 3), face index (...,)) for points (..., 3)."""
@@ -452,72 +480,85 @@ class PointMeshDistance:
         distance = np.full(n, bound)
         closest = np.full((n, 3), np.nan)
         face = np.full(n, -1, dtype=np.int64)
-        if n == 0:
-            return distance.reshape(shape), closest.reshape(*shape, 3), face.reshape(shape)
-
         todo = np.arange(n)
-        if np.isfinite(bound):
+        if np.isfinite(bound) and n:
             lo, hi = self._box
             gap = np.maximum(np.maximum(lo - p, p - hi), 0.0)
             todo = np.flatnonzero(np.einsum("ij,ij->i", gap, gap) < bound * bound)
         if len(todo):
-            limit = bound + self._max_radius if np.isfinite(bound) else np.inf
-            d0, i0 = self._tree.query(p[todo], k=1, distance_upper_bound=limit)
-            keep = np.isfinite(d0)
-            todo, i0 = todo[keep], i0[keep]
-        if len(todo):
-            best_face = self._nearest_faces(p[todo], i0, bound)
+            best_face = self._nearest_faces(p[todo], bound)
             found = best_face >= 0
             todo, best_face = todo[found], best_face[found]
-            q = _closest_points(p[todo], self._packed[best_face], self._degenerate[best_face])
-            d = np.linalg.norm(p[todo] - q, axis=1)
+            pt = np.ascontiguousarray(p[todo].T)
+            q = _closest_points(pt, self._packed[:, best_face], self._degenerate[best_face])
+            d = np.sqrt(((pt - q) ** 2).sum(axis=0))
             inside = d < bound
             todo = todo[inside]
-            distance[todo], closest[todo], face[todo] = d[inside], q[inside], best_face[inside]
+            distance[todo], closest[todo], face[todo] = d[inside], q[:, inside].T, best_face[inside]
         return distance.reshape(shape), closest.reshape(*shape, 3), face.reshape(shape)
 
-    def _nearest_faces(self, p: np.ndarray, seed_face: np.ndarray, bound: float) -> np.ndarray:
-        """Index of a closest face per point, or -1 where none is closer than ``bound``."""
-        best_sq = _squared_distances(p, self._packed[seed_face], self._degenerate[seed_face])
-        best_face = seed_face.copy()
-        best_sq = np.minimum(best_sq, bound * bound)
-        for members, tree, bin_radius in self._bins:
-            k = min(self._neighbours, len(members))
-            reach = np.sqrt(best_sq) + bin_radius
-            dd, ii = tree.query(p, k=k, distance_upper_bound=float(reach.max()) * (1 + 1e-12))
-            dd, ii = dd.reshape(len(p), k), ii.reshape(len(p), k)
-            self._take_candidates(p, np.arange(len(p)), members, dd, ii, best_sq, best_face)
-            # rows whose k-th neighbour is still within reach may hide closer faces: take them all
-            reach = np.sqrt(best_sq) + bin_radius
-            open_rows = np.flatnonzero(dd[:, -1] <= reach) if k < len(members) else np.empty(0, np.int64)
-            if len(open_rows):
-                lists = tree.query_ball_point(p[open_rows], reach[open_rows] * (1 + 1e-12))
-                counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
-                rows = np.repeat(open_rows, counts)
-                cols = np.fromiter((j for x in lists for j in x), dtype=np.int64, count=int(counts.sum()))
-                dist_c = np.linalg.norm(p[rows] - tree.data[cols], axis=1)
-                self._take_pairs(p, rows, members[cols], dist_c, best_sq, best_face)
+    def _nearest_faces(self, p: np.ndarray, bound: float) -> np.ndarray:
+        """Index of a closest face per point (N, 3), or -1 where none is closer than ``bound``."""
+        n, n_proxies = len(p), len(self._proxy_face)
+        result = np.full(n, -1, dtype=np.int64)
+        limit = bound + self._max_radius
+        k = min(self._neighbours, n_proxies)
+        dd, ii = self._tree.query(p, k=k, distance_upper_bound=limit)
+        dd, ii = dd.reshape(n, k), ii.reshape(n, k)
+        rows = np.flatnonzero(np.isfinite(dd[:, 0]))  # the others have no face within the bound
+        if not len(rows):
+            return result
+        p, dd, ii = p[rows], dd[rows], ii[rows]
+        # the nearest proxy centroid lies on a face, so it bounds the distance from above
+        best_sq = np.minimum(dd[:, 0], bound) ** 2
+        best_face = self._proxy_face[ii[:, 0]]
+        active = np.arange(len(rows))
+        self._consider_neighbours(p.T, dd, ii, active, best_sq, best_face)
+        if k < n_proxies:
+            # a row whose k-th proxy is still within reach may hide a closer face: take all in reach
+            reach = np.sqrt(best_sq) + self._max_radius
+            active = np.flatnonzero(dd[:, -1] <= reach)
+            if len(active):
+                lists = self._tree.query_ball_point(p[active], reach[active] * (1 + 1e-12), return_sorted=False)
+                counts = np.fromiter(map(len, lists), dtype=np.int64, count=len(lists))
+                which = np.repeat(active, counts)
+                proxy = np.fromiter(itertools.chain.from_iterable(lists), dtype=np.int64, count=int(counts.sum()))
+                q = p[which].T
+                cd = q - self._tree.data[proxy].T
+                near = np.flatnonzero(
+                    np.sqrt((cd * cd).sum(axis=0)) - self._proxy_radius[proxy] <= np.sqrt(best_sq[which])
+                )
+                self._consider_pairs(q[:, near], which[near], self._proxy_face[proxy[near]], best_sq, best_face)
         best_face[best_sq >= bound * bound] = -1
-        return best_face
+        result[rows] = best_face
+        return result
 
-    def _take_candidates(self, p, rows, members, dd, ii, best_sq, best_face):
-        valid = ii < len(members)
-        r, c = np.nonzero(valid)
-        faces = members[ii[r, c]]
-        self._take_pairs(p, rows[r], faces, dd[r, c], best_sq, best_face)
+    def _consider_neighbours(self, pt, dd, ii, rows, best_sq, best_face):
+        """Candidate faces from a (R, K) block of proxy neighbours of points pt (3, R)."""
+        valid = ii < len(self._proxy_face)
+        proxy = np.where(valid, ii, 0)
+        within = valid & (dd - self._proxy_radius[proxy] <= np.sqrt(best_sq[rows])[:, None])
+        r, c = np.nonzero(within)  # row-major: pairs stay grouped by row
+        self._consider_pairs(pt[:, r], rows[r], self._proxy_face[proxy[r, c]], best_sq, best_face)
 
-    def _take_pairs(self, p, rows, faces, centroid_dist, best_sq, best_face):
-        """Exact distances for (row, face) pairs that can still beat the row's best; keep the minima."""
-        can_win = centroid_dist - self._radius_padded[faces] <= np.sqrt(best_sq[rows])
-        rows, faces = rows[can_win], faces[can_win]
-        if len(rows) == 0:
+    def _consider_pairs(self, q, which, faces, best_sq, best_face):
+        """Exact distances for (point q (3, M), row, face) pairs, grouped by row, that can still
+        beat the row's best; keep the minima in best_sq / best_face."""
+        disc = self._disc[:, faces]
+        v = q - disc[0:3]
+        h = v[0] * disc[3] + v[1] * disc[4] + v[2] * disc[5]
+        h2 = h * h
+        e = np.maximum(np.sqrt(np.maximum((v * v).sum(axis=0) - h2, 0.0)) - disc[6], 0.0)
+        keep = np.flatnonzero(h2 + e * e <= best_sq[which] * (1.0 + 1e-9))
+        if not len(keep):
             return
-        sq = _squared_distances(p[rows], self._packed[faces], self._degenerate[faces])
-        order = np.lexsort((sq, rows))
-        rows, faces, sq = rows[order], faces[order], sq[order]
-        first = np.ones(len(rows), dtype=bool)
-        first[1:] = rows[1:] != rows[:-1]
-        rows, faces, sq = rows[first], faces[first], sq[first]
-        better = sq < best_sq[rows]
-        best_sq[rows[better]] = sq[better]
-        best_face[rows[better]] = faces[better]
+        which, faces = which[keep], faces[keep]
+        sq = _squared_distances(q[:, keep], self._packed[:, faces], self._degenerate[faces])
+        starts = np.flatnonzero(np.r_[True, which[1:] != which[:-1]])
+        seg_min = np.minimum.reduceat(sq, starts)
+        hit = np.flatnonzero(sq == np.repeat(seg_min, np.diff(np.r_[starts, len(sq)])))
+        _, first = np.unique(which[hit], return_index=True)
+        hit = hit[first]
+        better = hit[sq[hit] < best_sq[which[hit]]]
+        best_sq[which[better]] = sq[better]
+        best_face[which[better]] = faces[better]

@@ -405,18 +405,28 @@ class Store:
             self._arrays[name] = self.group[name]
         return self._arrays[name]
 
+    def _get(self, name: str, start: int, stop: int) -> np.ndarray:
+        try:
+            return self.array(name)[start:stop]
+        except (KeyError, HopeError):
+            raise
+        except Exception as e:  # a corrupt or truncated chunk: zarr/numcodecs raise many kinds
+            why = " ".join(f"{type(e).__name__}: {e}".split())
+            raise HopeError(f"{self.path}/{FRAMES}/{name}: elements {start}..{stop - 1} cannot be decoded ({why}); "
+                            "run `hope-convert verify` on the store") from None
+
     def read(self, name: str, start: int = 0, stop: int | None = None) -> np.ndarray:
         stop = self.num_frames if stop is None else stop
-        return self.array(name)[start:stop]
+        return self._get(name, start, stop)
 
     def image_offsets(self) -> np.ndarray:
         if self._offsets is None:
-            self._offsets = self.array("image_offsets")[:]
+            self._offsets = self._get("image_offsets", 0, self.num_frames + 1)
         return self._offsets
 
     def images(self, start: int, stop: int) -> list[bytes]:
         off = self.image_offsets()[start:stop + 1]
-        blob = bytes(self.array("image_bytes")[int(off[0]):int(off[-1])]) if off[-1] > off[0] else b""
+        blob = bytes(self._get("image_bytes", int(off[0]), int(off[-1]))) if off[-1] > off[0] else b""
         rel = off - off[0]
         return [blob[rel[i]:rel[i + 1]] for i in range(len(rel) - 1)]
 

@@ -102,49 +102,54 @@ def extract_features(
     progress: bool = True,
 ) -> Path:
     """Write float16 `features/<backbone_id>/patch_tokens` (frame, patch, channel) into frames.zarr."""
-    import zarr
     from tqdm import tqdm
 
-    from hope_data.store import open_store
+    from hope_data.store import open_store, republish
     from hope_model.data import decode_frames
 
     if backbone_id not in BACKBONES:
         raise HopeError(f"--backbone: unknown backbone {backbone_id!r} (known: {', '.join(BACKBONES)})")
     store_path = Path(store_path)
     store = open_store(store_path)
-    group_path = store_path / "frames.zarr"
-    if not group_path.is_dir():
-        raise HopeError(f"{group_path}: not found; hope-features writes into a local published store")
-    backbone = FrozenBackbone(weights, device=device)
-    root = zarr.open_group(str(group_path), mode="a")
+    if getattr(store, "parts", None) is not None:
+        raise HopeError(f"{store_path}: a folder of part stores; run hope-features on each part")
     name = f"features/{backbone_id}/patch_tokens"
-    if name in root and not overwrite:
-        raise HopeError(f"{group_path / name}: exists already (pass --overwrite to recompute)")
+    if store.has_group(name) and not overwrite:
+        raise HopeError(f"{store_path}/frames.zarr/{name}: exists already (pass --overwrite to recompute)")
+    backbone = FrozenBackbone(weights, device=device)
     n = int(store.num_frames)
-    array = root.create_array(
-        name,
-        shape=(n, backbone.num_patches, backbone.hidden_size),
-        chunks=(min(64, max(n, 1)), backbone.num_patches, backbone.hidden_size),
-        dtype="float16",
-        dimension_names=["frame", "patch", "channel"],
-        overwrite=True,
-    )
-    for start in tqdm(range(0, n, batch_size), desc=f"features {backbone_id}", disable=not progress, unit="batch"):
-        stop = min(n, start + batch_size)
-        frames = torch.from_numpy(decode_frames(store.images(start, stop), where=f"{store_path} frames {start}-{stop}"))
-        array[start:stop] = backbone.patch_tokens(frames.to(device)).cpu().numpy().astype(np.float16)
     weights_file = backbone.weights_dir / "model.safetensors"
-    root[f"features/{backbone_id}"].attrs["hope_features"] = {
+    record = {
         "backbone_id": backbone_id,
         "num_patches": backbone.num_patches,
         "hidden_size": backbone.hidden_size,
         "num_register_tokens": backbone.num_prefix_tokens - 1,
         "image_size": backbone.image_size,
-        "normalisation": {"mean": IMAGENET_MEAN, "std": IMAGENET_STD},
+        "normalisation": {"mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD)},
         "weights_sha256": file_sha256(weights_file) if weights_file.is_file() else None,
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(),
     }
-    return group_path / name
+
+    def update(group, manifest):
+        array = group.create_array(
+            name,
+            shape=(n, backbone.num_patches, backbone.hidden_size),
+            chunks=(min(64, max(n, 1)), backbone.num_patches, backbone.hidden_size),
+            dtype="float16",
+            dimension_names=["frame", "patch", "channel"],
+            overwrite=True,
+        )
+        for start in tqdm(range(0, n, batch_size), desc=f"features {backbone_id}", disable=not progress, unit="batch"):
+            stop = min(n, start + batch_size)
+            frames = torch.from_numpy(decode_frames(store.images(start, stop), where=f"{store_path} frames {start}-{stop}"))
+            array[start:stop] = backbone.patch_tokens(frames).cpu().numpy().astype(np.float16)
+        group[f"features/{backbone_id}"].attrs["hope_features"] = record
+        features = dict(manifest.get("features", {}))
+        features[backbone_id] = record
+        return {"features": features, "change": f"features {backbone_id}"}
+
+    republish(store_path, update)
+    return store_path / "frames.zarr" / name
 
 
 app = typer.Typer(help="Frozen image-backbone features for HOPE stores.", add_completion=False)

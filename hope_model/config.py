@@ -36,6 +36,7 @@ class StoreSource:
 @dataclass
 class DataConfig:
     stores: list[StoreSource] = field(default_factory=list)
+    mixture: str | None = None  # a `hope-convert mix` file; its stores and weights join data.stores
     val_stores: list[StoreSource] = field(default_factory=list)
     clip_len: int = 10  # T
     stride: int = 5

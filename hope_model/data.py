@@ -6,7 +6,6 @@ and either cached patch tokens or 224x224 RGB frames for the frozen backbone.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 from dataclasses import dataclass, field
@@ -57,11 +56,6 @@ def clip_to_sample(clip: dict, *, side: str, source_index: int = 0) -> dict[str,
     return sample
 
 
-def manifest_sha256(store_path: str | Path) -> str | None:
-    path = Path(store_path) / "manifest.json"
-    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
-
-
 @dataclass
 class SourceInfo:
     """What a checkpoint records about one data source."""
@@ -77,16 +71,19 @@ class SourceInfo:
 
 
 def source_info_from_store(store, path: str, weight: float) -> SourceInfo:
-    attrs = dict(store.attrs)
-    rule = attrs.get("contact_rule") or {}
+    from hope_data.shards import manifest_sha256 as manifest_file_sha256
+
+    attrs, manifest = dict(store.attrs), store.manifest
+    parts = manifest.get("parts", [manifest])
+    labelled = any(p.get("counts", {}).get("vertex_frames_pressure_valid", 0) > 0 for p in parts)
     return SourceInfo(
-        name=str(attrs.get("source", Path(path).name)),
+        name=str(attrs.get("source", Path(str(path)).name)),
         path=str(path),
         weight=float(weight),
         pressure_unit=attrs.get("pressure_unit"),
-        has_pressure=rule.get("kind") != "distance",  # distance sources carry contact only
-        schema_version=attrs.get("schema_version"),
-        manifest_sha256=manifest_sha256(path) if "://" not in str(path) else None,
+        has_pressure=labelled,  # a contact-only store's unit does not matter
+        schema_version=manifest.get("schema_version", attrs.get("schema_version")),
+        manifest_sha256=manifest_file_sha256(path),
     )
 
 
@@ -102,18 +99,30 @@ def check_units(infos: list[SourceInfo], allow_mixed: bool) -> str | None:
     return sorted(u for u in units if u)[0] if len(units) == 1 and None not in units else None
 
 
-def features_array(store_path: str | Path, backbone_id: str):
-    """The cached `features/<backbone_id>/patch_tokens` array of a local store, or None."""
-    import zarr
+def feature_reader(store, backbone_id: str):
+    """reader(track_index, start, length) -> cached float16 patch tokens (T,P,C), or None if absent."""
+    name = f"features/{backbone_id}/patch_tokens"
+    parts = getattr(store, "parts", None)
+    if parts is None:
+        if not store.has_group(name):
+            return None
+        array = store.group[name]
 
-    group_path = Path(store_path) / "frames.zarr"
-    if not group_path.is_dir():
+        def read_one(track, start, length):
+            first = store.tracks[track].start + start
+            return np.asarray(array[first : first + length])
+
+        return read_one
+    if not all(p.has_group(name) for p in parts):
         return None
-    try:
-        root = zarr.open_group(str(group_path), mode="r")
-        return root[f"features/{backbone_id}/patch_tokens"]
-    except (KeyError, FileNotFoundError):
-        return None
+    arrays = [p.group[name] for p in parts]
+
+    def read(track, start, length):
+        part, local = store._where[track]
+        first = parts[part].tracks[local].start + start
+        return np.asarray(arrays[part][first : first + length])
+
+    return read
 
 
 def cover_windows(tracks, clip_len: int) -> list[tuple[int, int, int, int]]:
@@ -172,8 +181,7 @@ class StoreClips(Dataset):
             (t.index, s, clip_len, 0) for t in self.tracks for s in range(0, t.length - clip_len + 1, stride)
         ]
         self.sides = {t.index: t.side for t in self.tracks}
-        self.starts = {t.index: t.start for t in self.tracks}
-        self.features = features_array(store_path, backbone_id) if use_rgb else None
+        self.features = feature_reader(self.store, backbone_id) if use_rgb else None
         if use_rgb and self.features is None and not decode_if_uncached:
             raise HopeError(
                 f"{self.path}: no cached 'features/{backbone_id}/patch_tokens' and no data.backbone_weights "
@@ -187,13 +195,12 @@ class StoreClips(Dataset):
         track_index, start, length, first_new = self.windows[i]
         need_images = self.use_rgb and self.features is None
         fields = list(LABEL_FIELDS + MANO_FIELDS)
-        clip = self.store.clip(track_index, start, length, fields=fields + (["images"] if need_images else []))
+        clip = self.store.clip(track_index, start, length, fields=fields, images=need_images)
         sample = clip_to_sample(clip, side=self.sides[track_index], source_index=self.source_index)
         sample["frame_mask"] = np.arange(length) >= first_new
         if self.use_rgb:
             if self.features is not None:
-                first = self.starts[track_index] + start
-                sample["patch_tokens"] = np.asarray(self.features[first : first + length])
+                sample["patch_tokens"] = self.features(track_index, start, length)
             else:
                 sample["images"] = decode_frames(clip["images"], where=f"{self.path} track {track_index}")
         return sample
@@ -253,24 +260,38 @@ class MixtureSampler(Sampler[int]):
 
 
 class StreamClips(IterableDataset):
-    """Clips streamed from webdataset shards through hope_data.shards.ClipStream."""
+    """Clips streamed from webdataset shards (hope_data.shards.ClipStream); images go to the backbone."""
 
-    def __init__(self, urls, *, split=None, shuffle=True, use_rgb=True, source_index=0, info=None):
+    def __init__(self, sources, *, split=None, shuffle_buffer=256, use_rgb=True, source_index=0, weight=1.0, seed=0):
         from hope_data.shards import ClipStream
 
-        self.stream = ClipStream(urls, split=split, shuffle=shuffle, decode_images=False)
+        self.stream = ClipStream(sources, split=split, shuffle_buffer=shuffle_buffer, decode_images=False, seed=seed)
         self.use_rgb, self.source_index = use_rgb, source_index
-        self.info = info or SourceInfo(name=str(urls))
+        self.info = SourceInfo(name=str(sources), path=str(sources), weight=float(weight))
+        first = self.stream.shards[0] if self.stream.shards else None
+        if first is not None:
+            try:
+                from hope_data.store import open_store
+
+                self.info = source_info_from_store(open_store(sources), str(sources), weight)
+            except HopeError:
+                pass  # shard folder without its store: unit comes from each clip's meta
+
+    def set_epoch(self, epoch: int) -> None:
+        self.stream.set_epoch(epoch)
 
     def __iter__(self):
         for clip in self.stream:
-            side = clip.get("side") or (clip.get("meta") or {}).get("side") or "right"
-            sample = clip_to_sample(clip, side=side, source_index=self.source_index)
+            meta = clip.get("meta", {})
+            unit = (meta.get("store") or {}).get("pressure_unit")
+            if self.info.pressure_unit is None:
+                self.info.pressure_unit = unit
+            elif unit is not None and unit != self.info.pressure_unit and clip["pressure_valid"].any():
+                raise HopeError(f"{self.info.path}: clip {meta.get('track_id')}: field 'pressure_unit' is {unit!r}, "
+                                f"the stream's is {self.info.pressure_unit!r}")
+            sample = clip_to_sample(clip, side=meta.get("side", "right"), source_index=self.source_index)
             if self.use_rgb:
-                if "patch_tokens" in clip:
-                    sample["patch_tokens"] = np.asarray(clip["patch_tokens"])
-                else:
-                    sample["images"] = decode_frames(clip["images"], where=str(self.info.path or self.info.name))
+                sample["images"] = decode_frames(clip["images"], where=f"{self.info.path} clip {meta.get('track_id')}")
             yield sample
 
 

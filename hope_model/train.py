@@ -19,7 +19,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import ConcatDataset, DataLoader
 
 from hope_data.errors import HopeError
-from hope_model.config import Config, config_from_dict, load_config
+from hope_model.config import Config, StoreSource, config_from_dict, load_config
 from hope_model.data import (
     HandPoser,
     MixtureSampler,
@@ -71,13 +71,23 @@ def _mano_dir_or_none(cfg: Config):
     return cfg.data.mano_dir or os.environ.get("HOPE_MANO_DIR")
 
 
+def store_sources(cfg: Config) -> list[StoreSource]:
+    entries = list(cfg.data.stores)
+    if cfg.data.mixture:
+        from hope_data.mixture import load_mixture
+
+        split = entries[0].split if entries else "train"
+        entries += [StoreSource(path=s["path"], weight=float(s["weight"]), split=split) for s in load_mixture(cfg.data.mixture)["stores"]]
+    return entries
+
+
 def build_datasets(cfg: Config) -> list:
     sources = []
     decode = bool(cfg.data.backbone_weights)
-    for i, src in enumerate(cfg.data.stores):
+    for i, src in enumerate(store_sources(cfg)):
         if src.format == "wds":
-            sources.append(StreamClips(src.path, split=src.split, use_rgb=cfg.model.use_rgb, source_index=i))
-            sources[-1].info.weight = src.weight
+            sources.append(StreamClips(src.path, split=src.split, use_rgb=cfg.model.use_rgb, source_index=i,
+                                       weight=src.weight, seed=cfg.train.seed))
         elif src.format == "zarr":
             sources.append(
                 StoreClips(
@@ -254,6 +264,9 @@ def train(cfg: Config, *, datasets: list | None = None, resume: str | Path | Non
         consumed = skip if epoch == start_epoch else 0
         if sampler is not None:
             sampler.set_epoch(epoch, start=consumed * local_batch)
+        else:
+            for source in sources:
+                source.set_epoch(epoch)
         for batch in loader:
             consumed += 1
             batch = prepare_batch(batch, poser=poser, backbone=backbone, device=device, use_pose=cfg.model.use_pose)

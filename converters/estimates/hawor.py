@@ -27,6 +27,53 @@ DEFAULT_FOCAL = 600.0
 CHUNK_NAME = re.compile(r"^(\d+)_(\d+)\.json$")
 
 
+def _torch_storage_from_bytes(data: bytes):
+    import io
+
+    import torch
+
+    # The storage bytes are a torch.save archive: read them with torch's own weights-only loader.
+    return torch.load(io.BytesIO(data), weights_only=True, map_location="cpu")
+
+
+def _torch_rebuild_tensor(storage, offset, size, stride, requires_grad=False, hooks=None, metadata=None):
+    import torch
+    from torch._utils import _rebuild_tensor_v2
+
+    if not isinstance(storage, (torch.TypedStorage, torch.UntypedStorage)) or hooks:
+        raise HopeError("world_space_res.pth: tensor record is not a plain storage")
+    return _rebuild_tensor_v2(storage, offset, size, stride, False, type(hooks)() if hooks is not None else None)
+
+
+# HaWoR dumps torch tensors with joblib: admit exactly the three names a tensor needs, each rebuilt
+# by torch's weights-only path. (Belongs in hope_data.safe_pickle; kept here until it is there.)
+_TORCH_NAMES = {("torch._utils", "_rebuild_tensor_v2"): _torch_rebuild_tensor,
+                ("torch.storage", "_load_from_bytes"): _torch_storage_from_bytes}
+
+
+def load_joblib_with_tensors(path: Path):
+    """Restricted joblib load (hope_data.safe_pickle) that also admits plain torch tensors."""
+    import collections
+    import io
+
+    from hope_data import safe_pickle
+
+    base = safe_pickle._JoblibUnpickler
+
+    class _Unpickler(base):
+        def find_class(self, module, name):
+            if (module, name) in _TORCH_NAMES:
+                return _TORCH_NAMES[(module, name)]
+            if (module, name) == ("collections", "OrderedDict"):
+                return collections.OrderedDict
+            return base.find_class(self, module, name)
+
+    raw = path.read_bytes()
+    if not raw.startswith(b"\x80"):  # compressed dumps: the shared loader handles arrays only
+        return safe_pickle.restricted_joblib_load(path, label=str(path))
+    return safe_pickle._run_load(_Unpickler(io.BytesIO(raw), str(path)), str(path))
+
+
 def _as_numpy(x, path: Path, field: str) -> np.ndarray:
     if hasattr(x, "detach"):
         x = x.detach().cpu().numpy()
@@ -85,9 +132,7 @@ def _pick_side(valid: np.ndarray, side: str | None, path: Path) -> str:
 
 
 def _load_world(world: Path, slam_path: Path, side, num_frames, mano_dir) -> Estimates:
-    from hope_data.safe_pickle import restricted_joblib_load
-
-    res = restricted_joblib_load(world)
+    res = load_joblib_with_tensors(world)
     if not isinstance(res, (list, tuple)) or len(res) != 5:
         raise HopeError(f"{world}: expected a list [trans, rot, hand_pose, betas, valid], got {type(res).__name__}")
     names = ("trans", "rot", "hand_pose", "betas", "valid")
@@ -155,7 +200,11 @@ def _load_chunks(folder: Path, side, num_frames) -> Estimates:
         if m is None:
             raise HopeError(f"{f}: chunk name must be <first>_<last>.json")
     last = max(int(m.group(2)) for _, m in files)
-    n = num_frames if num_frames is not None else last + 1
+    extracted = len(list((folder / "extracted_images").glob("*.jpg")))
+    if extracted and num_frames is not None and extracted != num_frames:
+        raise HopeError(f"{folder / 'extracted_images'}: HaWoR ran on {extracted} frames, the video has {num_frames}: "
+                        "an estimates folder for another video?")
+    n = num_frames if num_frames is not None else max(last + 1, extracted)
     if last >= n:
         raise HopeError(f"{folder / 'cam_space'}: chunks reach frame {last}, the video has {n} frames: "
                         "an estimates file for another video?")

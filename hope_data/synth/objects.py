@@ -6,7 +6,8 @@ cylinder to a fraction of a millimetre). Meshes come from trimesh; the SDFs are 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import trimesh
@@ -18,14 +19,13 @@ PAD_PITCH_M = 0.00125  # Sensel Morph sensel pitch
 
 @dataclass
 class Primitive:
+    """A primitive shape; its mesh is built on first use (size searches only evaluate the SDF)."""
+
     kind: str  # "box" | "sphere" | "cylinder" | "pad"
     params: dict  # shape parameters, metres (JSON-able)
-    vertices: np.ndarray  # (V, 3) watertight mesh, part frame
-    faces: np.ndarray  # (F, 3) int64, outward winding
-    _render: tuple | None = field(default=None, repr=False)
 
     def sdf(self, points: np.ndarray) -> np.ndarray:
-        """Exact signed distance of ``points`` (N, 3) in the part frame: < 0 inside."""
+        """Exact signed distance of ``points`` (..., 3) in the part frame: < 0 inside."""
         p = np.asarray(points, dtype=np.float64)
         if self.kind in ("box", "pad"):
             return box_sdf(p, np.asarray(self.params["center"]), np.asarray(self.params["half_extents"]))
@@ -35,10 +35,34 @@ class Primitive:
             return cylinder_sdf(p, self.params["radius"], self.params["half_height"])
         raise ValueError(f"unknown primitive kind {self.kind!r}")
 
+    @cached_property
+    def _mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.kind in ("box", "pad"):
+            c, h = np.asarray(self.params["center"]), np.asarray(self.params["half_extents"])
+            mesh = trimesh.creation.box(bounds=np.stack([c - h, c + h]))
+        elif self.kind == "sphere":
+            mesh = trimesh.creation.icosphere(subdivisions=3, radius=self.params["radius"])
+        else:
+            mesh = _cylinder_mesh(self.params["radius"], self.params["half_height"])
+        assert mesh.is_watertight and mesh.volume > 0, "primitive mesh must be closed and outward"
+        return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+
+    @property
+    def vertices(self) -> np.ndarray:
+        """(V, 3) watertight mesh in the part frame."""
+        return self._mesh[0]
+
+    @property
+    def faces(self) -> np.ndarray:
+        """(F, 3) int64, outward winding."""
+        return self._mesh[1]
+
+    @cached_property
+    def _render(self):
+        return _crease_split(self.vertices, self.faces, max_edge=0.015)
+
     def render_mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(vertices, faces, normals) for shading: subdivided, split at sharp edges, part frame."""
-        if self._render is None:
-            self._render = _crease_split(self.vertices, self.faces, max_edge=0.015)
         return self._render
 
 
@@ -55,27 +79,18 @@ def cylinder_sdf(points: np.ndarray, radius: float, half_height: float) -> np.nd
     return np.minimum(d.max(axis=-1), 0.0) + np.linalg.norm(np.maximum(d, 0.0), axis=-1)
 
 
-def _mesh_arrays(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
-    assert mesh.is_watertight and mesh.volume > 0, "primitive mesh must be closed and outward"
-    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
-
-
 def make_box(half_extents, center=(0.0, 0.0, 0.0)) -> Primitive:
-    h = np.asarray(half_extents, dtype=np.float64)
-    c = np.asarray(center, dtype=np.float64)
-    v, f = _mesh_arrays(trimesh.creation.box(bounds=np.stack([c - h, c + h])))
-    return Primitive("box", {"center": c.tolist(), "half_extents": h.tolist()}, v, f)
+    h = [float(x) for x in half_extents]
+    return Primitive("box", {"center": [float(x) for x in center], "half_extents": h})
 
 
 def make_sphere(radius: float) -> Primitive:
-    v, f = _mesh_arrays(trimesh.creation.icosphere(subdivisions=3, radius=float(radius)))
-    return Primitive("sphere", {"radius": float(radius)}, v, f)
+    return Primitive("sphere", {"radius": float(radius)})
 
 
 def make_cylinder(radius: float, half_height: float) -> Primitive:
-    mesh = trimesh.creation.cylinder(radius=float(radius), height=2.0 * float(half_height), sections=48)
-    v, f = _mesh_arrays(mesh)
-    return Primitive("cylinder", {"radius": float(radius), "half_height": float(half_height)}, v, f)
+    """Capped cylinder along the part z axis, centred at the origin."""
+    return Primitive("cylinder", {"radius": float(radius), "half_height": float(half_height)})
 
 
 def make_articulated_box(length: float, width: float, height: float, lid_thickness: float) -> tuple[Primitive, Primitive]:
@@ -91,7 +106,7 @@ def make_articulated_box(length: float, width: float, height: float, lid_thickne
     return bottom, top
 
 
-def make_pad(border: float = 0.006, thickness: float = 0.004) -> Primitive:
+def make_pad(border: float = 0.006, thickness: float = 0.01) -> Primitive:
     """The pressure pad in its pad frame: sensing surface is z = 0 over the 185 x 105 sensel area.
 
     Origin at sensel (0, 0), x along the 185 columns, y along the 105 rows, z the outward normal.
@@ -99,9 +114,19 @@ def make_pad(border: float = 0.006, thickness: float = 0.004) -> Primitive:
     sx, sy = PAD_COLS * PAD_PITCH_M, PAD_ROWS * PAD_PITCH_M
     half = np.array([sx / 2 + border, sy / 2 + border, thickness / 2])
     center = np.array([sx / 2, sy / 2, -thickness / 2])
-    prim = make_box(half, center)
-    prim.kind = "pad"
-    return prim
+    return Primitive("pad", {"center": center.tolist(), "half_extents": half.tolist()})
+
+
+def _cylinder_mesh(radius: float, half_height: float, step: float = 0.01, sections: int = 48) -> trimesh.Trimesh:
+    """Revolved profile with rings every ``step`` along the side and caps: no long sliver faces,
+    which keep point-to-mesh queries fast and shading even."""
+    ns, nc = max(2, int(np.ceil(2 * half_height / step))), max(1, int(np.ceil(radius / step)))
+    profile = np.concatenate([
+        np.stack([np.linspace(0, radius, nc + 1), np.full(nc + 1, -half_height)], 1),
+        np.stack([np.full(ns + 1, radius), np.linspace(-half_height, half_height, ns + 1)], 1)[1:],
+        np.stack([np.linspace(radius, 0, nc + 1), np.full(nc + 1, half_height)], 1)[1:],
+    ])
+    return trimesh.creation.revolve(profile, sections=sections)
 
 
 def rotation_z(angle: float) -> np.ndarray:

@@ -42,6 +42,10 @@ class SynthHand:
     vertices: np.ndarray  # (F, 778, 3) world frame
     joints: np.ndarray  # (F, 21, 3) world frame, OpenPose order
     present: np.ndarray  # (F,) bool: hand visible/annotated in this frame
+    # This hand's own labels (set for every hand; for SynthSequence.hand they equal the sequence's).
+    contact: np.ndarray | None = None  # (F, 778) bool
+    pressure_kpa: np.ndarray | None = None  # (F, 778) float32
+    distance_m: np.ndarray | None = None  # (F, 778) float32
 
 
 @dataclass
@@ -61,6 +65,8 @@ class SynthSequence:
     pad_pressure_kpa: np.ndarray | None = None  # (F, 105, 185) pad sources only
     pad_to_world: np.ndarray | None = None  # (4, 4): pad frame (x along 185 columns, y along 105 rows, z up)
     extra: dict = field(default_factory=dict)
+    # Further hands in the scene (e.g. ARCTIC's second hand), each with its own labels.
+    other_hands: list[SynthHand] = field(default_factory=list)
 
     @property
     def num_frames(self) -> int:

@@ -1,0 +1,92 @@
+"""Distance-based contact labelling (HACO rule): fast per-part labeller vs a naive per-frame reference.
+
+Naive reference: per frame, pose the object mesh in world coordinates and ask trimesh for the
+closest point of each of the 778 hand vertices. Fast path: converters.distance_contact with the
+part's structures built once (build time reported separately) and every frame batched.
+Object: a ~10k-face box; hand: the stand-in MANO hand, placed near the object by random rigid motions.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # per-core figures
+
+import numpy as np  # noqa: E402
+import trimesh  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from converters.distance_contact import DistanceLabeller, RigidPart, pose_matrix  # noqa: E402
+
+
+def _scene(n_frames: int, seed: int = 0):
+    from hope_data.mano import load_mano_arrays
+    from hope_data.synth.world import standin_dir
+
+    mesh = trimesh.creation.box(extents=(0.12, 0.08, 0.06)).subdivide_to_size(0.0048)
+    hand = load_mano_arrays(standin_dir(), "right").v_template
+    hand = hand - hand.mean(0)
+    rng = np.random.default_rng(seed)
+    obj_pose = pose_matrix(Rotation.random(n_frames, random_state=seed).as_matrix(), rng.uniform(-0.3, 0.3, (n_frames, 3)))
+    # hand centre at 10-60 mm from the object's centre plane, random orientation: a grasp-like spread
+    hand_rot = Rotation.random(n_frames, random_state=seed + 1).as_matrix()
+    offset = rng.normal(size=(n_frames, 3)) * np.array([0.03, 0.02, 0.0]) + np.array([0, 0, 0.03]) + \
+        rng.uniform(0.0, 0.03, (n_frames, 1)) * np.array([0, 0, 1.0])
+    local = np.einsum("fij,vj->fvi", hand_rot, hand) + offset[:, None]
+    world = np.einsum("fij,fvj->fvi", obj_pose[:, :3, :3], local) + obj_pose[:, None, :3, 3]
+    return mesh, obj_pose, world
+
+
+def _naive(mesh, obj_pose, world) -> np.ndarray:
+    out = []
+    for f in range(len(world)):
+        posed = trimesh.Trimesh(mesh.vertices @ obj_pose[f, :3, :3].T + obj_pose[f, :3, 3], mesh.faces, process=False)
+        out.append(trimesh.proximity.closest_point(posed, world[f])[1])
+    return np.stack(out)
+
+
+def run(quick: bool) -> list[dict]:
+    n_fast, n_naive = (400, 10) if quick else (3000, 60)
+    mesh, obj_pose, world = _scene(n_fast)
+    part = RigidPart("box", np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    t0 = time.perf_counter()
+    lab = DistanceLabeller([part])
+    lab._fields[0].build_grid()  # one-time, per object part (cached per process)
+    build_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    d_fast, c_fast = lab.distance_m(world, [obj_pose])
+    fast_fps = n_fast / (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    d_naive = _naive(mesh, obj_pose[:n_naive], world[:n_naive])
+    naive_fps = n_naive / (time.perf_counter() - t0)
+    exact = DistanceLabeller([part], exact_distances=True)
+    t0 = time.perf_counter()
+    d_exact, c_exact = exact.distance_m(world[:n_naive * 4], [obj_pose[:n_naive * 4]])
+    exact_fps = n_naive * 4 / (time.perf_counter() - t0)
+    decided = np.abs(d_naive - 0.01) > 5e-6  # trimesh's closest point is good to ~1e-6 m only
+    mismatch = int(np.count_nonzero(c_fast[:n_naive][decided] != (d_naive[decided] < 0.01)))
+    near = float(np.mean(d_naive < 0.05))
+    return [
+        {"name": "faces", "value": len(mesh.faces), "unit": "faces"},
+        {"name": "hand vertices within the 50 mm clamp", "value": round(100 * near, 1), "unit": "%"},
+        {"name": "part structure build (once per object part)", "value": round(build_s, 2), "unit": "s"},
+        {"name": "fast labels", "value": round(fast_fps, 1), "unit": "frames/s/core", "target": ">= 1000"},
+        {"name": "naive trimesh per frame (world coordinates)", "value": round(naive_fps, 2), "unit": "frames/s/core"},
+        {"name": "speed-up vs naive", "value": round(fast_fps / naive_fps, 1), "unit": "x", "target": ">= 30",
+         "reference": round(naive_fps, 2), "ratio": round(fast_fps / naive_fps, 1)},
+        {"name": "exact_distances=True labels", "value": round(exact_fps, 1), "unit": "frames/s/core"},
+        {"name": "contact label mismatches vs naive", "value": mismatch, "unit": "vertex-frames",
+         "reference": int(decided.sum()), "target": "0"},
+        {"name": "max |field - naive| (fast)", "value": round(float(np.abs(d_fast[:n_naive] - np.minimum(d_naive, 0.05)).max()) * 1000, 3),
+         "unit": "mm"},
+    ]
+
+
+if __name__ == "__main__":
+    rows = run(quick="--quick" in sys.argv)
+    for r in rows:
+        extra = "".join(f"  {k}={r[k]}" for k in ("target", "reference", "ratio") if k in r)
+        print(f"{r['name']:<48} {r['value']:>10} {r['unit']}{extra}")

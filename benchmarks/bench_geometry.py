@@ -1,0 +1,127 @@
+"""Geometry kernels: exact point-to-mesh distance vs trimesh, the converters' clamped case, smoothing.
+
+Point-to-mesh: 778 points against a 10,000-face torus (a handle-like object, 0.05/0.02 m radii),
+ratio against trimesh.proximity.closest_point in the same run with the distances asserted equal
+(trimesh breaks near-ties within 1e-8 m^2 by face normal and may then report the farther of two
+faces; such points are checked against a brute-force exact distance instead).
+"""
+from __future__ import annotations
+
+import tempfile
+import time
+
+import numpy as np
+import trimesh
+
+from hope_data import geometry
+
+
+def _best_time(fn, repeats: int) -> float:
+    fn()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _object():
+    return trimesh.creation.torus(major_radius=0.05, minor_radius=0.02, major_sections=100, minor_sections=50)
+
+
+def _point_sets(mesh, rng):
+    s, fi = trimesh.sample.sample_surface(mesh, 778, seed=1)
+    shell = s + mesh.face_normals[fi] * rng.uniform(-0.01, 0.05, size=(778, 1))  # -1..5 cm off the surface
+    box = rng.uniform(-0.15, 0.15, size=(778, 3))
+    return {"shell -1..5 cm": shell, "uniform 0.3 m box": box}
+
+
+def _hand_cloud(rng, gap):
+    """778 points on a hand-sized flat ellipsoid whose near end is `gap` from the torus' rim."""
+    u = rng.normal(size=(778, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    h = u * [0.09, 0.045, 0.015]
+    h[:, 0] += 0.07 + 0.09 + gap
+    return h
+
+
+def _check_against_trimesh(d, d_tm, points, mesh):
+    off = np.abs(d - d_tm) > 1e-6
+    if off.any():  # trimesh's near-tie rule: ours must be the exact minimum there
+        ref = np.array([geometry.point_triangle_distance(np.broadcast_to(p, (len(mesh.faces), 3)), mesh.triangles).min()
+                        for p in points[off]])
+        assert np.abs(d[off] - ref).max() < 1e-9 and (d[off] <= d_tm[off]).all()
+        assert (d_tm[off] ** 2 - d[off] ** 2).max() <= 1.0001e-8
+    return int(off.sum())
+
+
+def run(quick: bool) -> list[dict]:
+    rng = np.random.default_rng(0)
+    repeats = 2 if quick else 5
+    mesh = _object()
+    rows = []
+    t_build = _best_time(lambda: geometry.PointMeshDistance(mesh.vertices, mesh.faces), repeats)
+    rows.append({"name": f"PointMeshDistance build, {len(mesh.faces)} faces", "value": t_build * 1e3, "unit": "ms"})
+    pmd = geometry.PointMeshDistance(mesh.vertices, mesh.faces)
+    try:
+        import rtree  # noqa: F401  (trimesh.proximity needs it)
+        have_rtree = True
+    except ImportError:
+        have_rtree = False
+    for label, pts in _point_sets(mesh, rng).items():
+        ours = _best_time(lambda: pmd.query(pts), repeats)
+        row = {"name": f"point-to-mesh query, 778 pts ({label}) vs {len(mesh.faces)} faces", "value": ours * 1e3, "unit": "ms", "target": "ratio >= 20"}
+        if have_rtree:
+            ref = _best_time(lambda: trimesh.proximity.closest_point(mesh, pts), 1)
+            d = pmd.query(pts)[0]
+            d_tm = trimesh.proximity.closest_point(mesh, pts)[1]
+            ties = _check_against_trimesh(d, d_tm, pts, mesh)
+            row.update(reference=ref * 1e3, ratio=ref / ours, note=f"trimesh near-ties {ties}")
+        else:
+            row["note"] = "trimesh reference skipped: rtree not installed"
+        rows.append(row)
+    # the converters' case: clamp at 50 mm, one hand per frame, most vertices beyond the clamp
+    bound = 0.05
+    for gap in (0.0, 0.03):
+        hand = _hand_cloud(rng, gap)
+        exact = pmd.query(hand)[0]
+        within = pmd.query_within(hand, bound)[0]
+        np.testing.assert_allclose(within, np.minimum(exact, bound), atol=1e-12)
+        frac = float((exact < bound).mean())
+        n_frames = 20 if quick else 100
+        per_frame = _best_time(lambda: pmd.query_within(hand, bound), repeats)
+        frames = hand[None] + rng.normal(scale=0.002, size=(n_frames, 1, 3))
+        batched = _best_time(lambda: pmd.query_within(frames, bound), 1) / n_frames
+        rows.append({"name": f"converter case: query_within 50 mm, one call per frame ({frac:.0%} of vertices within 50 mm)",
+                     "value": 1.0 / per_frame, "unit": "frames/s", "target": ">= 1000"})
+        rows.append({"name": f"converter case: query_within 50 mm, {n_frames} frames per call ({frac:.0%} within)",
+                     "value": 1.0 / batched, "unit": "frames/s", "target": ">= 1000"})
+    # smoothing on the 778-vertex stand-in hand (or a torus of similar size without it)
+    try:
+        from hope_data.mano import load_mano_arrays
+        from hope_data.standin import write_standin_mano
+
+        with tempfile.TemporaryDirectory() as tmp:
+            write_standin_mano(tmp)
+            arrays = load_mano_arrays(tmp, "right")
+        verts, faces, label = arrays.v_template, arrays.faces, "stand-in hand"
+    except Exception:  # the stand-in is another module's; fall back to a similar-sized mesh
+        m = trimesh.creation.torus(0.04, 0.01, major_sections=39, minor_sections=20)
+        verts, faces, label = m.vertices, m.faces, "torus"
+    t = _best_time(lambda: geometry.gaussian_smoothing_operator(verts, faces), repeats)
+    op = geometry.gaussian_smoothing_operator(verts, faces)
+    rows.append({"name": f"smoothing operator build ({label}, {len(verts)} vertices, sigma 5 mm, K 2)", "value": t * 1e3, "unit": "ms"})
+    for n in (1, 256):
+        x = rng.normal(size=(len(verts), n)).astype(np.float32)
+        t = _best_time(lambda: op @ x, repeats * 4)
+        rows.append({"name": f"smoothing apply S @ X, X ({len(verts)}, {n}) ({op.nnz} nonzeros)", "value": n / t, "unit": "frames/s"})
+    return rows
+
+
+if __name__ == "__main__":
+    import sys
+
+    for r in run(quick="--quick" in sys.argv):
+        extra = "  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items() if k not in ("name", "value", "unit"))
+        print(f"{r['name']:<95} {r['value']:>12.4g} {r['unit']:<9} {extra}")

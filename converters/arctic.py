@@ -1,0 +1,454 @@
+"""Convert ARCTIC (raw_seqs MANO/object arrays, articulated templates, misc.json cameras) to a HOPE store.
+
+Both hands are posed in the world (mocap) frame and the articulated object is posed as ARCTIC's
+own code does it; each hand vertex is in contact when its unsigned distance to the object (both
+parts) and, optionally (HACO does it), to the other hand is below the threshold. One track per
+hand and camera view: view 0 is egocentric (protocol p2), views 1-8 allocentric (protocol p1).
+Layout and conventions: ../shared/formats/arctic.md.
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import pickle
+from pathlib import Path
+from typing import Annotated, Iterator
+
+import numpy as np
+import typer
+
+from converters.distance_contact import (
+    DEFAULT_CLAMP_MM,
+    DEFAULT_THRESHOLD_MM,
+    DeformingSurface,
+    DistanceLabeller,
+    RigidPart,
+    pose_matrix,
+)
+from hope_data.cli_common import Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with, run_cli
+from hope_data.convert import Converter
+from hope_data.errors import HopeError
+from hope_data.store import Track
+
+FPS = 30.0  # capture rate (inference; only used for timestamp_ns)
+VAL_SUBJECTS, TEST_SUBJECTS = ("s05",), ("s03",)  # used only when splits_json is absent (inferred)
+ARTICULATED_PART_VALUE = 0  # ARCTIC's code articulates the parts.json == 0 vertices (object_tensors.py)
+
+
+def find_data_root(raw: Path) -> Path:
+    for cand in (raw, raw / "data", raw / "arctic_data" / "data"):
+        if (cand / "raw_seqs").is_dir():
+            return cand
+    raise HopeError(f"{raw}: no raw_seqs/ folder (expected RAW = arctic_data/data or a folder above it)")
+
+
+class _SavedDictUnpickler(pickle.Unpickler):
+    """Admits numpy's array reconstruction only (like safe_pickle.NUMPY_ARRAY_ONLY) but, unlike it, the
+    object dtype, which ``np.save`` of a dict needs for its 0-d holder; contents are checked after.
+    (Belongs in hope_data.safe_pickle; kept here until that module offers it.)"""
+
+    _ALLOWED = {("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.multiarray", "_reconstruct"),
+                ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "scalar"),
+                ("numpy._core.multiarray", "scalar")}
+
+    def __init__(self, fh, label: str):
+        super().__init__(fh, encoding="latin1")
+        self.label = label
+
+    def find_class(self, module, name):
+        if (module, name) not in self._ALLOWED:
+            raise HopeError(f"{self.label}: pickle asks for class {module}.{name}, which is not allowed")
+        return getattr(importlib.import_module(module.replace("numpy.core.", "numpy._core.")), name)
+
+
+def _numeric_only(obj, label: str, depth: int = 0):
+    if isinstance(obj, dict) and depth < 3:
+        return {str(k): _numeric_only(v, label, depth + 1) for k, v in obj.items()}
+    if isinstance(obj, np.ndarray) and obj.dtype.kind in "biuf":
+        return obj
+    if isinstance(obj, (int, float)) and not isinstance(obj, bool):
+        return np.asarray(obj)
+    raise HopeError(f"{label}: holds a {type(obj).__name__}, expected dicts of numeric arrays")
+
+
+def load_pickled_npy(path: Path) -> dict:
+    """``np.save`` of a dict of numeric arrays, read through a restricted unpickler."""
+    from numpy.lib import format as npformat
+
+    if not path.is_file():
+        raise HopeError(f"{path}: file is missing")
+    with open(path, "rb") as fh:
+        try:
+            version = npformat.read_magic(fh)
+            header = npformat.read_array_header_1_0 if version == (1, 0) else npformat.read_array_header_2_0
+            shape, _, dtype = header(fh)
+        except ValueError as e:
+            raise HopeError(f"{path}: not a .npy file ({e})") from None
+        if not dtype.hasobject or shape != ():
+            raise HopeError(f"{path}: holds a {dtype} array of shape {shape}, expected a saved dict")
+        try:
+            obj = _SavedDictUnpickler(fh, str(path)).load()
+        except HopeError:
+            raise
+        except Exception as e:  # truncated or corrupt stream
+            raise HopeError(f"{path}: truncated or unreadable pickle ({type(e).__name__}: {e})") from None
+    if isinstance(obj, np.ndarray) and obj.shape == ():
+        obj = obj.item()
+    if not isinstance(obj, dict):
+        raise HopeError(f"{path}: holds {type(obj).__name__}, expected a dict")
+    return _numeric_only(obj, str(path))
+
+
+def _field(d: dict, key: str, path: Path, shape: tuple, where: str) -> np.ndarray:
+    if not isinstance(d, dict) or key not in d:
+        raise HopeError(f"{path}: field '{where}{key}' is missing")
+    arr = np.asarray(d[key], dtype=np.float64)
+    if arr.shape != shape:
+        raise HopeError(f"{path}: field '{where}{key}' has shape {arr.shape}, expected {shape}")
+    if not np.all(np.isfinite(arr)):
+        raise HopeError(f"{path}: field '{where}{key}' holds NaN or infinite values")
+    return arr
+
+
+def read_mano(path: Path, n_frames: int) -> dict[str, dict[str, np.ndarray]]:
+    data = load_pickled_npy(path)
+    out = {}
+    for side in ("right", "left"):
+        if not isinstance(data, dict) or side not in data:
+            raise HopeError(f"{path}: field '{side}' is missing")
+        d = data[side]
+        hand = {k: _field(d, k, path, (n_frames, n), f"{side}.") for k, n in (("rot", 3), ("pose", 45), ("trans", 3))}
+        shape = np.asarray(d.get("shape", np.zeros(0)), np.float64) if isinstance(d, dict) else np.zeros(0)
+        if shape.shape == (n_frames, 10):  # the data doc says frames x 10; the loader implies (10,)
+            pass
+        elif shape.shape == (10,):
+            shape = np.broadcast_to(shape, (n_frames, 10))
+        else:
+            raise HopeError(f"{path}: field '{side}.shape' has shape {shape.shape}, expected (10,) or ({n_frames}, 10)")
+        hand["shape"] = np.array(shape)
+        out[side] = hand
+    return out
+
+
+def axis_angle_to_matrix(rotvec: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.asarray(rotvec, np.float64).reshape(-1, 3)).as_matrix().reshape(*np.shape(rotvec)[:-1], 3, 3)
+
+
+def matrix_to_axis_angle(mat: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(np.asarray(mat).reshape(-1, 3, 3)).as_rotvec().reshape(*np.shape(mat)[:-2], 3)
+
+
+def rest_root_joint(arrays, betas: np.ndarray) -> np.ndarray:
+    """(F, 3) rest-pose root joint of the shaped template: the centre of MANO's global rotation."""
+    shaped = arrays.v_template[None] + np.einsum("vck,fk->fvc", arrays.shapedirs, betas)
+    return np.einsum("v,fvc->fc", arrays.J_regressor[0], shaped)
+
+
+def mano_to_camera(global_orient, transl, root, world_to_cam) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame MANO (global_orient, transl) as camera-frame parameters giving the same mesh.
+
+    v = R (x - J0) + J0 + t; in the camera C v + T = (C R)(x - J0) + J0 + [C (J0 + t) + T - J0].
+    """
+    rc, tc = world_to_cam[..., :3, :3], world_to_cam[..., :3, 3]
+    orient = matrix_to_axis_angle(rc @ axis_angle_to_matrix(global_orient))
+    trans = np.einsum("fij,fj->fi", rc, root + transl) + tc - root
+    return orient, trans
+
+
+class ObjectTemplate:
+    """ARCTIC template: mesh.obj (mm) + parts.json, split into the rigid and the articulated part."""
+
+    def __init__(self, folder: Path, articulated_value: int = ARTICULATED_PART_VALUE):
+        import trimesh
+
+        mesh_path, parts_path = folder / "mesh.obj", folder / "parts.json"
+        for p in (mesh_path, parts_path):
+            if not p.is_file():
+                raise HopeError(f"{p}: object template file is missing")
+        mesh = trimesh.load(mesh_path, process=False, force="mesh")
+        verts_mm = np.asarray(mesh.vertices, np.float64)
+        faces = np.asarray(mesh.faces, np.int64)
+        if float(np.ptp(verts_mm, axis=0).max()) < 5.0:  # ARCTIC objects span > 50 mm; metres would be < 1
+            raise HopeError(f"{mesh_path}: vertices span {np.ptp(verts_mm, axis=0).max():.3g} units, expected mm")
+        try:
+            parts = np.asarray(json.loads(parts_path.read_text()))
+        except (json.JSONDecodeError, ValueError) as e:
+            raise HopeError(f"{parts_path}: not valid JSON ({e})") from None
+        if parts.shape != (len(verts_mm),) or not np.isin(parts, (0, 1)).all():
+            raise HopeError(f"{parts_path}: expected one 0/1 value per mesh.obj vertex ({len(verts_mm)}), "
+                            f"got shape {parts.shape}")
+        moving = parts.astype(int) == articulated_value
+        self._check_part_convention(folder, verts_mm, moving, parts_path, articulated_value)
+        self.vertices = verts_mm / 1000.0
+        self.faces = faces
+        self.moving = moving
+        corner_moves = moving[faces]
+        self.rigid_faces = faces[~corner_moves.any(axis=1)]
+        self.moving_faces = faces[corner_moves.all(axis=1)]
+        self.straddling_faces = faces[corner_moves.any(axis=1) & ~corner_moves.all(axis=1)]
+
+    @staticmethod
+    def _check_part_convention(folder, verts_mm, moving, parts_path, articulated_value):
+        """top.obj is the articulated part (the lid): its vertices must sit on the parts we articulate."""
+        import trimesh
+        from scipy.spatial import cKDTree
+
+        top = folder / "top.obj"
+        if not top.is_file():
+            return
+        top_v = np.asarray(trimesh.load(top, process=False, force="mesh").vertices, np.float64)
+        tree = cKDTree(verts_mm)
+        dist, _ = tree.query(top_v)
+        # the parts touch at the seam, so take every mesh vertex at the nearest distance (+1 micron)
+        near = tree.query_ball_point(top_v, dist + 1e-3)
+        on_moving = np.array([moving[n].all() for n in near])
+        on_rigid = np.array([not moving[n].any() for n in near])
+        if on_rigid.sum() > on_moving.sum():
+            raise HopeError(f"{parts_path}: top.obj lies on the parts.json == {1 - articulated_value} vertices, but "
+                            f"the converter articulates value {articulated_value}; pass --articulated-part "
+                            f"{1 - articulated_value} if this release labels the parts the other way")
+
+    def pose(self, obj7: np.ndarray) -> tuple[list[RigidPart], list[np.ndarray], list[DeformingSurface]]:
+        """Rigid parts, their (F, 4, 4) poses, and the straddling triangles posed per frame (world)."""
+        angle, rot, trans = obj7[:, 0], obj7[:, 1:4], obj7[:, 4:7] / 1000.0
+        glob = pose_matrix(axis_angle_to_matrix(rot), trans)
+        # articulation: axis-angle angle * (0, 0, -1) about the canonical origin, then the global pose
+        art = pose_matrix(axis_angle_to_matrix(angle[:, None] * np.array([0.0, 0.0, -1.0])), np.zeros((len(angle), 3)))
+        moving_pose = glob @ art
+        parts = [_compact("bottom", self.vertices, self.rigid_faces), _compact("top", self.vertices, self.moving_faces)]
+        deforming = []
+        if len(self.straddling_faces):
+            used = np.unique(self.straddling_faces)
+            remap = np.full(len(self.vertices), -1)
+            remap[used] = np.arange(len(used))
+            v = np.concatenate([self.vertices[used], np.ones((len(used), 1))], axis=1)
+            posed_rigid = np.einsum("fij,vj->fvi", glob, v)[..., :3]
+            posed_moving = np.einsum("fij,vj->fvi", moving_pose, v)[..., :3]
+            posed = np.where(self.moving[used][None, :, None], posed_moving, posed_rigid)
+            deforming.append(DeformingSurface("straddling", posed, remap[self.straddling_faces]))
+        return parts, [glob, moving_pose], deforming
+
+
+def _compact(name: str, vertices: np.ndarray, faces: np.ndarray) -> RigidPart:
+    """The part's own vertices only, so its distance grid covers just that part."""
+    used, inverse = np.unique(faces, return_inverse=True)
+    return RigidPart(name, vertices[used], inverse.reshape(faces.shape).astype(np.int64))
+
+
+class ArcticConverter(Converter):
+    name = "arctic"
+
+    def __init__(self, raw: Path, mano_dir: Path | str | None = None, *, views: str = "all",
+                 images: str = "images", threshold_mm: float = DEFAULT_THRESHOLD_MM,
+                 clamp_mm: float = DEFAULT_CLAMP_MM, other_hand: bool = True,
+                 articulated_part: int = ARTICULATED_PART_VALUE, split: str | None = None):
+        from hope_data.mano import resolve_mano_dir
+
+        if views not in ("all", "ego", "allo"):
+            raise HopeError(f"--views: expected all, ego or allo, got {views!r}")
+        if images not in ("images", "cropped_images"):
+            raise HopeError(f"--images: expected images or cropped_images, got {images!r}")
+        if articulated_part not in (0, 1):
+            raise HopeError(f"--articulated-part: expected 0 or 1, got {articulated_part!r}")
+        self.mano_dir = str(resolve_mano_dir(mano_dir))
+        super().__init__(raw, {"views": views, "images": images, "threshold_mm": threshold_mm, "clamp_mm": clamp_mm,
+                               "other_hand": other_hand, "articulated_part": articulated_part, "split": split})
+        self.root = find_data_root(Path(raw))
+        self.views, self.images, self.other_hand = views, images, other_hand
+        self.threshold_mm, self.clamp_mm = float(threshold_mm), float(clamp_mm)
+        self.articulated_part, self.split = articulated_part, split
+
+    def units(self) -> list[str]:
+        seqs = self.root / "raw_seqs"
+        return sorted(f"{d.name}/{f.name[:-len('.mano.npy')]}" for d in seqs.iterdir() if d.is_dir()
+                      for f in d.glob("*.mano.npy"))
+
+    def surfaces(self) -> list[str]:
+        return ["object_top", "object_bottom"] + (["other_hand"] if self.other_hand else [])
+
+    def store_attrs(self) -> dict:
+        from hope_data.mano import load_mano_arrays
+
+        rule = DistanceLabeller([], threshold_mm=self.threshold_mm, clamp_mm=self.clamp_mm).rule(self.surfaces())
+        return {
+            "source_release": "ARCTIC (zc-alexfan/arctic raw_seqs layout)",
+            "pressure_unit": "kPa",
+            "contact_rule": rule,
+            "distance_clamp_mm": self.clamp_mm,
+            "mano_origin": "ground_truth",
+            "image_mode": "full" if self.images == "images" else "crop",
+            "mano_files": {f"MANO_{s.upper()}.pkl": load_mano_arrays(self.mano_dir, s).sha256 for s in ("right", "left")},
+            "licence": {"name": "ARCTIC licence (non-commercial research)", "url": "https://arctic.is.tue.mpg.de/",
+                        "redistribution": "not_allowed", "note": "registration required; do not share derived stores"},
+            "assumptions": [
+                f"object articulation applied to parts.json == {self.articulated_part} vertices (ARCTIC code convention)",
+                "MANO pose is relative to the mean pose (flat_hand_mean=False); stored as absolute",
+                "annotation row = image number - misc.json ioi_offset; images with row < 0 skipped",
+                "pressure is never valid (ARCTIC has no pressure); contact from distance only",
+                f"timestamp_ns = annotation row / {FPS:g} fps (inferred capture rate)",
+                "cropped_images: camera_K unknown (crop boxes are not shipped), stored as zeros",
+            ],
+        }
+
+    def _split_of(self, unit: str, protocol: str) -> tuple[str, bool]:
+        path = self.root / "splits_json" / f"protocol_{protocol}.json"
+        if path.is_file():
+            try:
+                lists = json.loads(path.read_text())
+            except json.JSONDecodeError as e:
+                raise HopeError(f"{path}: not valid JSON ({e})") from None
+            for name in ("val", "test"):
+                if unit in lists.get(name, []):
+                    return name, True
+            return "train", True  # ARCTIC rebuilds train as everything not in val/test
+        sid = unit.split("/")[0]
+        return ("val" if sid in VAL_SUBJECTS else "test" if sid in TEST_SUBJECTS else "train"), False
+
+    def convert_unit(self, unit: str) -> Iterator[Track]:
+        from hope_data.mano import get_layer, load_mano_arrays
+
+        sid, seq = unit.split("/")
+        base = self.root / "raw_seqs" / sid
+        obj_path = base / f"{seq}.object.npy"
+        try:
+            obj7 = np.load(obj_path, allow_pickle=False)
+        except FileNotFoundError:
+            raise HopeError(f"{obj_path}: file is missing") from None
+        except (ValueError, OSError, EOFError) as e:
+            raise HopeError(f"{obj_path}: truncated or unreadable .npy ({e})") from None
+        if obj7.ndim != 2 or obj7.shape[1] != 7:
+            raise HopeError(f"{obj_path}: array has shape {obj7.shape}, expected (frames, 7)")
+        if not np.all(np.isfinite(obj7)):
+            raise HopeError(f"{obj_path}: array holds NaN or infinite values")
+        n_frames = len(obj7)
+        mano = read_mano(base / f"{seq}.mano.npy", n_frames)
+        misc_path = self.root / "meta" / "misc.json"
+        try:
+            misc = json.loads(misc_path.read_text())[sid]
+        except FileNotFoundError:
+            raise HopeError(f"{misc_path}: file is missing") from None
+        except KeyError:
+            raise HopeError(f"{misc_path}: field '{sid}' is missing") from None
+        for key in ("world2cam", "intris_mat", "ioi_offset"):
+            if key not in misc:
+                raise HopeError(f"{misc_path}: field '{sid}.{key}' is missing")
+        ioi = int(misc["ioi_offset"])
+        world2cam = np.asarray(misc["world2cam"], np.float64)
+        intris = np.asarray(misc["intris_mat"], np.float64)
+        if world2cam.shape != (8, 4, 4) or intris.shape != (8, 3, 3):
+            raise HopeError(f"{misc_path}: fields '{sid}.world2cam'/'intris_mat' have shapes {world2cam.shape}/"
+                            f"{intris.shape}, expected (8, 4, 4)/(8, 3, 3)")
+        template = ObjectTemplate(self.root / "meta" / "object_vtemplates" / seq.split("_")[0], self.articulated_part)
+        parts, poses, deforming = template.pose(obj7)
+
+        # hands in the world frame: stored pose is mean-relative; the schema wants absolute
+        world = {}
+        for side in ("right", "left"):
+            arrays = load_mano_arrays(self.mano_dir, side)
+            h = mano[side]
+            absolute = h["pose"] + arrays.hands_mean[None]
+            verts = _mano_vertices(get_layer(self.mano_dir, side), h["rot"], absolute, h["shape"], h["trans"])
+            world[side] = (arrays, absolute, verts)
+        labeller = DistanceLabeller(parts, threshold_mm=self.threshold_mm, clamp_mm=self.clamp_mm)
+        labels = {}
+        for side, other in (("right", "left"), ("left", "right")):
+            extra = list(deforming)
+            if self.other_hand:
+                extra.append(DeformingSurface(f"{other}_hand", world[other][2], world[other][0].faces))
+            labels[side] = labeller.label(world[side][2], poses, deforming=extra)
+
+        view_ids = {"all": range(9), "ego": [0], "allo": range(1, 9)}[self.views]
+        ego = None
+        for view in view_ids:
+            folder = self.root / self.images / sid / seq / str(view)
+            numbers = sorted(int(p.stem) for p in folder.glob("*.jpg") if p.stem.isdigit()) if folder.is_dir() else []
+            numbers = np.asarray([n for n in numbers if n - ioi >= 0], np.int64)  # row < 0: expected, skipped
+            if len(numbers) == 0:
+                continue
+            rows = numbers - ioi
+            if rows.max() >= n_frames:
+                raise HopeError(f"{folder}/{numbers.max():05d}.jpg: image maps to annotation row {rows.max()} "
+                                f"(ioi_offset {ioi}) but {obj_path.name} has {n_frames} rows")
+            if view == 0:
+                if ego is None:
+                    ego = self._egocam(base / f"{seq}.egocam.dist.npy", n_frames)
+                w2c, K = ego[0][rows], np.broadcast_to(ego[1], (len(rows), 3, 3))
+            else:
+                w2c, K = np.broadcast_to(world2cam[view - 1], (len(rows), 4, 4)), np.broadcast_to(intris[view - 1], (len(rows), 3, 3))
+            protocol = "p2" if view == 0 else "p1"
+            split, from_json = self._split_of(unit, protocol)
+            if self.split is not None and split != self.split:
+                continue
+            images = [(folder / f"{n:05d}.jpg").read_bytes() for n in numbers]
+            for side in ("right", "left"):
+                arrays, absolute, _ = world[side]
+                h = mano[side]
+                orient, transl = mano_to_camera(h["rot"][rows], h["trans"][rows], rest_root_joint(arrays, h["shape"][rows]), w2c)
+                fr = Track.empty_labels(len(rows))
+                fr["mano_valid"][:] = True
+                fr["mano_global_orient"][:] = orient
+                fr["mano_hand_pose"][:] = absolute[rows]
+                fr["mano_transl"][:] = transl
+                fr["mano_betas"][:] = h["shape"][rows]
+                lab = labels[side]
+                fr["contact_valid"][:] = True
+                fr["contact"][:] = lab.contact[rows]
+                fr["object_distance_mm"][:] = lab.distance_mm[rows].astype(np.float16)
+                fr["camera_K"][:] = K if self.images == "images" else 0.0
+                fr["source_frame"][:] = numbers
+                fr["timestamp_ns"][:] = np.round(rows * (1e9 / FPS)).astype(np.int64)
+                yield Track(track_id=f"{unit}/{view}/{side}", split=split, side=side, camera=str(view), sequence=unit,
+                            frames=fr, images=images,
+                            meta={"subject": sid, "view": view, "protocol": protocol, "ioi_offset": ioi,
+                                  "split_from_json": from_json, "object": seq.split("_")[0],
+                                  "egocentric": view == 0, "other_hand_in_rule": self.other_hand})
+
+    @staticmethod
+    def _egocam(path: Path, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
+        data = load_pickled_npy(path)
+        rot = _field(data, "R_k_cam_np", path, (n_frames, 3, 3), "")
+        trans = _field(data, "T_k_cam_np", path, (n_frames, 3, 1), "")
+        K = _field(data, "intrinsics", path, (3, 3), "")
+        return pose_matrix(rot, trans[..., 0]), K
+
+
+def _mano_vertices(layer, global_orient, hand_pose, betas, transl) -> np.ndarray:
+    import torch
+
+    as_t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)  # noqa: E731
+    with torch.no_grad():
+        out = layer(as_t(global_orient), as_t(hand_pose), as_t(betas), as_t(transl))
+    return out.vertices.double().numpy()
+
+
+def command(
+    raw: Annotated[Path, typer.Argument(help="arctic_data/data (holds raw_seqs/, meta/, images/) or a folder above it.")],
+    out: Annotated[Path, typer.Argument(help="Output HOPE store folder.")],
+    mano_dir: ManoDir = None,
+    views: Annotated[str, typer.Option("--views", help="all | ego (view 0, protocol p2) | allo (views 1-8, p1).")] = "all",
+    images: Annotated[str, typer.Option("--images", help="images (full, with intrinsics) | cropped_images.")] = "images",
+    threshold_mm: Annotated[float, typer.Option("--threshold-mm", help="Contact when distance < this (HACO: 10).")]
+    = DEFAULT_THRESHOLD_MM,
+    clamp_mm: Annotated[float, typer.Option("--clamp-mm", help="object_distance_mm is clamped at this value.")]
+    = DEFAULT_CLAMP_MM,
+    other_hand: Annotated[bool, typer.Option("--other-hand/--no-other-hand", help="Count the other hand as a contact "
+                                             "surface too (HACO does).")] = True,
+    articulated_part: Annotated[int, typer.Option("--articulated-part", help="parts.json value that articulates "
+                                                  "(ARCTIC code: 0).")] = ARTICULATED_PART_VALUE,
+    split: Split = None,
+    workers: Workers = 1,
+    limit: Limit = None,
+    resume: Resume = False,
+    overwrite: Overwrite = False,
+    part: Part = None,
+    strict: Strict = False,
+    fmt: Format = "zarr",
+) -> None:
+    converter = ArcticConverter(raw, mano_dir, views=views, images=images, threshold_mm=threshold_mm,
+                                clamp_mm=clamp_mm, other_hand=other_hand, articulated_part=articulated_part, split=split)
+    exit_with(run_cli(converter, out, workers=workers, limit=limit, resume=resume, overwrite=overwrite,
+                      part=part, strict=strict, fmt=fmt))

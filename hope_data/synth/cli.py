@@ -1,0 +1,138 @@
+"""`hope-synth SOURCE OUT`: synthetic hand-object sequences written in a source's real raw layout.
+
+Any option after the common ones is handed to the source's writer
+(`hope_data.synth.writers.<source>.write`) by name: `--retake` sets retake=True, `--no-retake`
+False, `--dead-taxels 3` dead_taxels=3 (types follow the writer's defaults).
+"""
+from __future__ import annotations
+
+import importlib
+import inspect
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from hope_data.errors import HopeError
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+
+
+def _writer(source: str):
+    try:
+        return importlib.import_module(f"hope_data.synth.writers.{source}")
+    except ModuleNotFoundError as e:
+        if e.name == f"hope_data.synth.writers.{source}":
+            raise HopeError(f"hope-synth: field 'SOURCE' is {source!r}, which has no writer in this release") from None
+        raise
+
+
+def _convert(value: str, default, name: str):
+    try:
+        if isinstance(default, bool):
+            low = value.lower()
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise ValueError(value)
+        if isinstance(default, int):
+            return int(value)
+        if isinstance(default, float):
+            return float(value)
+        if isinstance(default, (tuple, list)):
+            return type(default)(v for v in value.split(",") if v)
+    except ValueError:
+        raise HopeError(f"hope-synth: option '--{name.replace('_', '-')}' got {value!r}, expected {type(default).__name__}") from None
+    return value
+
+
+def parse_writer_flags(args: list[str], write_fn) -> dict:
+    """Turn ``--flag``, ``--no-flag``, ``--flag VALUE`` and ``--flag=VALUE`` into keyword arguments."""
+    params = inspect.signature(write_fn).parameters
+    known = {n: p.default for n, p in params.items() if p.kind is p.KEYWORD_ONLY or p.default is not p.empty}
+    takes_any = any(p.kind is p.VAR_KEYWORD for p in params.values())
+    out, i = {}, 0
+    while i < len(args):
+        arg = args[i]
+        if not arg.startswith("--"):
+            raise HopeError(f"hope-synth: unexpected argument {arg!r}")
+        key, _, inline = arg[2:].partition("=")
+        name = key.replace("-", "_")
+        negated = name.startswith("no_") and name[3:] in known and isinstance(known[name[3:]], bool)
+        if negated:
+            out[name[3:]] = False
+        elif name in known and isinstance(known[name], bool) and not inline:
+            out[name] = True
+        elif name in known or takes_any:
+            default = known.get(name, "")
+            if not inline:
+                if i + 1 >= len(args):
+                    raise HopeError(f"hope-synth: option '--{key}' needs a value")
+                i += 1
+                inline = args[i]
+            out[name] = _convert(inline, default, name) if default is not None else inline
+        else:
+            raise HopeError(f"hope-synth: option '--{key}' is not a flag of the {write_fn.__module__} writer "
+                            f"(flags: {', '.join(sorted(k for k in known if k != 'mano_dir'))})")
+        i += 1
+    return out
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def synth(
+    ctx: typer.Context,
+    source: Annotated[str, typer.Argument(help="opentouch | pvdb | dexycb | arctic | mow")],
+    out: Annotated[Path, typer.Argument(help="Folder to write the raw layout into.")],
+    sequences: Annotated[int, typer.Option("--sequences", min=1, help="Number of sequences.")] = 2,
+    frames: Annotated[int, typer.Option("--frames", min=1, help="Frames per sequence (mow: always 1).")] = 30,
+    seed: Annotated[int, typer.Option("--seed", help="Everything written is a function of the seed.")] = 0,
+    mano_dir: Annotated[Optional[Path], typer.Option("--mano-dir", help="Your licensed MANO files; without it a "
+                        "generated stand-in hand is written to OUT/.standin_mano and used.")] = None,
+    width: Annotated[int, typer.Option("--width", min=16, help="Rendered image width.")] = 640,
+    height: Annotated[int, typer.Option("--height", min=16, help="Rendered image height.")] = 480,
+    cameras: Annotated[Optional[int], typer.Option("--cameras", min=1, help="Cameras per sequence "
+                       "(default: the source's usual count).")] = None,
+) -> None:
+    """Generate synthetic hand-object sequences and write them in SOURCE's raw file layout.
+
+    Options the writer takes (awkward cases such as --retake) may follow; see the writer module.
+    """
+    from tqdm import tqdm
+
+    from hope_data.synth import world
+
+    try:
+        if source not in world.SOURCE_PLANS:
+            raise HopeError(f"hope-synth: field 'SOURCE' is {source!r}, expected one of {', '.join(world.SOURCE_PLANS)}")
+        module = _writer(source)
+        flags = parse_writer_flags(list(ctx.args), module.write)
+        if mano_dir is None:
+            from hope_data.standin import write_standin_mano
+
+            mano_dir = out / ".standin_mano"
+            if not (mano_dir / "MANO_RIGHT.pkl").exists():
+                write_standin_mano(mano_dir)
+            typer.echo(f"no --mano-dir: using the generated stand-in hand (not MANO) written to {mano_dir}", err=True)
+        elif not mano_dir.is_dir():
+            raise HopeError(f"--mano-dir: folder {mano_dir} does not exist")
+        with tqdm(total=sequences, desc=f"{source} sequences", unit="seq", file=sys.stderr) as bar:
+            seqs = world.make_sequences(source, sequences, frames, seed, mano_dir, width=width, height=height,
+                                        num_cameras=cameras, progress=bar.update)
+        params = inspect.signature(module.write).parameters
+        if "mano_dir" in params and "mano_dir" not in flags:
+            flags["mano_dir"] = mano_dir
+        module.write(out, seqs, **flags)
+        typer.echo(f"{out}: {len(seqs)} {source} sequences x {seqs[0].num_frames} frames written")
+    except HopeError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(1) from None
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

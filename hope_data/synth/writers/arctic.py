@@ -1,0 +1,186 @@
+"""Write synthetic sequences in ARCTIC's released layout (../shared/formats/arctic.md).
+
+``arctic_data/data/``: ``raw_seqs/<sid>/<seq>.{mano,object,egocam.dist}.npy`` (world frame; MANO
+pose relative to the mean pose, translation in metres; object ``[angle, axis-angle, trans_mm]``),
+``meta/misc.json`` (world2cam / intris_mat per allocentric view, image sizes, a non-zero
+``ioi_offset``), ``meta/object_vtemplates/<obj>/`` (mesh.obj in mm, parts.json with the code's
+convention: 0 = the articulated top, 1 = the rigid bottom; top.obj, bottom.obj),
+``images/<sid>/<seq>/<view>/<n:05d>.jpg`` with ``n = row + ioi_offset`` (view 0 egocentric), and
+``splits_json/protocol_p1.json`` / ``protocol_p2.json``. Awkward cases are extra copies of the first
+sequence.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from hope_data.synth.sequence import SynthHand, SynthSequence
+
+SUBJECTS = ["s01", "s02", "s04", "s05", "s06", "s07", "s08", "s09", "s10"]
+OBJECTS = ["box", "laptop", "notebook", "ketchup", "mixer", "phone", "scissors", "waffleiron",
+           "capsulemachine", "espressomachine", "microwave"]
+VAL_SUBJECTS, TEST_SUBJECTS = ("s05",), ("s03",)
+
+
+def _obj_text(vertices_mm: np.ndarray, faces: np.ndarray) -> str:
+    lines = ["# synthetic ARCTIC template, millimetres"]
+    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices_mm]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    return "\n".join(lines) + "\n"
+
+
+def _rot_z(angle: np.ndarray) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    out = np.zeros(np.shape(angle) + (3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1], out[..., 2, 2] = c, -s, s, c, 1.0
+    return out
+
+
+def object_arrays(seq: SynthSequence) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(object (F, 7), canonical vertices (V, 3) m, faces, parts (V,) 0/1) in ARCTIC's convention."""
+    names = [p.name for p in seq.parts]
+    bottom = seq.parts[names.index("bottom")] if "bottom" in names else seq.parts[0]
+    top = seq.parts[names.index("top")] if "top" in names else None
+    pose = np.asarray(bottom.part_to_world, np.float64)
+    angle = np.zeros(seq.num_frames) if top is None else np.asarray(seq.articulation, np.float64)
+    if top is not None:  # ARCTIC: top = pose @ rotation(angle * (0, 0, -1)) about the canonical origin
+        expected = pose.copy()
+        expected[:, :3, :3] = pose[:, :3, :3] @ _rot_z(-angle)
+        if not np.allclose(expected, top.part_to_world, atol=1e-7):
+            raise ValueError(f"{seq.sequence_id}: the top part does not articulate about the canonical -z axis")
+    obj = np.concatenate([angle[:, None], Rotation.from_matrix(pose[:, :3, :3]).as_rotvec(),
+                          pose[:, :3, 3] * 1000.0], axis=1)
+    verts, faces, parts = [bottom.vertices], [bottom.faces], [np.ones(len(bottom.vertices), int)]
+    if top is not None:
+        verts.append(top.vertices)
+        faces.append(top.faces + len(bottom.vertices))
+        parts.append(np.zeros(len(top.vertices), int))
+    return obj, np.concatenate(verts), np.concatenate(faces), np.concatenate(parts)
+
+
+def _parked_hand(side: str, like: SynthHand, mean: np.ndarray) -> dict:
+    """A hand that exists in the file but stays far from everything (the world has one hand)."""
+    n = len(like.transl)
+    return {"rot": np.zeros((n, 3)), "pose": np.broadcast_to(-mean, (n, 45)).copy(),
+            "trans": np.tile([1.5, 1.5, 1.5] if side == "left" else [-1.5, 1.5, 1.5], (n, 1)),
+            "shape": np.asarray(like.betas, np.float64).copy(), "fitting_err": np.full(n, 1e-3)}
+
+
+def mano_dict(seq: SynthSequence, mano_dir, shape_per_frame: bool = False) -> dict:
+    from hope_data.mano import load_mano_arrays
+
+    hands = {h.side: h for h in [seq.hand, *seq.other_hands]}
+    out = {}
+    for side in ("right", "left"):
+        mean = load_mano_arrays(mano_dir, side).hands_mean
+        h = hands.get(side)
+        if h is None:
+            d = _parked_hand(side, seq.hand, mean)
+        else:
+            d = {"rot": np.asarray(h.global_orient, np.float64), "pose": np.asarray(h.hand_pose, np.float64) - mean,
+                 "trans": np.asarray(h.transl, np.float64), "shape": np.asarray(h.betas, np.float64),
+                 "fitting_err": np.full(len(h.transl), 1e-3)}
+        if shape_per_frame:
+            d["shape"] = np.tile(d["shape"], (len(d["rot"]), 1))
+        out[side] = d
+    return out
+
+
+def _jpeg(cam, f: int) -> bytes:
+    if cam.images:
+        return cam.images[f]
+    return cv2.imencode(".jpg", np.full((cam.height, cam.width, 3), 90, np.uint8))[1].tobytes()
+
+
+def write_sequence(data: Path, sid: str, seq_name: str, obj_name: str, seq: SynthSequence, mano_dir, *,
+                   ioi_offset: int, images_before: int, shape_per_frame: bool, write_template: bool = True,
+                   truncate_mano: bool = False, image_beyond: bool = False) -> dict:
+    raw = data / "raw_seqs" / sid
+    raw.mkdir(parents=True, exist_ok=True)
+    n = seq.num_frames
+    obj, verts, faces, parts = object_arrays(seq)
+    np.save(raw / f"{seq_name}.object.npy", obj)
+    mano_path = raw / f"{seq_name}.mano.npy"
+    np.save(mano_path, mano_dict(seq, mano_dir, shape_per_frame), allow_pickle=True)
+    if truncate_mano:
+        mano_path.write_bytes(mano_path.read_bytes()[: mano_path.stat().st_size // 2])
+    ego = seq.cameras[0]
+    w2e = np.asarray(ego.world_to_cam, np.float64)
+    egocam = {"R_k_cam_np": np.tile(w2e[:3, :3], (n, 1, 1)), "T_k_cam_np": np.tile(w2e[:3, 3:4], (n, 1, 1)),
+              "intrinsics": np.asarray(ego.K, np.float64), "dist8": np.zeros(8), "R0": np.eye(3), "T0": np.zeros(3),
+              "ego_markers.ref": np.zeros((4, 3)), "ego_markers.label": np.zeros(4)}
+    np.save(raw / f"{seq_name}.egocam.dist.npy", egocam, allow_pickle=True)
+    if write_template:
+        tdir = data / "meta" / "object_vtemplates" / obj_name
+        tdir.mkdir(parents=True, exist_ok=True)
+        (tdir / "mesh.obj").write_text(_obj_text(verts * 1000.0, faces))
+        (tdir / "parts.json").write_text(json.dumps([int(p) for p in parts]))
+        for label, value in (("top", 0), ("bottom", 1)):
+            keep = parts == value
+            if keep.any():
+                remap = np.cumsum(keep) - 1
+                sub = faces[keep[faces].all(axis=1)]
+                (tdir / f"{label}.obj").write_text(_obj_text(verts[keep] * 1000.0, remap[sub]))
+    for view, cam in enumerate(seq.cameras):
+        folder = data / "images" / sid / seq_name / str(view)
+        folder.mkdir(parents=True, exist_ok=True)
+        for number in range(max(0, ioi_offset - images_before), n + ioi_offset):
+            row = number - ioi_offset
+            (folder / f"{number:05d}.jpg").write_bytes(_jpeg(cam, max(row, 0)))
+        if image_beyond and view == 0:
+            (folder / f"{n + ioi_offset:05d}.jpg").write_bytes(_jpeg(cam, n - 1))
+    return {"world2cam": [np.asarray(c.world_to_cam, np.float64) for c in seq.cameras[1:]],
+            "K": [np.asarray(c.K, np.float64) for c in seq.cameras[1:]],
+            "size": [[c.width, c.height] for c in seq.cameras]}
+
+
+def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None, ioi_offset: int = 3, images_before: int = 2,
+          shape_per_frame: bool = False, missing_object_model: bool = False, truncated_mano: bool = False,
+          image_beyond_annotations: bool = False) -> list[dict]:
+    """Write sequence i as subject SUBJECTS[i] with object OBJECTS[i]; returns one record per sequence."""
+    from hope_data.synth.world import standin_dir
+
+    mano_dir = Path(mano_dir) if mano_dir is not None else standin_dir()
+    data = Path(out_dir) / "arctic_data" / "data"
+    cases = [("", i) for i in range(len(sequences))]
+    for flag, case in ((missing_object_model, "missing_object_model"), (truncated_mano, "truncated_mano"),
+                       (image_beyond_annotations, "image_beyond_annotations")):
+        if flag:
+            cases.append((case, 0))
+    if len(cases) > len(OBJECTS):
+        raise ValueError(f"{len(cases)} sequences; at most {len(OBJECTS)} distinct ARCTIC object names")
+    misc, records = {}, []
+    for k, (case, index) in enumerate(cases):
+        seq = sequences[index]
+        if len(seq.cameras) > 9:
+            raise ValueError(f"{seq.sequence_id}: {len(seq.cameras)} cameras, ARCTIC has 9 views")
+        sid = SUBJECTS[index % len(SUBJECTS)]
+        obj_name = OBJECTS[k]
+        seq_name = f"{obj_name}_{'grab' if seq.grasp in ('pinch', 'wrap') else 'use'}_0{1 + k % 9}"
+        cams = write_sequence(data, sid, seq_name, obj_name, seq, mano_dir, ioi_offset=ioi_offset,
+                              images_before=images_before, shape_per_frame=shape_per_frame,
+                              write_template=case != "missing_object_model", truncate_mano=case == "truncated_mano",
+                              image_beyond=case == "image_beyond_annotations")
+        if sid not in misc:  # allocentric cameras are per subject; unused views get copies of view 1's
+            w2c = (cams["world2cam"] or [np.eye(4)])
+            K = (cams["K"] or [np.asarray(seq.cameras[0].K, np.float64)])
+            sizes = cams["size"] + [cams["size"][-1]] * (9 - len(cams["size"]))
+            misc[sid] = {"world2cam": [w2c[min(v, len(w2c) - 1)].tolist() for v in range(8)],
+                         "intris_mat": [K[min(v, len(K) - 1)].tolist() for v in range(8)],
+                         "image_size": sizes, "ioi_offset": int(ioi_offset), "gender": "female"}
+        records.append({"unit": f"{sid}/{seq_name}", "index": index, "case": case, "object": obj_name,
+                        "sequence_id": seq.sequence_id})
+    (data / "meta").mkdir(parents=True, exist_ok=True)
+    (data / "meta" / "misc.json").write_text(json.dumps(misc))
+    units = [r["unit"] for r in records]
+    lists = {"train": [u for u in units if u.split("/")[0] not in VAL_SUBJECTS + TEST_SUBJECTS],
+             "val": [u for u in units if u.split("/")[0] in VAL_SUBJECTS],
+             "test": [u for u in units if u.split("/")[0] in TEST_SUBJECTS]}
+    (data / "splits_json").mkdir(parents=True, exist_ok=True)
+    for protocol in ("p1", "p2"):
+        (data / "splits_json" / f"protocol_{protocol}.json").write_text(json.dumps(lists))
+    return records

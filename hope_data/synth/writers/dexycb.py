@@ -1,0 +1,191 @@
+"""Write synthetic sequences in DexYCB's released layout (../shared/formats/dexycb.md).
+
+Root: subject folders (real names) with sequence folders ``<YYYYMMDD>_<HHMMSS>`` holding
+``meta.yml`` and one folder per camera serial with ``color_XXXXXX.jpg`` (640x480) and
+``labels_XXXXXX.npz`` (seg, pose_y, pose_m, joint_3d, joint_2d, in that camera's frame);
+``calibration/`` (intrinsics per serial, extrinsics, MANO betas) and ``models/<class>/textured_simple.obj``.
+The MANO pose is written the DexYCB way: 45 PCA coefficients relative to the mean pose, obtained by
+projecting the ground-truth absolute pose onto the full basis (exact). Awkward cases are extra
+copies of the first sequence.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from hope_data.synth.sequence import SynthSequence
+from hope_data.synth.writers.estimates import hand_in_camera
+
+SUBJECTS = ["20200709-subject-01", "20200813-subject-02", "20200820-subject-03"]
+SERIALS = ["836212060125", "839512060362", "840412060917", "841412060263",
+           "932122060857", "932122060861", "932122061900", "932122062010"]
+CLASS_NAMES = {
+    1: "002_master_chef_can", 2: "003_cracker_box", 3: "004_sugar_box", 4: "005_tomato_soup_can",
+    5: "006_mustard_bottle", 6: "007_tuna_fish_can", 7: "008_pudding_box", 8: "009_gelatin_box",
+    9: "010_potted_meat_can", 10: "011_banana", 11: "019_pitcher_base", 12: "021_bleach_cleanser",
+    13: "024_bowl", 14: "025_mug", 15: "035_power_drill", 16: "036_wood_block", 17: "037_scissors",
+    18: "040_large_marker", 19: "051_large_clamp", 20: "052_extra_large_clamp", 21: "061_foam_brick",
+}
+DISTRACTOR_ID = 21  # a small static foam brick, listed first so ycb_grasp_ind != class id
+WIDTH, HEIGHT = 640, 480
+
+
+def pca_coefficients(hand_pose_abs: np.ndarray, arrays) -> np.ndarray:
+    """Coefficients c with hands_mean + c @ hands_components == the absolute pose (all 45: exact)."""
+    rel = np.asarray(hand_pose_abs, np.float64) - arrays.hands_mean[None]
+    return np.linalg.solve(arrays.hands_components.T, rel.T).T
+
+
+def _obj_text(vertices: np.ndarray, faces: np.ndarray) -> str:
+    lines = ["# synthetic YCB stand-in model, metres", "o model", "g model"]
+    lines += [f"v {x:.8f} {y:.8f} {z:.8f}" for x, y, z in vertices]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    return "\n".join(lines) + "\n"
+
+
+def _rt12(T: np.ndarray) -> list[float]:
+    return [float(x) for x in np.asarray(T)[:3, :4].reshape(-1)]
+
+
+def _project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
+    z = np.maximum(points_cam[..., 2:3], 1e-6)
+    return (points_cam[..., :2] / z) @ K[:2, :2].T + K[:2, 2]
+
+
+def _splat(seg: np.ndarray, uv: np.ndarray, value: int) -> None:
+    px = np.round(uv).astype(int)
+    ok = (px[:, 0] >= 0) & (px[:, 0] < WIDTH) & (px[:, 1] >= 0) & (px[:, 1] < HEIGHT)
+    seg[px[ok, 1], px[ok, 0]] = value
+
+
+def _image(cam, f: int, K_used: np.ndarray) -> bytes:
+    if cam.images and cam.width == WIDTH and cam.height == HEIGHT:
+        return cam.images[f]
+    img = np.full((HEIGHT, WIDTH, 3), 90, np.uint8)
+    if cam.images:
+        img = cv2.resize(cv2.imdecode(np.frombuffer(cam.images[f], np.uint8), cv2.IMREAD_COLOR), (WIDTH, HEIGHT))
+    return cv2.imencode(".jpg", img)[1].tobytes()
+
+
+def _intrinsics_for(cam) -> np.ndarray:
+    K = np.asarray(cam.K, np.float64).copy()
+    K[0] *= WIDTH / cam.width
+    K[1] *= HEIGHT / cam.height
+    return K
+
+
+def write_sequence(root: Path, subject: str, name: str, seq: SynthSequence, class_id: int, mano_dir, *,
+                   intrinsics: dict, sentinel_frames=(), write_model: bool = True, mano_sides: bool = True,
+                   truncate_label: bool = False, drop_last_image: bool = False) -> None:
+    from hope_data.mano import load_mano_arrays
+
+    if len(seq.parts) != 1:
+        raise ValueError(f"{seq.sequence_id}: DexYCB objects are rigid; got {len(seq.parts)} parts")
+    if len(seq.cameras) > len(SERIALS):
+        raise ValueError(f"{seq.sequence_id}: {len(seq.cameras)} cameras, DexYCB has {len(SERIALS)}")
+    part, hand, n = seq.parts[0], seq.hand, seq.num_frames
+    arrays = load_mano_arrays(mano_dir, hand.side)
+    seq_dir = root / subject / name
+    seq_dir.mkdir(parents=True, exist_ok=True)
+    serials = SERIALS[: len(seq.cameras)]
+    calib = f"{name}_{subject.split('-', 1)[1]}_{hand.side}"
+    (root / "calibration" / f"mano_{calib}").mkdir(parents=True, exist_ok=True)
+    (root / "calibration" / f"mano_{calib}" / "mano.yml").write_text(yaml.safe_dump({"betas": [float(b) for b in hand.betas]}))
+    w2c = [np.asarray(c.world_to_cam, np.float64) for c in seq.cameras]
+    ext = {s: _rt12(w2c[0] @ np.linalg.inv(w2c[c])) for c, s in enumerate(serials)}  # camera -> master camera
+    ext["apriltag"] = _rt12(np.eye(4))
+    (root / "calibration" / f"extrinsics_{name}").mkdir(parents=True, exist_ok=True)
+    (root / "calibration" / f"extrinsics_{name}" / "extrinsics.yml").write_text(
+        yaml.safe_dump({"extrinsics": ext, "master": serials[0]}))
+    if write_model:
+        model_dir = root / "models" / CLASS_NAMES[class_id]
+        model_dir.mkdir(parents=True, exist_ok=True)
+        (model_dir / "textured_simple.obj").write_text(_obj_text(part.vertices, part.faces))
+
+    meta = {"serials": serials, "num_frames": n, "ycb_ids": [DISTRACTOR_ID, class_id], "ycb_grasp_ind": 1,
+            "mano_sides": [hand.side], "mano_calib": [calib], "extrinsics": name}
+    if not mano_sides:
+        del meta["mano_sides"]
+    (seq_dir / "meta.yml").write_text(yaml.safe_dump(meta))
+
+    present = np.asarray(hand.present, bool).copy()
+    present[[f for f in sentinel_frames if 0 <= f < n]] = False
+    distractor_to_world = np.eye(4)
+    distractor_to_world[:3, 3] = part.part_to_world[0][:3, 3] + np.array([0.35, 0.0, 0.0])
+    for c, (serial, cam) in enumerate(zip(serials, seq.cameras)):
+        cam_dir = seq_dir / serial
+        cam_dir.mkdir(exist_ok=True)
+        K = intrinsics.setdefault(serial, _intrinsics_for(cam))
+        ch = hand_in_camera(hand, w2c[c], mano_dir)
+        pose_m = np.concatenate([ch.global_orient, pca_coefficients(ch.hand_pose, arrays), ch.transl], axis=1)
+        joints = hand.joints @ w2c[c][:3, :3].T + w2c[c][:3, 3]
+        verts = hand.vertices @ w2c[c][:3, :3].T + w2c[c][:3, 3]
+        obj_cam = w2c[c][None] @ np.asarray(part.part_to_world, np.float64)
+        brick_cam = w2c[c] @ distractor_to_world
+        for f in range(n):
+            seg = np.zeros((HEIGHT, WIDTH), np.uint8)
+            _splat(seg, _project(part.vertices @ obj_cam[f, :3, :3].T + obj_cam[f, :3, 3], K), class_id)
+            labels = {"seg": seg, "pose_y": np.stack([brick_cam[:3, :4], obj_cam[f, :3, :4]]).astype(np.float32)}
+            if present[f]:
+                _splat(seg, _project(verts[f], K), 255)
+                labels["pose_m"] = pose_m[f][None].astype(np.float32)
+                labels["joint_3d"] = joints[f][None].astype(np.float32)
+                labels["joint_2d"] = _project(joints[f], K)[None].astype(np.float32)
+            else:  # the no-hand sentinel
+                labels["pose_m"] = np.zeros((1, 51), np.float32)
+                labels["joint_3d"] = np.full((1, 21, 3), -1, np.float32)
+                labels["joint_2d"] = np.full((1, 21, 2), -1, np.float32)
+            np.savez_compressed(cam_dir / f"labels_{f:06d}.npz", **labels)
+            if not (drop_last_image and c == 0 and f == n - 1):
+                (cam_dir / f"color_{f:06d}.jpg").write_bytes(_image(cam, f, K))
+    if truncate_label:
+        path = seq_dir / serials[0] / f"labels_{min(1, n - 1):06d}.npz"
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None, subject: int = 0, sentinel_frames: tuple = (),
+          missing_object_model: bool = False, no_mano_sides: bool = False, truncated_npz: bool = False,
+          fewer_images: bool = False) -> list[dict]:
+    """Write every sequence under one subject; awkward cases are extra copies of the first sequence.
+
+    Returns one record per sequence folder: unit id, index into ``sequences``, grasped class id,
+    and the awkward case it carries ("" for a clean one).
+    """
+    from hope_data.synth.world import standin_dir
+
+    mano_dir = Path(mano_dir) if mano_dir is not None else standin_dir()
+    root = Path(out_dir)
+    subj = SUBJECTS[subject]
+    date = subj.split("-")[0]
+    cases = [("", i) for i in range(len(sequences))]
+    for flag, case in ((missing_object_model, "missing_object_model"), (no_mano_sides, "no_mano_sides"),
+                       (truncated_npz, "truncated_npz"), (fewer_images, "fewer_images")):
+        if flag:
+            cases.append((case, 0))
+    if len(cases) > 19:
+        raise ValueError(f"{len(cases)} sequence folders; at most 19 distinct grasped YCB classes are available")
+    import trimesh
+
+    brick = trimesh.creation.box(extents=(0.05, 0.075, 0.05))
+    (root / "models" / CLASS_NAMES[DISTRACTOR_ID]).mkdir(parents=True, exist_ok=True)
+    (root / "models" / CLASS_NAMES[DISTRACTOR_ID] / "textured_simple.obj").write_text(_obj_text(brick.vertices, brick.faces))
+    intrinsics: dict[str, np.ndarray] = {}
+    records = []
+    for k, (case, index) in enumerate(cases):
+        name = f"{date}_{100000 + 100 * k:06d}"
+        class_id = k + 2  # never equal to ycb_grasp_ind (1)
+        write_sequence(root, subj, name, sequences[index], class_id, mano_dir, intrinsics=intrinsics,
+                       sentinel_frames=sentinel_frames, write_model=case != "missing_object_model",
+                       mano_sides=case != "no_mano_sides", truncate_label=case == "truncated_npz",
+                       drop_last_image=case == "fewer_images")
+        records.append({"unit": f"{subj}/{name}", "index": index, "class_id": class_id, "case": case,
+                        "sequence_id": sequences[index].sequence_id})
+    for serial, K in intrinsics.items():
+        path = root / "calibration" / "intrinsics" / f"{serial}_640x480.yml"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(yaml.safe_dump({"color": {"fx": float(K[0, 0]), "fy": float(K[1, 1]),
+                                                  "ppx": float(K[0, 2]), "ppy": float(K[1, 2])}}))
+    return records

@@ -1,0 +1,412 @@
+"""Write synthetic sequences in the OpenTouch release layout (shared/formats/opentouch.md, section 7).
+
+Files written under OUT:
+  data/<scene>.hdf5                          calibration/rgb, data/<clip>/..., transform_slam_to_rgb
+  data/final_annotations/<scene>_merged.csv  one row per clip (clip_id = "scene::clip")
+  assets/handLayoutNewest_meshid.json        layout of the real schema, ids into the subdivided mesh
+  assets/mano_right_neutral_subdiv.obj       the flat zero-shape template subdivided (4 mm edges),
+                                             vertices shuffled so subdivided id != MANO id
+  assets/mano_right_neutral.obj              the template itself, MANO vertex order
+
+Taxel readings from the world's truth: each subdivided vertex carries the barycentric
+interpolation of the sequence's per-vertex pressure_kpa on its source triangle; a taxel reads the
+mean over its listed subdivided vertices, p, and
+    raw = round(rest * (1 - clip(p / p_max_kpa, 0, 1)))      rest = 3072 (one taxel rests at 2900)
+so 3072 is unloaded and lower means more pressure, as on the glove. Erased cells and dead taxels
+read 0. The mean over a taxel's listed vertices uses the same definition the converter reads.
+
+Each sequence becomes one clip; sequences go round-robin to the scenes. The hand is written as the
+right glove whatever its side (the release is right-handed); `left_hand=True` adds `left_*`
+datasets carrying the same readings through the left glove's anti-transposed wiring.
+"""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from hope_data.synth.sequence import SynthCamera, SynthHand, SynthSequence
+
+GRID = 16
+RAW_MAX = 3072.0
+STEP_NS = 33_333_333
+ERASED = [f"{r}-{c}" for r in range(9) for c in (2, 5, 8, 11, 12, 13, 14, 15)] + \
+         [f"{r}-{c}" for r in (9, 10, 11) for c in range(11, 16)]
+ERASED_WITH_DUPLICATES = ERASED + [f"9-{c}" for c in range(11, 16)]  # the real file lists these twice
+LOW_REST_TAXEL = "12-5"  # rests at 2900, to exercise the baseline
+LOW_REST = 2900.0
+GRASP_ACTION = {"fingertip_press": ("pressing", "Tip Pinch"), "pinch": ("pinching", "Prismatic 2 Finger"),
+                "wrap": ("grasping", "Medium Wrap"), "palm_press": ("pressing", "Palmar")}
+CSV_COLUMNS = ["clip_id", "action", "grip_type", "object_name", "object_category", "environment", "description",
+               "peak_idx", "onset_idx", "post_idx", "ts_start", "ts_end"]
+LAYOUT_NAME = "handLayoutNewest_meshid.json"
+SUBDIV_NAME = "mano_right_neutral_subdiv.obj"
+
+
+def valid_cells() -> np.ndarray:
+    """(256,) bool, row-major: the real 169-taxel footprint."""
+    mask = np.ones(GRID * GRID, bool)
+    for key in ERASED:
+        r, c = map(int, key.split("-"))
+        mask[r * GRID + c] = False
+    return mask
+
+
+def press_sequence(mano_dir, frames: int = 12, seed: int = 0, seq_id: str = "toy", width: int = 160,
+                   height: int = 120) -> SynthSequence:
+    """A minimal in-memory sequence for tests and benchmarks (the full world is in hope_data.synth.world):
+    a right hand 0.4 m in front of a camera, slowly curling, pressed by a moving palmar blob."""
+    import torch
+
+    from hope_data.geometry import palmar_vertex_mask
+    from hope_data.mano import ManoLayer, load_mano_arrays
+
+    arrays = load_mano_arrays(mano_dir, "right")
+    layer = ManoLayer(arrays)
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 1, frames)
+    go = np.tile([0.2, 0.1, 0.0], (frames, 1)) + 0.05 * np.sin(2 * np.pi * t)[:, None]
+    pose = rng.normal(0, 0.15, 45)[None] * (0.5 + 0.5 * np.sin(np.pi * t))[:, None]
+    transl = np.tile([0.0, 0.0, 0.4], (frames, 1)) + 0.01 * t[:, None]
+    betas = np.zeros(10)
+    with torch.no_grad():
+        out = layer(torch.tensor(go, dtype=torch.float32), torch.tensor(pose, dtype=torch.float32),
+                    torch.zeros(frames, 10), torch.tensor(transl, dtype=torch.float32))
+    palmar = palmar_vertex_mask(arrays.v_template, arrays.faces)
+    pal = np.flatnonzero(palmar)
+    centre = arrays.v_template[pal[rng.integers(len(pal))]]
+    d2 = ((arrays.v_template - centre) ** 2).sum(1)
+    amp = 25.0 * np.sin(np.pi * (0.1 + 0.8 * t))
+    pressure = (amp[:, None] * np.exp(-d2 / (2 * 0.015 ** 2))[None] * palmar[None]).astype(np.float32)
+    pressure[pressure < 0.2] = 0.0
+    f = 0.9 * width
+    K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+    hand = SynthHand("right", betas, go, pose, transl, out.vertices.double().numpy(), out.joints.double().numpy(),
+                     np.ones(frames, bool))
+    return SynthSequence(seq_id, "pad", "palm_press", 30.0, hand, [], [SynthCamera("cam0", K, np.eye(4), width, height)],
+                         contact=pressure > 0, pressure_kpa=pressure, distance_m=np.zeros_like(pressure))
+
+
+# ---------------------------------------------------------------------------------------------- mesh assets
+
+def subdivide_template(v_template: np.ndarray, faces: np.ndarray, *, max_edge: float = 0.004, seed: int = 0,
+                       duplicates: int = 40):
+    """Subdivided template with shuffled vertex order and a few coincident duplicate vertices.
+
+    Returns (vertices (S,3), faces (Fs,3), bary (S,3) weights on MANO vertex ids src (S,3)).
+    """
+    import trimesh
+
+    verts, sub_faces, index = trimesh.remesh.subdivide_to_size(v_template, faces, max_edge=max_edge, return_index=True)
+    # Every subdivided vertex lies on its parent face: barycentric weights on the parent's corners.
+    src = np.zeros((len(verts), 3), np.int64)
+    src[sub_faces.reshape(-1)] = np.repeat(faces[index], 3, axis=0)
+    tri = v_template[src]
+    bary = trimesh.triangles.points_to_barycentric(tri, verts)
+    bary = np.clip(bary, 0, 1)
+    bary /= bary.sum(1, keepdims=True)
+    rng = np.random.default_rng(seed)
+    # Coincident duplicates, as in the real triangle-soup file: re-point one corner of some faces.
+    dup_faces = rng.choice(len(sub_faces), size=min(duplicates, len(sub_faces)), replace=False)
+    extra = sub_faces[dup_faces, 0]
+    sub_faces = sub_faces.copy()
+    sub_faces[dup_faces, 0] = len(verts) + np.arange(len(extra))
+    verts = np.concatenate([verts, verts[extra]])
+    src, bary = np.concatenate([src, src[extra]]), np.concatenate([bary, bary[extra]])
+    perm = rng.permutation(len(verts))  # new vertex i is old vertex perm[i]
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(len(perm))
+    return verts[perm], inv[sub_faces], bary[perm], src[perm]
+
+
+def write_obj(path: Path, verts: np.ndarray, faces: np.ndarray) -> None:
+    lines = [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in verts] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def make_layout(sub_verts: np.ndarray, sub_palmar: np.ndarray, *, seed: int = 0) -> tuple[dict, list[np.ndarray]]:
+    """Layout JSON (real schema) with 169 live taxels on palmar subdivided vertices.
+
+    Taxel centres: farthest-point samples of the palmar vertices, ordered along the hand's long
+    axis so rows advance along it; each taxel lists every palmar vertex within 4 mm (rows <= 8)
+    or 8 mm (rows >= 9) of its centre, as the real file was built.
+    """
+    from scipy.spatial import cKDTree
+
+    cells = np.flatnonzero(valid_cells())
+    pal = np.flatnonzero(sub_palmar)
+    pts = sub_verts[pal]
+    rng = np.random.default_rng(seed)
+    chosen = [int(rng.integers(len(pts)))]
+    d = np.linalg.norm(pts - pts[chosen[0]], axis=1)
+    for _ in range(len(cells) - 1):
+        chosen.append(int(np.argmax(d)))
+        d = np.minimum(d, np.linalg.norm(pts - pts[chosen[-1]], axis=1))
+    centres = pts[chosen]
+    axis = np.linalg.svd(pts - pts.mean(0), full_matrices=False)[2][0]
+    centres = centres[np.argsort(centres @ axis)]
+    tree = cKDTree(pts)
+    positions = {}
+    ids_per_cell = [np.zeros(0, np.int64)] * (GRID * GRID)
+    for cell, centre in zip(cells, centres):
+        radius = 0.004 if cell // GRID <= 8 else 0.008
+        ids = np.sort(pal[tree.query_ball_point(centre, radius)])
+        ids_per_cell[cell] = ids
+    for i in range(GRID * GRID):
+        r, c = divmod(i, GRID)
+        positions[f"{r}-{c}"] = {"x": 229.0 + c * (517 - 229) / 15, "y": 74.0 + r * (429 - 74) / 15,
+                                 "mano_vid": [int(v) for v in ids_per_cell[i]]}
+    return {"positions": positions, "erasedNodes": list(ERASED_WITH_DUPLICATES)}, ids_per_cell
+
+
+def taxel_operator(ids_per_cell: list[np.ndarray], num_sub: int):
+    """(256, S) sparse: row t averages taxel t's listed subdivided vertices."""
+    import scipy.sparse as sp
+
+    rows = np.concatenate([np.full(len(ids), t) for t, ids in enumerate(ids_per_cell)])
+    cols = np.concatenate(ids_per_cell)
+    vals = np.concatenate([np.full(len(ids), 1.0 / len(ids)) for ids in ids_per_cell if len(ids)])
+    return sp.csr_matrix((vals, (rows, cols)), shape=(GRID * GRID, num_sub))
+
+
+def raw_readings(pressure_kpa: np.ndarray, taxel_avg, sub_bary: np.ndarray, sub_src: np.ndarray, *,
+                 p_max_kpa: float, rest: np.ndarray, dead: np.ndarray) -> np.ndarray:
+    """(F, 778) kPa -> (F, 16, 16) float32 integer-valued raw readings (3072 = unloaded)."""
+    sub = (pressure_kpa[:, sub_src] * sub_bary[None]).sum(-1)  # (F, S)
+    taxel = np.asarray(taxel_avg @ sub.T).T  # (F, 256)
+    raw = np.round(rest[None] * (1 - np.clip(taxel / p_max_kpa, 0, 1)))
+    live = valid_cells() & np.asarray(taxel_avg.sum(1)).ravel().astype(bool)
+    raw[:, ~live | dead] = 0.0
+    return raw.reshape(-1, GRID, GRID).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------- images
+
+def _frame_jpegs(seq: SynthSequence, cam, K: np.ndarray, width: int, height: int) -> list[bytes]:
+    """The camera's own JPEGs when they match the scene's calibration, else grey frames with the
+    projected joints drawn as white dots (with the scene's K)."""
+    import cv2
+
+    n = seq.num_frames
+    if len(cam.images) == n and (cam.width, cam.height) == (width, height) and np.allclose(cam.K, K):
+        return list(cam.images)
+    out = []
+    for t in range(n):
+        img = np.full((height, width, 3), 90, np.uint8)
+        j = seq.hand.joints[t]
+        pc = j @ cam.world_to_cam[:3, :3].T + cam.world_to_cam[:3, 3]
+        if np.all(pc[:, 2] > 0):
+            uv = pc[:, :2] / pc[:, 2:] * np.diag(K)[:2] + K[:2, 2]
+            for u, v in uv:
+                cv2.circle(img, (int(round(u)), int(round(v))), 1, (255, 255, 255), -1)
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+        out.append(buf.tobytes())
+    return out
+
+
+def _store_jpegs(group, name: str, jpegs: list[bytes], storage: str) -> None:
+    import h5py
+
+    if storage == "vlen_uint8":
+        ds = group.create_dataset(name, (len(jpegs),), dtype=h5py.vlen_dtype(np.uint8))
+        for i, b in enumerate(jpegs):
+            ds[i] = np.frombuffer(b, np.uint8)
+    elif storage == "opaque":
+        # HDF5 variable-length strings cannot hold NUL bytes, so "bytes" storage is fixed-length
+        # opaque elements padded with NULs (h5py returns numpy.void).
+        width = max(len(b) for b in jpegs) if jpegs else 1
+        group.create_dataset(name, data=np.array([b.ljust(width, b"\x00") for b in jpegs], dtype=f"V{width}"))
+    else:
+        raise ValueError(f"jpeg_storage {storage!r}: expected vlen_uint8 or opaque")
+
+
+# ---------------------------------------------------------------------------------------------- write
+
+def _axis_rotation(axis: int, angle: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    vec = np.zeros(3)
+    vec[axis] = angle
+    return Rotation.from_rotvec(vec).as_matrix()
+
+
+def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None,
+          scenes: tuple[str, ...] = ("fablab_ml_p1", "office_ml_p1"), jpeg_storage: str = "vlen_uint8",
+          p_max_kpa: float = 30.0, image_size: tuple[int, int] | None = None, nan_landmark_frames: bool = True,
+          stale_landmark_frames: bool = True, mismatched_lengths: bool = True, dead_taxels: int = 2,
+          low_rest_taxel: bool = True, unlabelled_clip: bool = True, timestamp_join_row: bool = True,
+          left_hand: bool = False, truncated_jpeg: bool = False, empty_clip: bool = False,
+          write_labels_record: bool = True, seed: int = 0) -> dict:
+    """Write the sequences as OpenTouch raw files under out_dir; returns what was written (paths,
+    per-clip awkward cases, and the taxel readings) so tests can check the converter against it."""
+    import h5py
+
+    from hope_data.geometry import palmar_vertex_mask
+    from hope_data.mano import load_mano_arrays, resolve_mano_dir
+
+    out = Path(out_dir)
+    (out / "data" / "final_annotations").mkdir(parents=True, exist_ok=True)
+    (out / "assets").mkdir(parents=True, exist_ok=True)
+    if mano_dir is None:
+        mano_dir = next((s.extra.get("mano_dir") for s in sequences if s.extra.get("mano_dir")), None)
+    arrays = load_mano_arrays(resolve_mano_dir(mano_dir), "right")
+    v_t, faces = arrays.v_template, np.asarray(arrays.faces, np.int64)
+    rng = np.random.default_rng(seed)
+
+    sub_v, sub_f, sub_bary, sub_src = subdivide_template(v_t, faces, seed=seed)
+    palmar = palmar_vertex_mask(v_t, faces)
+    sub_palmar = (palmar[sub_src] * sub_bary).sum(1) > 0.99  # all weight on palmar corners
+    layout, ids_per_cell = make_layout(sub_v, sub_palmar, seed=seed)
+    layout_path, subdiv_path = out / "assets" / LAYOUT_NAME, out / "assets" / SUBDIV_NAME
+    layout_path.write_text(json.dumps(layout))
+    write_obj(subdiv_path, sub_v, sub_f)
+    write_obj(out / "assets" / "mano_right_neutral.obj", v_t, faces)
+    taxel_avg = taxel_operator(ids_per_cell, len(sub_v))
+    live_cells = np.flatnonzero(valid_cells() & np.array([len(i) > 0 for i in ids_per_cell]))
+
+    rest = np.full(GRID * GRID, RAW_MAX)
+    if low_rest_taxel:
+        r, c = map(int, LOW_REST_TAXEL.split("-"))
+        rest[r * GRID + c] = LOW_REST
+    dead = np.zeros(GRID * GRID, bool)
+    if dead_taxels:
+        dead[rng.choice(live_cells, size=dead_taxels, replace=False)] = True
+    t_device_camera = np.eye(4)
+    t_device_camera[:3, :3] = _axis_rotation(2, np.pi / 2)  # Aria's RGB sensor is mounted rotated
+    t_device_camera[:3, 3] = [0.01, -0.005, 0.002]
+
+    info = {"raw": out, "layout": layout_path, "subdiv_mesh": subdiv_path, "scenes": {}, "clips": {},
+            "dead_taxels": [f"{i // GRID}-{i % GRID}" for i in np.flatnonzero(dead)],
+            "low_rest_taxel": LOW_REST_TAXEL if low_rest_taxel else None, "p_max_kpa": p_max_kpa,
+            "sub_bary": sub_bary, "sub_src": sub_src, "ids_per_cell": ids_per_cell}
+    by_scene: dict[str, list[SynthSequence]] = {s: [] for s in scenes}
+    for i, seq in enumerate(sequences):
+        by_scene[scenes[i % len(scenes)]].append(seq)
+    order = [(s, j) for s in scenes for j in range(len(by_scene[s]))]
+    first = order[0] if order else None
+    last = order[-1] if order else None
+    ts_joined = order[1] if len(order) > 1 else None
+    truncated_at = order[-1] if order else None
+
+    for si, scene in enumerate(scenes):
+        seqs = by_scene[scene]
+        info["scenes"][scene] = []
+        rows = []
+        cam0 = seqs[0].cameras[0] if seqs else None
+        width, height = image_size or ((cam0.width, cam0.height) if cam0 else (64, 48))
+        with h5py.File(out / "data" / f"{scene}.hdf5", "w") as f:
+            rgb = f.create_group("calibration/rgb")
+            k0 = cam0.K * [[width / cam0.width], [height / cam0.height], [1]] if cam0 else np.diag([60.0, 60, 1])
+            focal = float(k0[0, 0])
+            rgb.create_dataset("focal_length", data=np.float64(focal))
+            rgb.create_dataset("principal_point", data=np.round(k0[:2, 2]).astype(np.int64))
+            rgb.create_dataset("image_size", data=np.array([width, height], np.int64))
+            rgb.create_dataset("T_device_camera", data=t_device_camera)
+            f.create_dataset("transform_slam_to_rgb", data=np.linalg.inv(t_device_camera))
+            data = f.create_group("data")
+            for j, seq in enumerate(seqs):
+                clip = f"demo_{j:02d}" if si == 0 else f"demo_{j:03d}"
+                key = f"{scene}::{clip}"
+                info["scenes"][scene].append(clip)
+                g = data.create_group(clip)
+                n = seq.num_frames
+                cam = seq.cameras[0]
+                world_to_cam = cam.world_to_cam
+                # p_cam = T_dc . inv(P) . p_world must equal world_to_cam . p_world
+                pose = np.linalg.inv(world_to_cam) @ t_device_camera
+                raw = raw_readings(seq.pressure_kpa.astype(np.float64), taxel_avg, sub_bary, sub_src,
+                                   p_max_kpa=p_max_kpa, rest=rest, dead=dead)
+                lm = seq.hand.joints.astype(np.float64).copy()
+                lm[~seq.hand.present] = np.nan
+                clip_info = {"sequence_id": seq.sequence_id, "frames": n, "raw": raw, "nan_frames": [],
+                             "stale_frames": [], "lengths": {}, "truncated_frame": None, "label": "scene::clip"}
+                if nan_landmark_frames and n >= 4:
+                    lm[n // 2] = np.nan
+                if stale_landmark_frames and n >= 4:
+                    lm[n // 3 + 1] = lm[n // 3]
+                clip_info["nan_frames"] = np.flatnonzero(~np.isfinite(lm).all(axis=(1, 2))).tolist()
+                fin = np.isfinite(lm).all(axis=(1, 2))
+                clip_info["stale_frames"] = [t for t in range(1, n) if fin[t] and np.array_equal(lm[t], lm[t - 1])]
+                k_int = np.array([[focal, 0, round(k0[0, 2])], [0, focal, round(k0[1, 2])], [0, 0, 1]], float)
+                jpegs = _frame_jpegs(seq, cam, k_int, width, height)
+                lengths = {k: n for k in ("timestamps", "rgb_images_jpeg", "right_pressure", "right_hand_landmarks",
+                                          "right_wrist_pos", "right_palm_pos", "camera_poses")}
+                if mismatched_lengths and (scene, j) == first:
+                    lengths["rgb_images_jpeg"] = n + 1
+                    jpegs = jpegs + [jpegs[-1]]
+                if mismatched_lengths and len(order) > 2 and (scene, j) == order[2]:
+                    lengths["right_hand_landmarks"] = n - 1
+                if truncated_jpeg and (scene, j) == truncated_at:
+                    clip_info["truncated_frame"] = n // 2
+                    jpegs[n // 2] = jpegs[n // 2][: len(jpegs[n // 2]) // 2]
+                clip_info["lengths"] = lengths
+                t0 = int(1.2e12) + si * 10**12 + j * 20 * 10**9
+                ts = t0 + np.arange(lengths["timestamps"], dtype=np.int64) * STEP_NS
+                g.create_dataset("timestamps", data=ts)
+                _store_jpegs(g, "rgb_images_jpeg", jpegs[: lengths["rgb_images_jpeg"]], jpeg_storage)
+                g.create_dataset("right_pressure", data=raw[: lengths["right_pressure"]])
+                g.create_dataset("right_hand_landmarks", data=lm[: lengths["right_hand_landmarks"]])
+                g.create_dataset("right_wrist_pos", data=lm[: lengths["right_wrist_pos"], 0])
+                g.create_dataset("right_palm_pos", data=0.5 * (lm[: lengths["right_palm_pos"], 0]
+                                                               + lm[: lengths["right_palm_pos"], 9]))
+                g.create_dataset("camera_poses", data=np.repeat(pose[None], lengths["camera_poses"], 0))
+                if write_labels_record:
+                    rec = np.zeros(1, dtype=[("low_light", "u1"), ("hand_out_of_frame", "u1")])
+                    g.create_dataset("labels", data=rec)
+                if left_hand:
+                    m = min(lengths["right_pressure"], lengths["right_hand_landmarks"])
+                    left = raw[:m, ::-1, ::-1].transpose(0, 2, 1)  # the left glove's wiring (anti-transpose)
+                    mirror = lm[:m] * [-1, 1, 1]
+                    g.create_dataset("left_pressure", data=np.ascontiguousarray(left))
+                    g.create_dataset("left_hand_landmarks", data=mirror)
+                    g.create_dataset("left_wrist_pos", data=mirror[:, 0])
+                    g.create_dataset("left_palm_pos", data=0.5 * (mirror[:, 0] + mirror[:, 9]))
+                clip_info["world_to_cam"] = world_to_cam
+                clip_info["K"] = k_int
+                total = seq.pressure_kpa.sum(1)
+                peak = int(np.argmax(total)) if n else 0
+                action, grip = GRASP_ACTION.get(seq.grasp, ("touching", "Unknown"))
+                row = {"clip_id": key, "action": action, "grip_type": grip, "object_name": seq.kind,
+                       "object_category": "synthetic", "environment": scene.split("_")[0],
+                       "description": f"synthetic {seq.grasp} on a {seq.kind}", "peak_idx": peak,
+                       "onset_idx": max(peak - 5, 0), "post_idx": min(peak + 5, max(n - 1, 0)),
+                       "ts_start": int(ts[0]) if ts.size else t0, "ts_end": int(ts[-1]) if ts.size else t0}
+                if unlabelled_clip and (scene, j) == last:
+                    clip_info["label"] = None
+                elif timestamp_join_row and (scene, j) == ts_joined:
+                    row["clip_id"] = f"{scene}_p3_p4_merged_by_ts::demo_{j + 7:02d}"
+                    row["ts_start"], row["ts_end"] = int(ts[1]), int(ts[-2])
+                    clip_info["label"] = "timestamp"
+                    rows.append(row)
+                else:
+                    rows.append(row)
+                info["clips"][key] = clip_info
+            if empty_clip and si == 0:
+                _write_empty_clip(data.create_group(f"demo_{len(seqs):02d}"))
+                info["empty_clip"] = f"{scene}::demo_{len(seqs):02d}"
+        _write_csv(out / "data" / "final_annotations" / f"{scene}_merged.csv",
+                   [r for r in rows if r["clip_id"].startswith(scene + "::")])
+        merged = [r for r in rows if not r["clip_id"].startswith(scene + "::")]
+        if merged:
+            _write_csv(out / "data" / "final_annotations" / f"{scene}_p3_p4_merged_by_ts_merged.csv", merged)
+    return info
+
+
+def _write_empty_clip(g) -> None:
+    """A clip whose datasets hold zero frames (a clip shorter than one frame)."""
+    import h5py
+
+    g.create_dataset("timestamps", data=np.zeros(0, np.int64))
+    g.create_dataset("rgb_images_jpeg", (0,), dtype=h5py.vlen_dtype(np.uint8))
+    g.create_dataset("right_pressure", data=np.zeros((0, GRID, GRID), np.float32))
+    g.create_dataset("right_hand_landmarks", data=np.zeros((0, 21, 3)))
+    g.create_dataset("camera_poses", data=np.zeros((0, 4, 4)))
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+        w.writeheader()
+        w.writerows(rows)

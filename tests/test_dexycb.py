@@ -1,0 +1,154 @@
+"""DexYCB converter: labels against brute force on the world's meshes, PCA pose, sentinels, left hand,
+splits, bad input skipped and reported."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from converters import dexycb as dx
+from hope_data.convert import run_conversion
+from hope_data.store import open_store
+from hope_data.synth.world import make_sequence
+from hope_data.synth.writers import dexycb as writer
+
+SENTINEL = 2
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory, mano_dir):
+    seqs = [make_sequence("box", "wrap", 6, 0, mano_dir, num_cameras=2, render=False),
+            make_sequence("cylinder", "pinch", 6, 1, mano_dir, side="left", num_cameras=2, render=False)]
+    root = tmp_path_factory.mktemp("dexycb")
+    records = writer.write(root, seqs, mano_dir=mano_dir, sentinel_frames=(SENTINEL,), missing_object_model=True,
+                           no_mano_sides=True, truncated_npz=True, fewer_images=True)
+    conv = dx.DexYCBConverter(root, mano_dir)
+    tracks = {r["unit"]: list(conv.convert_unit(r["unit"])) for r in records if r["case"] == ""}
+    return seqs, root, records, conv, tracks
+
+
+def brute_contact(seq, f):
+    """HACO's rule on the world meshes: trimesh closest point, world frame, strict < 10 mm."""
+    part = seq.parts[0]
+    T = part.part_to_world[f]
+    mesh = trimesh.Trimesh(part.vertices @ T[:3, :3].T + T[:3, 3], part.faces, process=False)
+    return trimesh.proximity.closest_point(mesh, seq.hand.vertices[f])[1] < 0.01
+
+
+def test_labels_equal_brute_force_and_are_shared_by_cameras(world):
+    seqs, _, records, _, tracks = world
+    for r in records[:2]:
+        seq, ts = seqs[r["index"]], tracks[r["unit"]]
+        assert len(ts) == 2 and {t.camera for t in ts} == set(dx.SERIALS[:2])
+        for f in range(seq.num_frames):
+            if f == SENTINEL:
+                continue
+            expected = brute_contact(seq, f)
+            for t in ts:
+                np.testing.assert_array_equal(t.frames["contact"][f], expected)
+        assert any(t.frames["contact"].any() for t in ts)
+        np.testing.assert_array_equal(ts[0].frames["contact"], ts[1].frames["contact"])
+
+
+def test_sentinel_frames_have_no_mano_and_no_labels(world):
+    for ts in world[4].values():
+        for t in ts:
+            fr = t.frames
+            assert not fr["mano_valid"][SENTINEL] and not fr["contact_valid"][SENTINEL].any()
+            assert np.isnan(fr["object_distance_mm"][SENTINEL].astype(np.float32)).all()
+            others = np.arange(6) != SENTINEL
+            assert fr["mano_valid"][others].all() and fr["contact_valid"][others].all()
+            assert not fr["pressure_valid"].any()
+
+
+def test_pca_pose_expands_to_the_known_axis_angle(world, mano_dir):
+    from hope_data.mano import load_mano_arrays
+
+    seqs, root, records, _, tracks = world
+    for r in records[:2]:
+        seq, t = seqs[r["index"]], tracks[r["unit"]][1]
+        arrays = load_mano_arrays(mano_dir, seq.hand.side)
+        with np.load(root / r["unit"] / t.camera / "labels_000000.npz") as z:
+            pca = z["pose_m"][0, 3:48].astype(np.float64)
+        # independent expansion: mean + coefficients @ components (flat_hand_mean=False convention)
+        np.testing.assert_allclose(arrays.hands_mean + pca @ arrays.hands_components, seq.hand.hand_pose[0], atol=2e-5)
+        assert not np.allclose(pca, seq.hand.hand_pose[0] - arrays.hands_mean, atol=1e-3)  # really a PCA basis
+        ok = t.frames["mano_valid"]
+        np.testing.assert_allclose(t.frames["mano_hand_pose"][ok], seq.hand.hand_pose[ok], atol=2e-5)
+        # the camera-frame orientation is the camera rotation composed with the world orientation
+        R = np.asarray(seq.cameras[1].world_to_cam)[:3, :3]
+        expect = Rotation.from_matrix(R @ Rotation.from_rotvec(seq.hand.global_orient[ok]).as_matrix())
+        got = Rotation.from_rotvec(t.frames["mano_global_orient"][ok].astype(np.float64))
+        assert np.all((expect.inv() * got).magnitude() < 1e-5)
+        np.testing.assert_allclose(t.frames["mano_betas"][ok], np.broadcast_to(seq.hand.betas, (ok.sum(), 10)), atol=1e-6)
+
+
+def test_left_hand_sequence_keeps_its_side_and_its_own_model(world, mano_dir):
+    from hope_data.mano import get_layer
+    import torch
+
+    seqs, _, records, _, tracks = world
+    t = tracks[records[1]["unit"]][0]
+    assert t.side == "left" and seqs[1].hand.side == "left"
+    fr = t.frames
+    f = 0
+    layer = get_layer(mano_dir, "left")
+    as_t = lambda a: torch.as_tensor(np.asarray(a, np.float64)[None])  # noqa: E731
+    verts = layer(as_t(fr["mano_global_orient"][f]), as_t(fr["mano_hand_pose"][f]), as_t(fr["mano_betas"][f]),
+                  as_t(fr["mano_transl"][f])).vertices[0].double().numpy()
+    W = np.asarray(seqs[1].cameras[0].world_to_cam)
+    np.testing.assert_allclose(verts, seqs[1].hand.vertices[f] @ W[:3, :3].T + W[:3, 3], atol=2e-5)
+
+
+def test_track_fields_camera_and_frames(world, mano_dir):
+    seqs, root, records, _, tracks = world
+    t = tracks[records[0]["unit"]][0]
+    K = seqs[0].cameras[0].K
+    np.testing.assert_allclose(t.frames["camera_K"][0], K, rtol=1e-6)
+    np.testing.assert_array_equal(t.frames["source_frame"], np.arange(6))
+    assert t.images[0] == (root / records[0]["unit"] / t.camera / "color_000000.jpg").read_bytes()
+    d = t.frames["object_distance_mm"].astype(np.float32)
+    ok = t.frames["contact_valid"]
+    assert np.all((d[ok] >= 0) & (d[ok] <= 50.0))
+
+
+def test_official_split_rules():
+    s = dx.dexycb_split
+    assert [s("s0", 0, 3, 4), s("s0", 1, 0, 9), s("s0", 2, 0, 4), s("s0", 9, 7, 3)] == ["val", "val", "test", "train"]
+    assert [s("s1", 6, 0, 0), s("s1", 7, 0, 0), s("s1", 8, 0, 0), s("s1", 9, 0, 0)] == ["val", "test", "test", "train"]
+    assert [s("s2", 0, 6, 0), s("s2", 0, 7, 0), s("s2", 0, 5, 0)] == ["val", "test", "train"]
+    assert [s("s3", 0, 0, 15), s("s3", 0, 0, 99), s("s3", 0, 0, 35), s("s3", 0, 0, 14)] == ["val", "val", "test", "train"]
+    # counts per (subject, camera, sequence) sample, from the table in dex_ycb.py
+    counts = {}
+    for setup in dx.SETUPS:
+        c = {"train": 0, "val": 0, "test": 0}
+        for subj in range(10):
+            for cam in range(8):
+                for q in range(100):
+                    c[s(setup, subj, cam, q)] += 1
+        counts[setup] = c
+    assert counts["s0"] == {"train": 6400, "val": 320, "test": 1280}
+    assert counts["s1"] == {"train": 5600, "val": 800, "test": 1600}
+    assert counts["s2"] == {"train": 6000, "val": 1000, "test": 1000}
+    assert counts["s3"] == {"train": 6000, "val": 800, "test": 1200}
+
+
+def test_bad_sequences_are_skipped_and_reported(world, tmp_path):
+    _, root, records, conv, _ = world
+    report = run_conversion(conv, tmp_path / "store", progress=False)
+    failed = report.manifest["failed_units"] if "failed_units" in report.manifest else report.failed
+    by_case = {r["case"]: r["unit"] for r in records}
+    assert set(report.failed) == {by_case[c] for c in ("missing_object_model", "no_mano_sides", "truncated_npz",
+                                                       "fewer_images")}
+    assert "textured_simple.obj" in report.failed[by_case["missing_object_model"]]
+    assert "'mano_sides'" in report.failed[by_case["no_mano_sides"]]
+    assert "labels_000001.npz" in report.failed[by_case["truncated_npz"]]
+    assert "fewer images than annotations" in report.failed[by_case["fewer_images"]]
+    assert all("\n" not in m for m in failed.values())
+    store = open_store(tmp_path / "store")
+    assert len(store.tracks) == 4 and store.attrs["contact_rule"]["threshold_mm"] == 10.0
+    assert store.attrs["pressure_unit"] == "kPa" and store.attrs["mano_origin"] == "ground_truth"
+    json.dumps(store.attrs)

@@ -1,0 +1,161 @@
+"""Estimate importers: each format round-trips a known camera-frame pose to 1e-5."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from converters.estimates import load_estimates
+from converters.estimates.hamer import cam_crop_to_full
+from hope_data.errors import HopeError
+from hope_data.synth.writers import estimates as w
+
+K_REAL = np.array([[1400.0, 0, 941.3], [0, 1395.0, 552.7], [0, 0, 1]])
+
+
+def known_hand(side: str, n: int = 6, seed: int = 0) -> w.CameraHand:
+    rng = np.random.default_rng(seed)
+    return w.CameraHand(side=side, global_orient=rng.normal(0, 0.8, (n, 3)), hand_pose=rng.normal(0, 0.3, (n, 45)),
+                        betas=np.repeat(rng.normal(0, 0.5, (1, 10)), n, 0),
+                        transl=np.c_[rng.normal(0, 0.05, (n, 2)), rng.uniform(0.4, 0.7, n)], present=np.ones(n, bool))
+
+
+def same_rotations(a, b):
+    return np.allclose(Rotation.from_rotvec(a.reshape(-1, 3)).as_matrix(), Rotation.from_rotvec(b.reshape(-1, 3)).as_matrix(),
+                       atol=1e-5)
+
+
+def check_roundtrip(est, h, valid):
+    assert np.array_equal(est.valid, valid)
+    v = valid
+    assert same_rotations(est.global_orient[v], h.global_orient[v])
+    assert same_rotations(est.hand_pose[v], h.hand_pose[v])
+    assert np.allclose(est.betas[v], h.betas[v], atol=1e-5)
+    assert np.allclose(est.transl[v], h.transl[v], atol=1e-5)
+    assert np.all(est.global_orient[~v] == 0)
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_hope_npz_roundtrip_and_flags(tmp_path, side):
+    h = known_hand(side)
+    p = w.write_hope(tmp_path / "e.npz", h, missing=(2,), nan_frames=(4,))
+    est = load_estimates(p, "hope", side=side, num_frames=6)
+    valid = np.array([1, 1, 0, 1, 0, 1], bool)
+    check_roundtrip(est, h, valid)
+    assert any("NaN" in n and "4" in n for n in est.notes)
+    with pytest.raises(HopeError, match="'side' is"):
+        load_estimates(p, "hope", side="left" if side == "right" else "right")
+    with pytest.raises(HopeError, match="cover 6 frames, the video has 9"):
+        load_estimates(p, "hope", num_frames=9)
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+@pytest.mark.parametrize("fmt", ["hamer", "wilor"])
+def test_hamer_wilor_roundtrip(tmp_path, mano_dir, side, fmt):
+    from converters.estimates.hawor import rest_wrist
+
+    h = known_hand(side)
+    p = w.write_hamer(tmp_path / "e.npz", h, K_REAL, (1920, 1080), mano_dir, missing=(1,), other_hand=True)
+    est = load_estimates(p, fmt, side=side, num_frames=6)
+    assert est.source == fmt and est.side == side
+    f = 5000 / 256 * 1920
+    assert np.allclose(est.camera_K, [[f, 0, 960], [0, f, 540], [0, 0, 1]])
+    # left: the file holds mirrored-right matrices; independently, M R M (M = diag(-1,1,1)) is the left rotation
+    raw = np.load(p)
+    row = np.flatnonzero((raw["frame"] == 0) & (raw["is_right"] == (side == "right")))[0]
+    M = np.diag([-1.0, 1, 1]) if side == "left" else np.eye(3)
+    expect = M @ raw["global_orient"][row, 0] @ M
+    assert np.allclose(Rotation.from_rotvec(est.global_orient[0]).as_matrix(), expect, atol=1e-6)
+    # the full-image translation puts the MANO origin where the crop camera puts it:
+    # u = box_cx + tx_crop * box_size * s / 2 (tx un-mirrored for left crops)
+    s, tx, ty = raw["pred_cam"][row]
+    tx = tx if side == "right" else -tx
+    uvw = np.array([[f, 0, 960], [0, f, 540], [0, 0, 1]]) @ est.transl[0]
+    assert np.allclose(uvw[:2] / uvw[2], raw["box_center"][row] + np.array([tx, ty]) * raw["box_size"][row] * s / 2)
+    # re-expressed for the real camera, the known pose comes back
+    back = est.in_camera(K_REAL, rest_wrist(mano_dir, side, est.betas))
+    check_roundtrip(back, h, np.array([1, 0, 1, 1, 1, 1], bool))
+
+
+def test_hamer_cam_t_and_sides_checked(tmp_path, mano_dir):
+    h = known_hand("left")
+    p = w.write_hamer(tmp_path / "a.npz", h, K_REAL, (1920, 1080), mano_dir, presaved_flip=True)
+    est = load_estimates(p, "hamer", side="left", num_frames=6)
+    assert any("already un-mirrored" in n for n in est.notes)
+    d = dict(np.load(p))
+    d["cam_t"] = d["cam_t"] + 0.1
+    np.savez(tmp_path / "b.npz", **d)
+    with pytest.raises(HopeError, match="'cam_t' row [0-9]+ disagrees"):
+        load_estimates(tmp_path / "b.npz", "hamer", side="left")
+    p2 = w.write_hamer(tmp_path / "c.npz", h, K_REAL, (1920, 1080), mano_dir, other_hand=True)
+    with pytest.raises(HopeError, match="both hands"):
+        load_estimates(p2, "hamer")
+    with pytest.raises(HopeError, match="reaches frame 5, the video has 4"):
+        load_estimates(p2, "hamer", side="left", num_frames=4)
+    d = dict(np.load(p2))
+    d["hand_pose"] = d["hand_pose"] * 1.1
+    np.savez(tmp_path / "d.npz", **d)
+    with pytest.raises(HopeError, match="not rotations"):
+        load_estimates(tmp_path / "d.npz", "hamer", side="left")
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_hawor_world_result_to_camera(tmp_path, mano_dir, side):
+    """Posing MANO in the SLAM world and moving vertices by the inverse camera pose equals posing in camera."""
+    from converters.estimates.hawor import rest_wrist
+    from hope_data.mano import get_layer
+
+    h = known_hand(side, n=8)
+    folder = w.write_hawor(tmp_path / "v", h, K_REAL, (1920, 1080), mano_dir, missing=(3,), nan_frames=(6,))
+    est = load_estimates(folder, "hawor", side=side, num_frames=8, mano_dir=mano_dir)
+    valid = np.array([1, 1, 1, 0, 1, 1, 0, 1], bool)
+    assert np.array_equal(est.valid, valid)
+    # independent route: world-space vertices from the file, moved with the SLAM trajectory
+    from converters.estimates.hawor import load_joblib_with_tensors
+
+    trans, rot, pose, betas, _ = load_joblib_with_tensors(folder / "world_space_res.pth")
+    hi = 0 if side == "left" else 1
+    slam = np.load(next((folder / "SLAM").glob("*.npz")))
+    Rc2w = Rotation.from_quat(slam["traj"][:, 3:]).as_matrix()
+    tc2w = slam["traj"][:, :3] * slam["scale"]
+    layer = get_layer(mano_dir, side)
+    v = np.flatnonzero(valid)
+    with torch.no_grad():
+        vw = layer(rot[hi][v].double(), pose[hi][v].double(), betas[hi][v].double(), trans[hi][v].double()).vertices.numpy()
+        vc = layer(*(torch.tensor(getattr(est, k)[v]) for k in ("global_orient", "hand_pose", "betas", "transl"))).vertices.numpy()
+    expect = np.einsum("nji,nvj->nvi", Rc2w[v], vw - tc2w[v][:, None])
+    assert np.abs(vc - expect).max() < 1e-5
+    # and the known camera-frame pose comes back once re-expressed for the real camera
+    back = est.in_camera(K_REAL, rest_wrist(mano_dir, side, est.betas))
+    assert np.allclose(back.transl[v], h.transl[v], atol=1e-5)
+    assert same_rotations(back.global_orient[v], h.global_orient[v])
+    # without the SLAM file the camera-space chunks give the same pose on observed frames
+    for f in (folder / "SLAM").glob("*.npz"):
+        f.unlink()
+    chunks = load_estimates(folder, "hawor", side=side, num_frames=8).in_camera(K_REAL, rest_wrist(mano_dir, side, h.betas))
+    ok = valid & chunks.valid
+    assert np.allclose(chunks.transl[ok], h.transl[ok], atol=1e-5)
+    with pytest.raises(HopeError, match="the video has 9"):
+        load_estimates(folder, "hawor", side=side, num_frames=9)
+
+
+def test_hawor_refuses_foreign_classes(tmp_path):
+    import joblib
+
+    class Sneaky:
+        def __reduce__(self):
+            return (print, ("pwned",))
+
+    (tmp_path / "SLAM").mkdir()
+    np.savez(tmp_path / "SLAM" / "hawor_slam_w_scale_0_1.npz", traj=np.zeros((2, 7)), scale=1.0)
+    joblib.dump([Sneaky()], tmp_path / "world_space_res.pth")
+    with pytest.raises(HopeError, match="builtins.print"):
+        load_estimates(tmp_path, "hawor", side="right")
+
+
+def test_crop_to_full_matches_formula():
+    cam = cam_crop_to_full(np.array([[0.8, 0.1, -0.05]]), np.array([[1200.0, 400.0]]), np.array([300.0]),
+                           np.array([[1920.0, 1080.0]]), np.array([37500.0]))[0]
+    bs = 300 * 0.8
+    assert np.allclose(cam, [0.1 + 2 * 240 / bs, -0.05 + 2 * -140 / bs, 2 * 37500 / bs])

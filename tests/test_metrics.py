@@ -1,0 +1,106 @@
+"""Each metric against small examples computed by hand (values in the comments)."""
+import math
+
+import numpy as np
+import pytest
+
+from hope_model.metrics import ContactPressureMetrics, PadMapIoU, haco_sample_prf, precision_recall_f1
+
+
+def _example():
+    # 4 frames x 4 vertices. Frame 3 has no contact label at all, so no metric may see it.
+    gt = np.array([[1, 1, 0, 0], [0, 0, 0, 0], [1, 0, 0, 0], [1, 1, 1, 1]], bool)
+    prob = np.array([[0.9, 0.2, 0.7, 0.1], [0.1, 0.1, 0.1, 0.1], [0.4, 0.3, 0.2, 0.1], [0.9] * 4])
+    cvalid = np.ones((4, 4), bool)
+    cvalid[3] = False
+    return gt, prob, cvalid
+
+
+def test_contact_scores_hand_computed():
+    gt, prob, cvalid = _example()
+    m = ContactPressureMetrics()
+    zeros = np.zeros((4, 4))
+    m.update(prob, zeros, gt, cvalid, zeros, np.zeros((4, 4), bool))
+    r = m.compute()
+    # vertices: tp = 1 (f0 v0), fp = 1 (f0 v2), fn = 2 (f0 v1, f2 v0)
+    assert r["vertex_precision"] == pytest.approx(0.5)
+    assert r["vertex_recall"] == pytest.approx(1 / 3)
+    assert r["vertex_f1"] == pytest.approx(0.4)
+    # frames: f0 tp, f1 tn, f2 fn
+    assert (r["frame_precision"], r["frame_recall"]) == (1.0, 0.5)
+    assert r["frame_f1"] == pytest.approx(2 / 3)
+    # HACO per sample: f0 (0.5, 0.5, 0.5); f1 undefined -> (0, 0, 0); f2 (0 [undef], 0, 0)
+    assert r["contact_samples"] == 3
+    for key in ("haco_precision", "haco_recall", "haco_f1"):
+        assert r[key] == pytest.approx(0.5 / 3)
+
+
+def test_threshold_is_inclusive_and_masks_apply():
+    m = ContactPressureMetrics(threshold=0.5)
+    gt = np.array([[1, 0]], bool)
+    m.update(np.array([[0.5, 0.9]]), np.zeros((1, 2)), gt, np.array([[True, False]]), np.zeros((1, 2)), np.zeros((1, 2), bool))
+    r = m.compute()
+    assert (r["vertex_precision"], r["vertex_recall"], r["haco_f1"]) == (1.0, 1.0, 1.0)
+
+
+def test_all_positive_and_empty_edge_cases():
+    ones = np.ones((3, 5), bool)
+    m = ContactPressureMetrics()
+    m.update(np.ones((3, 5)), np.zeros((3, 5)), ones, ones, np.zeros((3, 5)), ~ones)
+    r = m.compute()
+    for k in ("frame", "vertex", "haco"):
+        assert (r[f"{k}_precision"], r[f"{k}_recall"], r[f"{k}_f1"]) == (1.0, 1.0, 1.0)
+    assert r["pressure_vertices_all"] == 0 and r["mae_all"] == 0.0  # no pressure label: 0, count 0
+
+    empty = ContactPressureMetrics()
+    empty.update(np.ones((2, 5)), np.ones((2, 5)), ones[:2], ~ones[:2], np.zeros((2, 5)), ~ones[:2])
+    r = empty.compute()
+    assert r["contact_samples"] == 0
+    assert all(r[k] == 0.0 for k in r if k.endswith(("precision", "recall", "f1")))
+    # HACO's rule for one sample without any GT contact and nothing predicted: all three count 0
+    assert haco_sample_prf(np.zeros((1, 4), bool), np.zeros((1, 4), bool), np.ones((1, 4), bool)).tolist() == [[0, 0, 0]]
+    assert precision_recall_f1(0, 0, 0) == {"precision": 0.0, "recall": 0.0, "f1": 0.0}
+
+
+def test_pressure_errors_split_by_contact():
+    gt_p = np.array([[2.0, 1.0, 0.0, 7.0]])
+    pred_p = np.array([[1.0, 1.0, 0.5, 0.0]])
+    contact = np.array([[1, 1, 0, 1]], bool)
+    pvalid = np.array([[1, 1, 1, 0]], bool)  # vertex 3 has no pressure label: its error of 7 must not count
+    m = ContactPressureMetrics()
+    m.update(np.zeros((1, 4)), pred_p, contact, pvalid, gt_p, pvalid)
+    r = m.compute()
+    assert r["mae_all"] == pytest.approx(0.5)  # |-1| + 0 + 0.5 over 3
+    assert r["rmse_all"] == pytest.approx(math.sqrt(1.25 / 3))
+    assert (r["mae_contact"], r["rmse_contact"]) == (pytest.approx(0.5), pytest.approx(math.sqrt(0.5)))
+    assert (r["mae_non_contact"], r["rmse_non_contact"]) == (pytest.approx(0.5), pytest.approx(0.5))
+    assert (r["pressure_vertices_contact"], r["pressure_vertices_non_contact"]) == (2, 1)
+
+
+def test_streaming_equals_one_shot():
+    rng = np.random.default_rng(0)
+    args = [rng.random((6, 9)), rng.random((6, 9)), rng.random((6, 9)) > 0.6, rng.random((6, 9)) > 0.2,
+            rng.random((6, 9)), rng.random((6, 9)) > 0.3]
+    whole, parts = ContactPressureMetrics(), ContactPressureMetrics()
+    whole.update(*args)
+    parts.update(*[a[:2] for a in args])
+    parts.update(*[a[2:] for a in args])
+    assert whole.compute() == pytest.approx(parts.compute())
+
+
+def test_pad_iou_pooled_not_averaged():
+    m = PadMapIoU()
+    # map 1: pred > 1 at (0,1),(1,0); gt > 1 at (0,0),(0,1) (1.0 is not > 1): inter 1, union 3
+    m.update(np.array([[0.0, 2.0], [3.0, 0.5]]), np.array([[1.5, 2.0], [0.0, 1.0]]))
+    r = m.compute()
+    assert r["pad_contact_iou"] == pytest.approx(1 / 3)
+    assert r["pad_volumetric_iou"] == pytest.approx(2.5 / 7.5)  # sum min / sum max
+    # map 2 identical maps: pooled -> (1+1)/(3+1) and (2.5+5)/(7.5+5), not the mean of per-map IoUs
+    m.update(np.array([[5.0, 0.0], [0.0, 0.0]]), np.array([[5.0, 0.0], [0.0, 0.0]]))
+    r = m.compute()
+    assert r["pad_contact_iou"] == pytest.approx(0.5)
+    assert r["pad_volumetric_iou"] == pytest.approx(0.6)
+    assert r["pad_maps"] == 2
+    empty = PadMapIoU()
+    empty.update(np.zeros((2, 3, 3)), np.zeros((2, 3, 3)))
+    assert empty.compute() == {"pad_contact_iou": 0.0, "pad_volumetric_iou": 0.0, "pad_maps": 2}

@@ -1,0 +1,250 @@
+"""PVDB lifting: per-vertex kPa checked against PV's own image-space route (OpenCV homography + remap)."""
+from __future__ import annotations
+
+import json
+import pickle
+
+import cv2
+import numpy as np
+import pytest
+
+from converters import pvdb
+from hope_data.errors import HopeError
+from hope_data.store import open_store
+from hope_data.synth.writers import estimates as est_writer
+from hope_data.synth.writers import pvdb as writer
+from test_synth_writer_pvdb import pad_sequence, rect_map
+
+
+def opencv_reference(verts_cam, cal, kpa):
+    """PV's route: foot of each vertex on the pad plane -> image (K, no distortion) -> H^-1 -> remap."""
+    mv = np.array(cal["ModelViewMatrix"])
+    R, t = mv[:3, :3], mv[:3, 3] / 1000
+    K = np.array([[cal["fx"], 0, cal["cx"]], [0, cal["fy"], cal["cy"]], [0, 0, 1]])
+    corners3 = np.float32([[0.149, -0.001, 0.251], [0.014, -0.001, 0.251], [0.014, -0.001, 0.016], [0.149, -0.001, 0.016]])
+    corners2 = np.float32([[185, 0], [185, 105], [0, 105], [0, 0]])
+    img, _ = cv2.projectPoints(corners3, cv2.Rodrigues(R)[0], t, K, np.array([]))
+    H, _ = cv2.findHomography(corners2, img[:, 0, :])
+    n = R @ np.array([0, 1.0, 0])
+    p0 = R @ np.array([0, -0.001, 0]) + t
+    foot = verts_cam - ((verts_cam - p0) @ n)[:, None] * n
+    height = np.abs((verts_cam - p0) @ n)
+    uv = foot @ K.T
+    uv = uv[:, :2] / uv[:, 2:]
+    sens = cv2.perspectiveTransform(uv[None].astype(np.float64), np.linalg.inv(H))[0]  # (col, row)
+    val = cv2.remap(kpa.astype(np.float32), sens[:, 0:1].astype(np.float32), sens[:, 1:2].astype(np.float32),
+                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)[:, 0]
+    return val, sens, height
+
+
+def read_kpa(seq_dir, t):
+    with open(seq_dir / "force" / f"{t:05d}.pkl", "rb") as f:
+        return pickle.load(f) / 2.7125  # our own fixture file
+
+
+@pytest.fixture(scope="module")
+def converted(tmp_path_factory, mano_dir):
+    raw = tmp_path_factory.mktemp("pvdb")
+    seqs = [pad_sequence(mano_dir, frames=3, pressure=rect_map(3, (35, 70), (70, 115), 12.0), seq_id="flat"),
+            pad_sequence(mano_dir, side="left", frames=3, tilt_deg=12.0, lift_m=0.002, seq_id="tilt")]
+    records = writer.write(raw, seqs, split="test", missing_metadata=True, wrong_shape_force=True,
+                           no_side_name=True, retake=True, excluded_sequence=True)
+    estimates = raw / "estimates"
+    names = [r["name"] for r in records]
+    est_writer.write(estimates, [seqs[r["index"]] for r in records], fmt="hope", mano_dir=mano_dir, names=names,
+                     missing_frames=(1,))
+    out = raw / "store"
+    conv = pvdb.PVDBConverter(raw, {"estimates": str(estimates), "estimates_format": "hope", "mano_dir": str(mano_dir)})
+    from hope_data.convert import run_conversion
+
+    report = run_conversion(conv, out, progress=False)
+    return raw, seqs, records, out, report, conv
+
+
+def test_counts_to_kpa():
+    assert np.isclose(pvdb.counts_to_kpa(2.7125), 1.0)
+    assert np.isclose(pvdb.counts_to_kpa(1736.0), 640.0)  # 1 N over one 1.25 mm sensel
+
+
+def test_units_split_and_reports(converted):
+    raw, seqs, records, out, report, conv = converted
+    assert any("calibration" in u for u in conv.excluded) and not any("calibration" in u for u in conv.units())
+    failed = report.failed
+    assert any("metadata.json missing" in v for k, v in failed.items() if k.endswith("_nometa"))
+    assert any("(185, 105)" in v and "00001.pkl" in v for k, v in failed.items() if k.endswith("_badforce"))
+    assert any("no single hand side" in v for k, v in failed.items() if "noside" in k)
+    store = open_store(out)
+    assert not any("nometa" in t.sequence or "badforce" in t.sequence for t in store.tracks)  # nothing half-published
+    assert {t.split for t in store.tracks} == {"test"}
+    assert any(t.sequence.endswith("_retake") for t in store.tracks)
+    assert len(store.tracks) == 3 * 4  # flat, tilt, retake x 4 cameras
+    assert store.attrs["contact_rule"] == {"kind": "force", "threshold": 1.0, "unit": "kPa"}
+    assert store.attrs["pressure_unit"] == "kPa" and store.attrs["mano_origin"] == "hope"
+
+
+def test_flat_hand_values_match_pv_route(converted, mano_dir):
+    raw, seqs, records, out, report, conv = converted
+    store = open_store(out)
+    layer, palmar, faces, arrays = pvdb.mano_for(str(mano_dir), "right")
+    seq = seqs[0]
+    seq_dir = raw / "data" / records[0]["unit"]
+    meta = json.loads((seq_dir / "metadata.json").read_text())
+    checked = 0
+    for info in store.tracks:
+        if not info.sequence.endswith(records[0]["name"]):
+            continue
+        c = info.camera
+        fr = store.track_frames(info.index)
+        cam = seq.cameras[int(c)]
+        assert not fr["mano_valid"][1] and not fr["pressure_valid"][1].any() and not fr["contact_valid"][1].any()
+        for t in (0, 2):
+            verts_cam = seq.hand.vertices[t] @ cam.world_to_cam[:3, :3].T + cam.world_to_cam[:3, 3]
+            ref, sens, height = opencv_reference(verts_cam, meta["camera_calibrations"][c], read_kpa(seq_dir, t))
+            on = (sens[:, 0] >= 0) & (sens[:, 0] <= 185) & (sens[:, 1] >= 0) & (sens[:, 1] <= 105)
+            expect_valid = np.zeros(778, bool)
+            expect_valid[palmar] = on[palmar]
+            assert np.array_equal(fr["pressure_valid"][t], expect_valid)
+            v = fr["pressure_valid"][t]
+            assert np.allclose(fr["pressure"][t][v], ref[v], atol=2e-3)
+            # the known region (synthetic rows 35-69, cols 70-114 = PV rows 34.0-67.1, cols 68.9-112.2):
+            # 12 kPa well inside it, 0 well outside
+            deep = v & (sens[:, 1] > 35) & (sens[:, 1] < 66) & (sens[:, 0] > 70) & (sens[:, 0] < 111)
+            far = v & ((sens[:, 1] < 33) | (sens[:, 1] > 69) | (sens[:, 0] < 67.5) | (sens[:, 0] > 114))
+            assert deep.sum() > 20 and far.sum() > 20
+            assert np.allclose(fr["pressure"][t][deep], 12.0, atol=1e-3) and np.all(fr["pressure"][t][far] == 0)
+            assert np.array_equal(fr["contact"][t], v & (fr["pressure"][t] > 1.0))
+            checked += 1
+    assert checked == 8
+
+
+def test_tilted_left_hand_and_max_height(converted, mano_dir, tmp_path):
+    raw, seqs, records, out, report, conv = converted
+    seq = seqs[1]
+    rec = records[1]
+    seq_dir = raw / "data" / rec["unit"]
+    meta = json.loads((seq_dir / "metadata.json").read_text())
+    conv_h = pvdb.PVDBConverter(raw, {"estimates": str(raw / "estimates"), "estimates_format": "hope",
+                                      "mano_dir": str(mano_dir), "max_height_mm": 8.0})
+    tracks = list(conv_h.convert_unit(rec["unit"]))
+    assert [t.side for t in tracks] == ["left"] * 4
+    _, palmar, _, _ = pvdb.mano_for(str(mano_dir), "left")
+    for tr in tracks:
+        cam = seq.cameras[int(tr.camera)]
+        verts_cam = seq.hand.vertices[0] @ cam.world_to_cam[:3, :3].T + cam.world_to_cam[:3, 3]
+        ref, sens, height = opencv_reference(verts_cam, meta["camera_calibrations"][tr.camera], read_kpa(seq_dir, 0))
+        on = (sens[:, 0] >= 0) & (sens[:, 0] <= 185) & (sens[:, 1] >= 0) & (sens[:, 1] <= 105) & (height <= 0.008)
+        expect = np.zeros(778, bool)
+        expect[palmar] = on[palmar]
+        got = tr.frames["pressure_valid"][0]
+        assert np.array_equal(got, expect)
+        assert 0 < got.sum() < len(palmar)  # the tilt lifts part of the palm above 8 mm
+        assert np.allclose(tr.frames["pressure"][0][got], ref[got], atol=2e-3)
+
+
+def test_backprojection_reproduces_contact_region(converted, mano_dir):
+    raw, seqs, records, out, report, conv = converted
+    seq = pad_sequence(mano_dir, frames=1, seq_id="bp")  # smooth 20 kPa blob under the palm
+    layer, palmar, faces, arrays = pvdb.mano_for(str(mano_dir), "right")
+    kpa = writer.resample_to_pv_grid(seq.pad_pressure_kpa)[0]
+    cam = seq.cameras[0]
+    mv = writer.model_view_mm(cam.world_to_cam, writer.pv_world_from_synth(seq))
+    pc = pvdb.PadCamera.from_extrinsics(writer.camera_intrinsics_out(cam), mv[:3, :3], mv[:3, 3] / 1000)
+    verts = seq.hand.vertices[0] @ cam.world_to_cam[:3, :3].T + cam.world_to_cam[:3, 3]
+    p, pv = pvdb.lift_pressure(verts[None], pc, pvdb.pad_maps_padded(kpa[None]), palmar, np.ones(1, bool))
+    back = pvdb.backproject_to_pad(verts, p[0], faces, pc, pv[0])
+    gt_c, bp_c = kpa > 1.0, back > 1.0
+    iou = (gt_c & bp_c).sum() / (gt_c | bp_c).sum()
+    assert iou >= 0.85, iou
+    terms = pvdb.pad_iou_terms(back, kpa)
+    assert terms["contact_intersection"] == (gt_c & bp_c).sum()
+    assert 0.8 < terms["volume_min"] / terms["volume_max"] <= 1.0
+    # splatting a constant reproduces the constant wherever the palmar surface covers the pad
+    const = pvdb.backproject_to_pad(verts, np.full(778, 5.0), faces, pc, pv[0])
+    assert np.allclose(const[const > 0], 5.0)
+
+
+def test_pad_coords_of_known_sensels():
+    R = cv2.Rodrigues(np.array([0.9, 0.2, -0.3]))[0]
+    t = np.array([0.05, -0.02, 0.7])
+    cam = pvdb.PadCamera.from_extrinsics(np.eye(3), R, t)
+    r, c = np.array([0, 105, 30.5, 77.25]), np.array([0, 185, 100.0, 3.5])
+    world = np.stack([0.149 - 0.135 * r / 105, np.full(4, -0.001 + 0.004), 0.016 + 0.235 * c / 185], 1)
+    got = cam.pad_coords(world @ R.T + t)
+    assert np.allclose(got[:, :2], np.stack([r, c], 1)) and np.allclose(np.abs(got[:, 2]), 0.004)
+    # bilinear with index = coordinate, zero border beyond the last sensel
+    m = np.arange(105 * 185, dtype=np.float32).reshape(1, 105, 185)
+    pad = pvdb.pad_maps_padded(m)
+    rows, cols = np.array([[10.25, 104.5, -0.5, 3.0]]), np.array([[20.5, 7.0, 4.0, 184.5]])
+    got = pvdb.sample_bilinear(pad, rows, cols)[0]
+    assert np.isclose(got[0], m[0, 10, 20] * 0.375 + m[0, 10, 21] * 0.375 + m[0, 11, 20] * 0.125 + m[0, 11, 21] * 0.125)
+    assert np.isclose(got[1], 0.5 * m[0, 104, 7]) and np.isclose(got[2], 0.5 * m[0, 0, 4])
+    assert np.isclose(got[3], 0.5 * m[0, 3, 184])
+
+
+def test_force_pickle_with_other_class_is_refused(tmp_path):
+    p = tmp_path / "00000.pkl"
+    with open(p, "wb") as f:
+        pickle.dump({"force": np.zeros((105, 185), np.float32)}, f)
+    with pytest.raises(HopeError, match="dict"):
+        pvdb.read_force(p)
+
+    class Sneaky:
+        def __reduce__(self):
+            return (print, ("pwned",))
+
+    with open(p, "wb") as f:
+        pickle.dump(Sneaky(), f)
+    with pytest.raises(HopeError, match="builtins.print"):
+        pvdb.read_force(p)
+
+
+def test_sequence_side_rules():
+    assert pvdb.sequence_side("press_index_right") == "right"
+    assert pvdb.sequence_side("press_index_left_retake") == "left"
+    assert pvdb.sequence_side("type_ipad_5x_both") == "left" and pvdb.sequence_side("type_ipad_5x_both(2)") == "right"
+    assert pvdb.sequence_side("type_sentence_5x_both") is None and pvdb.sequence_side("pinch_noside") is None
+
+
+def test_estimates_of_wrong_length_fail_the_sequence(converted, mano_dir, tmp_path):
+    raw, seqs, records, out, report, conv = converted
+    est = tmp_path / "est"
+    est_writer.write(est, [seqs[0]], fmt="hope", mano_dir=mano_dir, names=[records[0]["name"]], extra_frames=4)
+    c = pvdb.PVDBConverter(raw, {"estimates": str(est), "estimates_format": "hope", "mano_dir": str(mano_dir)})
+    with pytest.raises(HopeError, match="cover 7 frames, the video has 3"):
+        list(c.convert_unit(records[0]["unit"]))
+
+
+@pytest.mark.parametrize("fmt", ["hamer", "hawor"])
+def test_reconstructor_formats_give_the_same_labels(converted, mano_dir, tmp_path, fmt):
+    raw, seqs, records, out, report, conv = converted
+    est = tmp_path / "est"
+    est_writer.write(est, [seqs[1]], fmt=fmt, mano_dir=mano_dir, names=[records[1]["name"]])
+    c = pvdb.PVDBConverter(raw, {"estimates": str(est), "estimates_format": fmt, "mano_dir": str(mano_dir)})
+    got = list(c.convert_unit(records[1]["unit"]))
+    ref = list(conv.convert_unit(records[1]["unit"]))
+    for g, r in zip(got, ref):
+        both = g.frames["mano_valid"] & r.frames["mano_valid"]
+        assert both.sum() == 2  # the reference estimates lack frame 1
+        assert np.array_equal(g.frames["pressure_valid"][both], r.frames["pressure_valid"][both])
+        assert np.allclose(g.frames["pressure"][both], r.frames["pressure"][both], atol=1e-3)
+        assert np.allclose(g.frames["mano_transl"][both], r.frames["mano_transl"][both], atol=1e-5)
+
+
+def test_attach_mano_adds_estimates_and_checksums(converted, mano_dir, tmp_path):
+    import shutil
+
+    from converters.attach import attach_mano
+    from hope_data.store import file_checksums
+
+    raw, seqs, records, out, report, conv = converted
+    store_dir = tmp_path / "store"
+    shutil.copytree(out, store_dir)
+    manifest = attach_mano(store_dir, raw / "estimates", "hope", "copy", mano_dir=mano_dir)
+    store = open_store(store_dir)
+    g = store.group["estimates/copy"]
+    assert np.array_equal(g["mano_valid"][:], store.read("mano_valid"))
+    assert np.allclose(g["mano_transl"][:], store.read("mano_transl"))
+    assert manifest["estimates"]["copy"]["format"] == "hope"
+    assert manifest["files"] == file_checksums(store_dir, "frames.zarr") | {"README.md": manifest["files"]["README.md"]}
+    with pytest.raises(HopeError, match="exists"):
+        attach_mano(store_dir, raw / "estimates", "hope", "copy", mano_dir=mano_dir)

@@ -1,0 +1,67 @@
+"""The ARCTIC fixture writer produces the released layout with the real conventions."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from converters.arctic import load_pickled_npy
+from hope_data.synth.world import make_sequence
+from hope_data.synth.writers import arctic as writer
+
+N, IOI = 5, 4
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory, mano_dir):
+    seq = make_sequence("articulated_box", "fingertip_press", N, 7, mano_dir, num_cameras=2,
+                        camera_style="ego+orbit", render=False)
+    root = tmp_path_factory.mktemp("arctic_w")
+    return seq, root / "arctic_data" / "data", writer.write(root, [seq], mano_dir=mano_dir, ioi_offset=IOI,
+                                                            shape_per_frame=True)
+
+
+def test_raw_seqs_hold_the_real_keys_and_units(written, mano_dir):
+    from hope_data.mano import load_mano_arrays
+
+    seq, data, records = written
+    sid, name = records[0]["unit"].split("/")
+    mano = load_pickled_npy(data / "raw_seqs" / sid / f"{name}.mano.npy")
+    for side in ("right", "left"):
+        d = mano[side]
+        assert {k: d[k].shape for k in d} == {"rot": (N, 3), "pose": (N, 45), "trans": (N, 3), "shape": (N, 10),
+                                               "fitting_err": (N,)}
+    mean = load_mano_arrays(mano_dir, seq.hand.side).hands_mean
+    np.testing.assert_allclose(mano[seq.hand.side]["pose"] + mean, seq.hand.hand_pose)  # mean-relative
+    np.testing.assert_allclose(mano[seq.hand.side]["trans"], seq.hand.transl)  # metres
+    obj = np.load(data / "raw_seqs" / sid / f"{name}.object.npy", allow_pickle=False)
+    assert obj.shape == (N, 7)
+    np.testing.assert_allclose(obj[:, 4:7], seq.parts[0].part_to_world[:, :3, 3] * 1000)  # millimetres
+    np.testing.assert_allclose(obj[:, 0], seq.articulation)
+    ego = load_pickled_npy(data / "raw_seqs" / sid / f"{name}.egocam.dist.npy")
+    assert ego["R_k_cam_np"].shape == (N, 3, 3) and ego["T_k_cam_np"].shape == (N, 3, 1)
+
+
+def test_meta_templates_images_and_splits(written):
+    seq, data, records = written
+    sid, name = records[0]["unit"].split("/")
+    misc = json.loads((data / "meta" / "misc.json").read_text())[sid]
+    assert misc["ioi_offset"] == IOI != 0
+    assert np.shape(misc["world2cam"]) == (8, 4, 4) and np.shape(misc["intris_mat"]) == (8, 3, 3)
+    assert len(misc["image_size"]) == 9
+    np.testing.assert_allclose(misc["world2cam"][0], seq.cameras[1].world_to_cam)
+    tdir = data / "meta" / "object_vtemplates" / name.split("_")[0]
+    mesh = trimesh.load(tdir / "mesh.obj", process=False, force="mesh")
+    parts = np.asarray(json.loads((tdir / "parts.json").read_text()))
+    assert parts.shape == (len(mesh.vertices),) and set(parts) == {0, 1}
+    names = [p.name for p in seq.parts]
+    np.testing.assert_allclose(mesh.vertices[parts == 0] / 1000, seq.parts[names.index("top")].vertices, atol=1e-6)
+    np.testing.assert_allclose(mesh.vertices[parts == 1] / 1000, seq.parts[names.index("bottom")].vertices, atol=1e-6)
+    for view in ("0", "1"):
+        numbers = sorted(int(p.stem) for p in (data / "images" / sid / name / view).glob("*.jpg"))
+        assert numbers == list(range(IOI - 2, N + IOI))  # two images before the first annotation row
+    for protocol in ("p1", "p2"):
+        lists = json.loads((data / "splits_json" / f"protocol_{protocol}.json").read_text())
+        assert lists["train"] == [records[0]["unit"]] and lists["val"] == [] and lists["test"] == []

@@ -1,0 +1,132 @@
+"""The OpenTouch fixture writer: real names, shapes, dtypes and polarity; taxel readings from the truth."""
+from __future__ import annotations
+
+import csv
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from hope_data.synth.writers import opentouch as writer
+from hope_data.synth.writers.opentouch import press_sequence as toy_sequence
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory, mano_dir):
+    seqs = [toy_sequence(mano_dir, frames=10, seed=i, seq_id=f"s{i}") for i in range(4)]
+    out = tmp_path_factory.mktemp("ot_raw")
+    info = writer.write(out, seqs, mano_dir=mano_dir, left_hand=True, truncated_jpeg=True, empty_clip=True)
+    return out, seqs, info
+
+
+def test_hdf5_names_shapes_dtypes(written):
+    out, seqs, info = written
+    with h5py.File(out / "data" / "fablab_ml_p1.hdf5") as f:
+        assert sorted(f.keys()) == ["calibration", "data", "transform_slam_to_rgb"]
+        rgb = f["calibration/rgb"]
+        assert rgb["focal_length"].shape == () and rgb["focal_length"].dtype == np.float64
+        assert rgb["principal_point"].dtype == np.int64 and rgb["principal_point"].shape == (2,)
+        assert rgb["image_size"][()].tolist() == [160, 120]
+        assert rgb["T_device_camera"].shape == (4, 4)
+        g = f["data/demo_00"]
+        assert g["right_pressure"].dtype == np.float32 and g["right_pressure"].shape == (10, 16, 16)
+        assert g["right_hand_landmarks"].dtype == np.float64 and g["right_hand_landmarks"].shape == (10, 21, 3)
+        assert g["timestamps"].dtype == np.int64
+        assert np.all(np.diff(g["timestamps"][()]) == writer.STEP_NS)
+        assert g["camera_poses"].shape == (10, 4, 4)
+        assert g["labels"].dtype.names == ("low_light", "hand_out_of_frame")
+        assert g["rgb_images_jpeg"].dtype == object and g["rgb_images_jpeg"].shape == (11,)  # one longer
+        assert bytes(g["rgb_images_jpeg"][0][:2]) == b"\xff\xd8"
+        raw = g["right_pressure"][()]
+        assert np.all(raw == np.round(raw)) and raw.min() >= 0 and raw.max() <= 3072
+        assert np.all(raw[:, ~writer.valid_cells().reshape(16, 16)] == 0)  # erased cells read 0
+        # left glove: the same readings through the anti-transposed wiring
+        left = g["left_pressure"][()]
+        assert np.array_equal(left[:, 3, 7], raw[:, 15 - 7, 15 - 3])
+        assert sorted(f["data"].keys()) == ["demo_00", "demo_01", "demo_02"]  # demo_02: the empty clip
+        assert f["data/demo_02/right_pressure"].shape == (0, 16, 16)
+    with h5py.File(out / "data" / "office_ml_p1.hdf5") as f:
+        assert sorted(f["data"].keys()) == ["demo_000", "demo_001"]
+
+
+def test_opaque_jpeg_storage_reads_back(tmp_path, mano_dir):
+    from converters.opentouch import jpeg_bytes
+
+    seq = toy_sequence(mano_dir, frames=4)
+    writer.write(tmp_path, [seq], mano_dir=mano_dir, jpeg_storage="opaque", scenes=("fablab_ml_p1",))
+    with h5py.File(tmp_path / "data" / "fablab_ml_p1.hdf5") as f:
+        ds = f["data/demo_00/rgb_images_jpeg"]
+        assert ds.dtype.kind == "V"
+        first = ds[0]
+        assert isinstance(first, np.void)
+        data = jpeg_bytes(first, "x")
+    import cv2
+
+    assert cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR).shape == (120, 160, 3)
+
+
+def test_layout_schema_and_mesh(written, mano_dir):
+    from hope_data.geometry import PointMeshDistance, palmar_vertex_mask
+    from hope_data.mano import load_mano_arrays
+
+    out, _, info = written
+    doc = json.loads(info["layout"].read_text())
+    assert len(doc["positions"]) == 256 and len(doc["erasedNodes"]) == 92 and len(set(doc["erasedNodes"])) == 87
+    valid = [k for k in doc["positions"] if k not in set(doc["erasedNodes"])]
+    assert len(valid) == 169 and all(doc["positions"][k]["mano_vid"] for k in valid)
+    assert all(not doc["positions"][k]["mano_vid"] for k in doc["erasedNodes"])
+    sub = np.array([[float(x) for x in line.split()[1:]] for line in info["subdiv_mesh"].read_text().splitlines()
+                    if line.startswith("v ")])
+    arrays = load_mano_arrays(mano_dir, "right")
+    dist = PointMeshDistance(arrays.v_template, arrays.faces).query(sub)[0]
+    assert dist.max() < 1e-7  # on the template surface
+    # a different order: the template's own vertices are present, but not at their MANO ids
+    nearest = np.linalg.norm(sub[:, None] - arrays.v_template[None, :50], axis=2).argmin(0)
+    assert not np.array_equal(nearest, np.arange(50))
+    # every listed vertex is on the palmar side (all of its weight on palmar template vertices)
+    palmar = palmar_vertex_mask(arrays.v_template, arrays.faces)
+    listed = np.unique(np.concatenate([doc["positions"][k]["mano_vid"] for k in valid]))
+    assert np.all((palmar[info["sub_src"][listed]] * info["sub_bary"][listed]).sum(1) > 0.99)
+
+
+def test_taxel_readings_from_truth_brute_force(written):
+    """raw = rest * (1 - clip(mean over listed subdivided vertices / p_max)), recomputed by loops."""
+    out, seqs, info = written
+    doc = json.loads(info["layout"].read_text())
+    erased = set(doc["erasedNodes"])
+    seq = seqs[1]  # office_ml_p1::demo_000
+    raw = info["clips"]["office_ml_p1::demo_000"]["raw"]
+    with h5py.File(out / "data" / "office_ml_p1.hdf5") as f:
+        assert np.array_equal(f["data/demo_000/right_pressure"][()], raw)
+    t = int(np.argmax(seq.pressure_kpa.sum(1)))
+    for key, entry in doc["positions"].items():
+        r, c = map(int, key.split("-"))
+        if key in erased or key in info["dead_taxels"]:
+            assert raw[t, r, c] == 0
+            continue
+        vals = []
+        for s in entry["mano_vid"]:
+            src, w = info["sub_src"][s], info["sub_bary"][s]
+            vals.append(sum(w[i] * seq.pressure_kpa[t, src[i]] for i in range(3)))
+        rest = writer.LOW_REST if key == writer.LOW_REST_TAXEL else 3072.0
+        expect = round(rest * (1 - min(max(np.mean(vals) / info["p_max_kpa"], 0), 1)))
+        assert raw[t, r, c] == expect
+    assert raw[t].min() < 3000  # the blob presses something
+
+
+def test_csv_rows(written):
+    out, _, info = written
+    ann = out / "data" / "final_annotations"
+    with open(ann / "fablab_ml_p1_merged.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0].keys()) == writer.CSV_COLUMNS
+    assert [r["clip_id"] for r in rows] == ["fablab_ml_p1::demo_00"]  # demo_01 is labelled via a merged row
+    with open(ann / "office_ml_p1_merged.csv") as f:
+        assert [r["clip_id"] for r in csv.DictReader(f)] == ["office_ml_p1::demo_000"]  # demo_001 unlabelled
+    assert sorted(p.name for p in ann.glob("*merged_by_ts*")) == ["fablab_ml_p1_p3_p4_merged_by_ts_merged.csv"]
+    with open(ann / "fablab_ml_p1_p3_p4_merged_by_ts_merged.csv") as f:
+        (row,) = list(csv.DictReader(f))
+    with h5py.File(out / "data" / "fablab_ml_p1.hdf5") as f:
+        ts = f["data/demo_01/timestamps"][()]
+    assert ts[0] < int(row["ts_start"]) < int(row["ts_end"]) < ts[-1]

@@ -1,0 +1,297 @@
+"""Data from stores, training, checkpoints and resume, DDP on CPU, hope-eval end to end.
+
+Data: a stand-in hand hovering over the plane y = 0; pressure = K x (10 mm - height)+ in kPa and
+contact by the store's 1 kPa force rule, so contact is (almost) "vertex below 10 mm".
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+import torch.multiprocessing as mp
+from scipy.spatial.transform import Rotation
+from typer.testing import CliRunner
+
+from hope_data.errors import HopeError
+from hope_data.mano import get_layer
+from hope_data.store import StoreWriter, Track
+from hope_model.config import ModelConfig, config_from_dict
+from hope_model.data import HandPoser, StoreClips, check_units, cover_windows, prepare_batch
+from hope_model.evaluate import evaluate_checkpoint, perturb, write_report
+from hope_model.train import app as train_app
+from hope_model.train import compute_loss, load_checkpoint, model_from_checkpoint, train
+
+K_KPA_PER_M = 2000.0
+MANO: list = []  # the module's MANO directory, for configs built outside fixtures
+
+
+@pytest.fixture(scope="module")
+def mano(request, tmp_path_factory):
+    try:
+        d = request.getfixturevalue("mano_dir")  # tests/conftest.py's stand-in, when present
+        MANO[:] = [d]
+        return d
+    except pytest.FixtureLookupError:
+        from hope_data.standin import write_standin_mano
+
+        d = tmp_path_factory.mktemp("mano")
+        write_standin_mano(d)
+        MANO[:] = [d]
+        return d
+
+
+def plane_track(mano_dir, track_id, side, n, rng, *, unit="kPa", pressure_labelled=True, split="train"):
+    layer = get_layer(mano_dir, side)
+    t = np.arange(n)
+    pose = (rng.normal(0, 0.1, (1, 45)) + 0.05 * np.sin(t[:, None] / 3.0 + rng.uniform(0, 6, 45))).astype(np.float32)
+    betas = np.repeat(rng.normal(0, 0.5, (1, 10)), n, 0).astype(np.float32)
+    orient = (np.array([0.0, rng.uniform(-3, 3), 0.0]) + rng.normal(0, 0.05, (n, 3))).astype(np.float32)
+    transl = np.stack([rng.uniform(-0.05, 0.05) + 0 * t, 0.012 + 0.01 * np.sin(t / 4.0), 0.5 + 0 * t], 1).astype(np.float32)
+    with torch.no_grad():
+        verts = layer(torch.from_numpy(orient), torch.from_numpy(pose), torch.from_numpy(betas), torch.from_numpy(transl)).vertices.numpy()
+    height = verts[..., 1]
+    f = Track.empty_labels(n)
+    pressure = (K_KPA_PER_M * np.clip(0.01 - height, 0, None)).astype(np.float32)
+    if unit == "relative":
+        pressure = np.clip(pressure / 40.0, 0, 1).astype(np.float32)
+    threshold = 1.0 if unit == "kPa" else 0.025
+    if pressure_labelled:
+        f["pressure"], f["pressure_valid"][:] = pressure, True
+        f["contact"] = pressure > threshold
+        f["contact_valid"][:] = True
+    f.update(mano_hand_pose=pose, mano_global_orient=orient, mano_transl=transl, mano_betas=betas)
+    f["mano_valid"][:] = True
+    f["camera_K"][:] = np.eye(3, dtype=np.float32)
+    f["source_frame"] = t.astype(np.int64)
+    return Track(track_id, split, side, "cam0", track_id, f, [b""] * n), verts
+
+
+def write_store(path, tracks, unit="kPa"):
+    threshold = 1.0 if unit == "kPa" else 0.025
+    attrs = {"source": f"plane_{unit}", "source_release": "test", "pressure_unit": unit,
+             "contact_rule": {"kind": "force", "threshold": threshold, "unit": unit}, "mano_origin": "ground_truth",
+             "image_mode": "none", "licence": {"name": "test", "redistribution": "allowed"},
+             "converter": {"name": "test", "version": "0"}}
+    writer = StoreWriter(path, attrs)
+    for track in tracks:
+        writer.add_track(track)
+    writer.mark_unit_done("all", len(tracks))
+    writer.publish()
+    return path
+
+
+@pytest.fixture(scope="module")
+def plane_store(mano, tmp_path_factory):
+    rng = np.random.default_rng(0)
+    right, right_world = plane_track(mano, "r0", "right", 23, rng)
+    left, left_world = plane_track(mano, "l0", "left", 12, rng)
+    path = write_store(tmp_path_factory.mktemp("stores") / "plane", [right, left])
+    return path, {"r0": (right, right_world), "l0": (left, left_world)}
+
+
+def tiny_config(store, out, **train):
+    return config_from_dict({
+        "model": {"dim": 16, "layers": 1, "heads": 2, "use_rgb": False, "max_frames": 10},
+        "data": {"stores": [{"path": str(store), "weight": 1.0, "split": "train"}], "clip_len": 10, "stride": 5,
+                 "mano_dir": str(MANO[0])},
+        "train": {"batch_size": 2, "epochs": 3, "lr": 3e-3, "out": str(out), "log_every": 1, "progress": False, **train},
+    })
+
+
+def test_store_windows_and_hand_local_vertices(plane_store, mano):
+    path, tracks = plane_store
+    ds = StoreClips(path, clip_len=10, stride=5, use_rgb=False)
+    assert [(w[0], w[1]) for w in ds.windows] == [(0, 0), (0, 5), (0, 10), (1, 0)]  # 23 and 12 frames
+    cover = cover_windows(ds.tracks, 10)
+    assert sum(length - first for _, _, length, first in cover) == 23 + 12  # every frame exactly once
+    poser = HandPoser(mano)
+    for i, name in ((2, "r0"), (3, "l0")):
+        track, world = tracks[name]
+        sample = ds[i]
+        start = ds.windows[i][1]
+        np.testing.assert_array_equal(sample["pressure"], track.frames["pressure"][start : start + 10])
+        assert bool(sample["is_left"]) == (name == "l0")
+        batch = {k: torch.as_tensor(v)[None] for k, v in sample.items()}
+        local = prepare_batch(batch, poser=poser)["verts_local"][0].double().numpy()
+        # Undo the global transform by hand: MANO rotates about the root joint j0 of the local mesh.
+        layer = get_layer(mano, track.side)
+        with torch.no_grad():
+            j0 = layer(torch.zeros(10, 3), batch["hand_pose"][0], batch["betas"][0], torch.zeros(10, 3)).joints[:, 0].double().numpy()
+        rot = Rotation.from_rotvec(sample["global_orient"].astype(np.float64)).as_matrix()
+        expected = np.einsum("tij,tvj->tvi", rot, local - j0[:, None]) + j0[:, None] + sample["transl"][:, None]
+        np.testing.assert_allclose(expected, world[start : start + 10], atol=2e-5)
+
+
+def test_pressure_units_are_never_mixed_silently(plane_store, mano, tmp_path):
+    path, _ = plane_store
+    rng = np.random.default_rng(1)
+    rel = write_store(tmp_path / "rel", [plane_track(mano, "x", "right", 12, rng, unit="relative")[0]], unit="relative")
+    contact_only = write_store(
+        tmp_path / "contact_only", [plane_track(mano, "y", "right", 12, rng, unit="relative", pressure_labelled=False)[0]],
+        unit="relative")
+    infos = [StoreClips(p, use_rgb=False).info for p in (path, rel, contact_only)]
+    with pytest.raises(HopeError, match="pressure_unit.*differs"):
+        check_units(infos[:2], allow_mixed=False)
+    assert check_units([infos[0], infos[2]], allow_mixed=False) == "kPa"  # contact-only: unit irrelevant
+    assert check_units(infos[:2], allow_mixed=True) is None
+
+
+def test_train_checkpoint_and_resume_give_the_same_next_losses(plane_store, tmp_path):
+    path, _ = plane_store
+    full = train(tiny_config(path, tmp_path / "full", max_steps=5))
+    part = train(tiny_config(path, tmp_path / "part", max_steps=3))
+    resumed = train(tiny_config(path, tmp_path / "part", max_steps=5), resume=part["checkpoint"])
+    losses = {r["step"]: r["loss"] for r in full["history"]}
+    assert [r["step"] for r in resumed["history"]] == [4, 5]
+    for r in resumed["history"]:
+        assert r["loss"] == pytest.approx(losses[r["step"]], rel=1e-6, abs=1e-7)
+
+    ckpt = load_checkpoint(full["checkpoint"])  # torch.load(weights_only=True) inside
+    assert ckpt["step"] == 5 and ckpt["schema_version"].startswith("1.")
+    import hashlib
+
+    assert ckpt["sources"][0]["manifest_sha256"] == hashlib.sha256((path / "manifest.json").read_bytes()).hexdigest()
+    assert ckpt["config"]["model"]["dim"] == 16 and ckpt["pressure_unit"] == "kPa"
+    model, cfg = model_from_checkpoint(ckpt)
+    again = torch.load(full["checkpoint"], weights_only=True)["model"]
+    for key, value in model.state_dict().items():
+        torch.testing.assert_close(value, again[key], rtol=0, atol=0)
+    rows = (tmp_path / "full" / "metrics.csv").read_text().splitlines()
+    assert rows[0].startswith("step,epoch,loss") and len(rows) == 6
+
+
+def test_prior_and_evaluation_report(plane_store, tmp_path):
+    path, tracks = plane_store
+    result = train(tiny_config(path, tmp_path / "run", max_steps=2, epochs=1))  # one epoch = the 4 windows once
+    ckpt = load_checkpoint(result["checkpoint"])
+    ds = StoreClips(path, use_rgb=False)
+    contact = sum(ds[i]["contact"].astype(np.float64).sum(0) for i in range(len(ds)))
+    np.testing.assert_allclose(ckpt["vertex_prior"]["contact"].numpy(), contact)
+    assert float(ckpt["vertex_prior"]["contact_n"][0]) == 40.0
+
+    results = evaluate_checkpoint(result["checkpoint"], [path], split="train", robustness=True)
+    json_path, md_path = write_report(results, tmp_path / "eval")
+    entry = json.loads(json_path.read_text())["stores"][0]
+    zero = entry["results"]["baseline_zero"]
+    all_p = np.concatenate([tracks[n][0].frames["pressure"] for n in ("r0", "l0")])
+    assert zero["mae_all"] == pytest.approx(all_p.mean(), rel=1e-5)  # every frame scored once
+    assert zero["rmse_all"] == pytest.approx(math.sqrt((all_p.astype(np.float64) ** 2).mean()), rel=1e-5)
+    assert zero["vertex_recall"] == 0.0 and zero["contact_samples"] == 35
+    assert set(entry["robustness"]) == {"translation_mm", "orientation_deg", "joint_pose_deg", "shape_std"}
+    assert list(entry["robustness"]["translation_mm"]) == ["10", "20", "50", "100"]
+    assert "| baseline_prior |" in md_path.read_text()
+
+
+def test_robustness_noise_has_the_stated_magnitude():
+    rng = np.random.default_rng(0)
+    g = torch.Generator().manual_seed(0)
+    batch = {"transl": torch.randn(3, 4, 3, generator=g), "global_orient": torch.randn(3, 4, 3, generator=g),
+             "hand_pose": torch.randn(3, 4, 45, generator=g) * 0.3, "betas": torch.zeros(3, 4, 10)}
+    moved = perturb(batch, "translation_mm", 20, rng)["transl"] - batch["transl"]
+    np.testing.assert_allclose(moved.norm(dim=-1).numpy(), 0.02, rtol=1e-4)
+
+    def angles(a, b):
+        ra, rb = Rotation.from_rotvec(a.reshape(-1, 3).double().numpy()), Rotation.from_rotvec(b.reshape(-1, 3).double().numpy())
+        return np.rad2deg((rb * ra.inv()).magnitude())
+
+    np.testing.assert_allclose(angles(batch["global_orient"], perturb(batch, "orientation_deg", 10, rng)["global_orient"]), 10, atol=1e-3)
+    np.testing.assert_allclose(angles(batch["hand_pose"], perturb(batch, "joint_pose_deg", 5, rng)["hand_pose"]), 5, atol=1e-3)
+    shape = perturb(batch, "shape_std", 2.0, np.random.default_rng(1))["betas"]
+    assert torch.equal(shape[:, 0], shape[:, 3])  # one shape error per clip
+    big = perturb({"betas": torch.zeros(400, 2, 10)}, "shape_std", 2.0, np.random.default_rng(2))["betas"]
+    assert float(big.std()) == pytest.approx(2.0, rel=0.05)
+
+
+def _ddp_worker(rank, world, init_file, batch, out):
+    import torch.distributed as dist
+    from torch.nn.parallel import DistributedDataParallel
+
+    from hope_model.model import VertexFormer
+
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    cfg = _ddp_config()
+    torch.manual_seed(0)
+    model = DistributedDataParallel(VertexFormer(cfg.model))
+    half = {k: v[rank::world] for k, v in batch.items()}
+    compute_loss(model, half, cfg, world)["loss"].backward()
+    if rank == 0:
+        torch.save({n: p.grad for n, p in model.module.named_parameters()}, out)
+    dist.destroy_process_group()
+
+
+def _ddp_config():
+    return config_from_dict({"model": {"dim": 8, "layers": 1, "heads": 2, "use_rgb": True, "patch_dim": 6, "max_frames": 4}})
+
+
+def test_two_process_ddp_gradients_equal_single_process(tmp_path):
+    from hope_model.model import VertexFormer
+
+    g = torch.Generator().manual_seed(1)
+    batch = {
+        "verts_local": torch.randn(4, 2, 778, 3, generator=g) * 0.05, "global_orient": torch.randn(4, 2, 3, generator=g),
+        "transl": torch.randn(4, 2, 3, generator=g), "patch_tokens": torch.randn(4, 2, 5, 6, generator=g),
+        "contact": torch.rand(4, 2, 778, generator=g) > 0.5, "pressure": torch.rand(4, 2, 778, generator=g),
+        "contact_valid": torch.rand(4, 2, 778, generator=g) > 0.3,
+        "pressure_valid": torch.zeros(4, 2, 778, dtype=torch.bool),
+    }
+    batch["pressure_valid"][0] = True  # rank 0's half holds every pressure label: counts differ per rank
+    cfg = _ddp_config()
+    torch.manual_seed(0)
+    model = VertexFormer(cfg.model)
+    compute_loss(model, batch, cfg, world=1)["loss"].backward()
+    out = tmp_path / "grads.pt"
+    mp.spawn(_ddp_worker, args=(2, str(tmp_path / "init"), batch, str(out)), nprocs=2, join=True)
+    grads = torch.load(out, weights_only=True)
+    for name, p in model.named_parameters():
+        torch.testing.assert_close(grads[name], p.grad, rtol=1e-4, atol=1e-6)
+
+
+def test_cli_trains_and_reports_bad_input(plane_store, tmp_path):
+    path, _ = plane_store
+    cfg_path = tmp_path / "cfg.yaml"
+    cfg_path.write_text(
+        f"model: {{dim: 8, layers: 1, heads: 2, use_rgb: false}}\n"
+        f"data: {{stores: [{{path: '{path}', weight: 1.0}}], mano_dir: '{MANO[0]}'}}\n"
+        "train: {batch_size: 2, progress: false}\n"
+    )
+    runner = CliRunner()
+    result = runner.invoke(train_app, [str(cfg_path), "train.max_steps=1", "--out", str(tmp_path / "o")])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "o" / "checkpoint_last.pt").is_file()
+    bad = runner.invoke(train_app, [str(cfg_path), "model.nonsense=1"])
+    assert bad.exit_code == 1 and "unknown key 'nonsense'" in bad.output
+    missing = runner.invoke(train_app, [str(cfg_path), "--resume", str(tmp_path / "nope.pt")])
+    assert missing.exit_code == 1 and "nope.pt: checkpoint not found" in missing.output
+
+
+def test_shards_stream_the_same_clips_and_train(plane_store, tmp_path):
+    import shutil
+
+    from hope_data.shards import pack_store
+    from hope_model.data import StreamClips
+
+    path, _ = plane_store
+    copy = tmp_path / "plane"
+    shutil.copytree(path, copy)
+    pack_store(copy, clip_len=10, stride=5, progress=False)
+    streamed = list(StreamClips(copy, split="train", shuffle_buffer=0, use_rgb=False))
+    direct = StoreClips(copy, use_rgb=False)
+    assert len(streamed) == len(direct) == 4
+    by_first_pose = {s["hand_pose"][0].tobytes(): s for s in streamed}  # order-free match
+    assert len(by_first_pose) == 4
+    for i in range(len(direct)):
+        d = direct[i]
+        s = by_first_pose[d["hand_pose"][0].tobytes()]
+        assert bool(s["is_left"]) == bool(d["is_left"])
+        for key in ("pressure", "contact_valid", "hand_pose", "betas"):
+            np.testing.assert_array_equal(s[key], d[key])
+    assert StreamClips(copy, split="train", use_rgb=False).info.pressure_unit == "kPa"
+    cfg = tiny_config(copy, tmp_path / "run", max_steps=2)
+    cfg.data.stores[0].format = "wds"
+    result = train(cfg)
+    assert result["step"] == 2 and math.isfinite(result["history"][-1]["loss"])
