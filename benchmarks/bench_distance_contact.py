@@ -3,6 +3,7 @@
 Naive reference: per frame, pose the object mesh in world coordinates and ask trimesh for the
 closest point of each of the 778 hand vertices. Fast path: converters.distance_contact with the
 part's structures built once (build time reported separately) and every frame batched.
+Times are CPU seconds of this process (single-threaded), so the figures are per core even on a busy machine.
 Object: a ~10k-face box; hand: the stand-in MANO hand, placed near the object by random rigid motions.
 """
 from __future__ import annotations
@@ -52,20 +53,20 @@ def run(quick: bool) -> list[dict]:
     n_fast, n_naive = (400, 10) if quick else (3000, 60)
     mesh, obj_pose, world = _scene(n_fast)
     part = RigidPart("box", np.asarray(mesh.vertices), np.asarray(mesh.faces))
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     lab = DistanceLabeller([part])
     lab._fields[0].build_grid()  # one-time, per object part (cached per process)
-    build_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    build_s = time.process_time() - t0
+    t0 = time.process_time()
     d_fast, c_fast = lab.distance_m(world, [obj_pose])
-    fast_fps = n_fast / (time.perf_counter() - t0)
-    t0 = time.perf_counter()
+    fast_fps = n_fast / (time.process_time() - t0)
+    t0 = time.process_time()
     d_naive = _naive(mesh, obj_pose[:n_naive], world[:n_naive])
-    naive_fps = n_naive / (time.perf_counter() - t0)
+    naive_fps = n_naive / (time.process_time() - t0)
     exact = DistanceLabeller([part], exact_distances=True)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     d_exact, c_exact = exact.distance_m(world[:n_naive * 4], [obj_pose[:n_naive * 4]])
-    exact_fps = n_naive * 4 / (time.perf_counter() - t0)
+    exact_fps = n_naive * 4 / (time.process_time() - t0)
     decided = np.abs(d_naive - 0.01) > 5e-6  # trimesh's closest point is good to ~1e-6 m only
     mismatch = int(np.count_nonzero(c_fast[:n_naive][decided] != (d_naive[decided] < 0.01)))
     near = float(np.mean(d_naive < 0.05))

@@ -100,8 +100,10 @@ def run(quick: bool) -> list[dict]:
                 raise RuntimeError(res.stderr[-2000:])
             mem[n] = json.loads(res.stdout.strip().splitlines()[-1])
         for n in counts:
-            rows.append({"name": f"opentouch: peak RSS growth during conversion, {n} clips", "value": mem[n]["growth_kb"] / 1024,
-                         "unit": "MiB"})
+            rows.append({"name": f"opentouch: peak RSS of the converting process, {n} clips x {frames} frames",
+                         "value": mem[n]["peak_kb"] / 1024, "unit": "MiB"})
+            rows.append({"name": f"opentouch: peak RSS growth beyond the set-up peak, {n} clips",
+                         "value": mem[n]["growth_kb"] / 1024, "unit": "MiB"})
         a, b = (mem[n]["peak_kb"] for n in counts)
         rows.append({"name": f"opentouch: peak RSS ratio {counts[1]} vs {counts[0]} clips (flat = 1)", "value": b / a,
                      "unit": "x", "target": 1.1})

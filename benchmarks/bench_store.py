@@ -8,6 +8,7 @@ and 4x the number of tracks (same track length).
 from __future__ import annotations
 
 import json
+import resource
 import subprocess
 import sys
 import tempfile
@@ -80,25 +81,41 @@ def write_store(out, tracks: int, frames: int, jpegs) -> tuple[float, int]:
     return time.perf_counter() - t0, nbytes
 
 
-def _stream_rate(path, decode: bool, min_seconds: float) -> float:
+def _stream_rate(path, decode: bool, min_seconds: float) -> tuple[float, float]:
+    """(clips per CPU-second of this process, clips per wall second): one process is one core, and
+    CPU time stays fair when other work shares the machine."""
     from hope_data.shards import ClipStream
 
     stream = ClipStream([path], decode_images=decode)
-    n, t0 = 0, time.perf_counter()
+    for _ in stream:  # warm: imports, page cache
+        pass
+    n, t0, c0 = 0, time.perf_counter(), time.process_time()
     while True:
         for _ in stream:
             n += 1
         if time.perf_counter() - t0 >= min_seconds:
-            return n / (time.perf_counter() - t0)
+            return n / (time.process_time() - c0), n / (time.perf_counter() - t0)
+
+
+def _child_peak_kib() -> int:
+    """This process's peak RSS. getrusage's ru_maxrss counts the parent's RSS at fork too, so on
+    Linux the address space's own high-water mark (VmHWM, reset at exec) is read instead."""
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
 def _peak_rss_mb(tracks: int, frames: int) -> float:
-    code = (f"import sys, tempfile, resource; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
-            "import bench_store as b; d = tempfile.mkdtemp(); "
-            f"b.write_store(d + '/s', {tracks}, {frames}, b._jpegs(480, 640, 50)); "
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    code = (f"import sys, tempfile\nsys.path.insert(0, {str(Path(__file__).parent)!r})\nimport bench_store as b\n"
+            "with tempfile.TemporaryDirectory() as d:\n"
+            f"    b.write_store(d + '/s', {tracks}, {frames}, b._jpegs(480, 640, 50))\n"
+            "print(b._child_peak_kib())")
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
-    return int(out.split()[-1]) / 1024  # Linux reports KiB
+    return int(out.split()[-1]) / 1024
 
 
 def run(quick: bool) -> list[dict]:
@@ -133,13 +150,15 @@ def run(quick: bool) -> list[dict]:
 
         write_store(tmp / "arrays", tracks, frames, None)
         pack_store(tmp / "arrays", clip_len=10, stride=5, progress=False)
-        rows.append({"name": "stream_T10_arrays", "value": _stream_rate(tmp / "arrays", False, 1 if quick else 3),
-                     "unit": "clips/s/core", "target": 1000})
+        cpu, wall = _stream_rate(tmp / "arrays", False, 1 if quick else 3)
+        rows.append({"name": "stream_T10_arrays", "value": cpu, "unit": "clips/s/core", "target": 1000,
+                     "wall_clips_per_s": wall})
         small = _jpegs(224, 224, None)
         write_store(tmp / "small", tracks // 2, frames, small)
         pack_store(tmp / "small", clip_len=10, stride=5, progress=False)
-        rows.append({"name": "stream_T10_jpeg224_decoded", "value": _stream_rate(tmp / "small", True, 1 if quick else 3),
-                     "unit": "clips/s/core", "target": 80,
+        cpu, wall = _stream_rate(tmp / "small", True, 1 if quick else 3)
+        rows.append({"name": "stream_T10_jpeg224_decoded", "value": cpu, "unit": "clips/s/core", "target": 80,
+                     "wall_clips_per_s": wall,
                      "jpeg_kb": float(np.mean([len(b) for b in small]) / 1024)})
 
     few = 4 if quick else 8

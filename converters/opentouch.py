@@ -432,6 +432,7 @@ class OpenTouchConverter(Converter):
                     raise HopeError(f"{where} field '{side}_hand_landmarks': {problem}")
             if poses is not None and calib is not None:
                 lm_cam = _world_to_camera(landmarks, poses, calib["T_device_camera"])
+                lm_ok &= np.isfinite(lm_cam).all(axis=(1, 2))
                 front = (lm_cam[lm_ok][..., 2] > 0).all(-1)
                 if (self.fit_keypoints or self.image_mode == "crop") and front.size and front.mean() < 0.5:
                     raise HopeError(f"{where} field '{side}_hand_landmarks': {100 * (1 - front.mean()):.0f}% of frames "
@@ -646,7 +647,10 @@ def _clean_row(row: dict | None) -> dict | None:
 
 def _world_to_camera(points: np.ndarray, poses: np.ndarray, t_dc: np.ndarray | None) -> np.ndarray:
     """p_cam = T_device_camera . inv(camera_pose_t) . p_world (the chain checked by third parties)."""
-    t = np.linalg.inv(poses)
+    good = np.isfinite(poses).all(axis=(1, 2))
+    good[good] = np.abs(np.linalg.det(poses[good])) > 1e-9
+    t = np.full_like(poses, np.nan)  # a missing or singular pose puts that frame's landmarks at NaN
+    t[good] = np.linalg.inv(poses[good])
     if t_dc is not None:
         t = t_dc[None] @ t
     return np.einsum("tij,tkj->tki", t[:, :3, :3], points) + t[:, None, :3, 3]

@@ -482,3 +482,41 @@ def command(
                                     "max_height_mm": max_height_mm, "fps": fps, "split": split})
     exit_with(run_cli(converter, out, workers=workers, limit=limit, resume=resume, overwrite=overwrite, part=part,
                       strict=strict, fmt=fmt))
+
+
+def pad_projector(store, mano_dir):
+    """hope-eval's PVDB hook: (batch, per-vertex pressure (B,T,778)) -> pad maps (B,T,105,185).
+
+    The hand is posed in the camera frame from the batch's MANO inputs and splatted onto the pad
+    through each track's calibrated camera (the track meta of this converter).
+    """
+    import torch
+
+    cameras: dict[int, PadCamera] = {}
+
+    def camera(track_index: int) -> PadCamera:
+        if track_index not in cameras:
+            t = store.tracks[track_index]
+            w2c = np.asarray(t.meta["world_to_camera_m"], dtype=np.float64)
+            K = store.read("camera_K", t.start, t.start + 1)[0].astype(np.float64)
+            cameras[track_index] = PadCamera.from_extrinsics(K, w2c[:3, :3], w2c[:3, 3])
+        return cameras[track_index]
+
+    def project(batch: dict, pressure: np.ndarray) -> np.ndarray:
+        b, t = pressure.shape[:2]
+        maps = np.zeros((b, t, PAD_ROWS, PAD_COLS), np.float32)
+        tracks = np.asarray(batch["track_index"].cpu() if torch.is_tensor(batch["track_index"]) else batch["track_index"])
+        for i in range(b):
+            side = "left" if bool(batch["is_left"][i]) else "right"
+            layer, palmar, faces, _ = mano_for(mano_dir, side)
+            with torch.no_grad():
+                out = layer(torch.as_tensor(batch["global_orient"][i]).float().cpu(),
+                            torch.as_tensor(batch["hand_pose"][i]).float().cpu(),
+                            torch.as_tensor(batch["betas"][i]).float().cpu(),
+                            torch.as_tensor(batch["transl"][i]).float().cpu())
+            mask = np.zeros(pressure.shape[-1], bool)
+            mask[palmar] = True
+            maps[i] = backproject_to_pad(out.vertices.numpy(), pressure[i], faces, camera(int(tracks[i])), mask)
+        return maps
+
+    return project

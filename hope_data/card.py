@@ -13,6 +13,13 @@ REDISTRIBUTION = {
                    "to the source, or let them convert their own copy",
     "unknown": "not established: treat it as not allowed until you have checked the source licence",
 }
+MANO_ORIGINS = {
+    "ground_truth": " (ground-truth parameters from the source)",
+    "hawor": " (estimated by HaWoR, not ground truth)",
+    "wilor": " (estimated by WiLoR, not ground truth)",
+    "hamer": " (estimated by HaMeR, not ground truth)",
+    "keypoint_fit": " (fitted to keypoints, not ground truth)",
+}
 
 
 def _fmt_rule(rule: dict) -> str:
@@ -75,10 +82,7 @@ def card_text(manifest: dict) -> str:
         + (" (uncalibrated: larger = more pressure within this source only; never mix with kPa)"
            if a["pressure_unit"] == "relative" else ""),
         f"- Contact rule: {_fmt_rule(a['contact_rule'])}",
-        f"- MANO origin: `{a['mano_origin']}`"
-        + (" (ground-truth parameters from the source)" if a["mano_origin"] == "ground_truth"
-           else " (estimated by a hand reconstructor, not ground truth)" if a["mano_origin"] in ("hawor", "wilor", "hamer")
-           else ""),
+        f"- MANO origin: `{a['mano_origin']}`{MANO_ORIGINS.get(a['mano_origin'], '')}",
         f"- Images: `{a.get('image_mode', '?')}`",
         "- Validity: a label counts only where its mask (`pressure_valid`, `contact_valid`, `mano_valid`) is true; "
         "elsewhere pressure is 0 and `object_distance_mm` is NaN.",

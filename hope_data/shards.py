@@ -688,7 +688,8 @@ class _ClipStreamBase:
         samples = self._samples(shards[me::readers] if len(shards) >= readers else shards,
                                 None if len(shards) >= readers else (me, readers))
         if self.shuffle_buffer > 1:
-            samples = _shuffled(samples, self.shuffle_buffer, random.Random(self.seed * 1000003 + self.epoch * 1009 + me))
+            rng = random.Random(self.seed * 1000003 + self.epoch * 1009 + me)
+            samples = _shuffled(samples, self.shuffle_buffer, rng)
         for sample in samples:
             yield self._finish(sample)
 

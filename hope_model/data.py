@@ -198,6 +198,7 @@ class StoreClips(Dataset):
         clip = self.store.clip(track_index, start, length, fields=fields, images=need_images)
         sample = clip_to_sample(clip, side=self.sides[track_index], source_index=self.source_index)
         sample["frame_mask"] = np.arange(length) >= first_new
+        sample["track_index"] = np.asarray(track_index, dtype=np.int64)  # lets evaluation find the camera
         if self.use_rgb:
             if self.features is not None:
                 sample["patch_tokens"] = self.features(track_index, start, length)

@@ -195,8 +195,13 @@ def evaluate_checkpoint(
             predictors["baseline_zero"] = zero_predictor
             if ckpt.get("vertex_prior"):
                 predictors["baseline_prior"] = prior_predictor(ckpt["vertex_prior"])
+        projector = pad_projector
+        if projector is None and dataset.store.attrs.get("source") == "pvdb":
+            from converters.pvdb import pad_projector as pvdb_pad_projector
+
+            projector = pvdb_pad_projector(dataset.store, mano_dir or cfg.data.mano_dir)
         common = dict(poser=poser, backbone=backbone, device=device, use_pose=cfg.model.use_pose,
-                      batch_size=batch_size, pad_projector=pad_projector)
+                      batch_size=batch_size, pad_projector=projector)
         entry = {"store": str(store_path), "source": info.name, "pressure_unit": info.pressure_unit,
                  "has_pressure": info.has_pressure, "clips": len(dataset), "results": evaluate_dataset(dataset, predictors, **common)}
         if robustness:

@@ -248,3 +248,41 @@ def test_attach_mano_adds_estimates_and_checksums(converted, mano_dir, tmp_path)
     assert manifest["files"] == file_checksums(store_dir, "frames.zarr") | {"README.md": manifest["files"]["README.md"]}
     with pytest.raises(HopeError, match="exists"):
         attach_mano(store_dir, raw / "estimates", "hope", "copy", mano_dir=mano_dir)
+
+
+def test_eval_pad_projector_matches_direct_backprojection(converted, mano_dir):
+    """hope-eval's PVDB hook poses the hand from the batch and splats through the track's camera."""
+    import torch
+
+    from hope_data.mano import get_layer
+    from hope_model.data import StoreClips
+    from hope_model.evaluate import evaluate_dataset
+
+    raw, seqs, records, out, report, conv = converted
+    ds = StoreClips(out, clip_len=3, split=None, use_rgb=False, cover_all=True)
+    projector = pvdb.pad_projector(ds.store, str(mano_dir))
+    i = next(k for k, w in enumerate(ds.windows) if ds.store.tracks[w[0]].sequence.endswith("flat_right"))
+    sample = ds[i]
+    batch = {k: torch.as_tensor(v)[None] for k, v in sample.items()}
+    gt = np.where(sample["pressure_valid"], sample["pressure"], 0)[None]
+    maps = projector(batch, gt)
+    # Direct route: pose with the layer, camera from the track meta, backproject frame by frame.
+    track = ds.store.tracks[int(sample["track_index"])]
+    w2c = np.asarray(track.meta["world_to_camera_m"])
+    K = ds.store.read("camera_K", track.start, track.start + 1)[0].astype(np.float64)
+    cam = pvdb.PadCamera.from_extrinsics(K, w2c[:3, :3], w2c[:3, 3])
+    layer, palmar, faces, _ = pvdb.mano_for(str(mano_dir), "right")
+    verts = get_layer(str(mano_dir), "right")(torch.as_tensor(sample["global_orient"]), torch.as_tensor(sample["hand_pose"]),
+                                               torch.as_tensor(sample["betas"]), torch.as_tensor(sample["transl"])).vertices
+    mask = np.zeros(778, bool)
+    mask[palmar] = True
+    for t in range(3):
+        direct = pvdb.backproject_to_pad(verts[t].detach().numpy(), gt[0, t], faces, cam, mask)
+        np.testing.assert_allclose(maps[0, t], direct, atol=1e-4)
+    assert (maps[0][sample["mano_valid"]] > 1.0).any()  # the 12 kPa press shows up on the pad
+    # A perfect predictor scores IoU 1 through the same hook; the all-zero predictor scores 0.
+    perfect = lambda b: {"contact_prob": b["contact"].float(), "pressure": b["pressure"]}  # noqa: E731
+    zero = lambda b: {"contact_prob": torch.zeros_like(b["pressure"]), "pressure": torch.zeros_like(b["pressure"])}  # noqa: E731
+    res = evaluate_dataset(ds, {"perfect": perfect, "zero": zero}, poser=None, use_pose=False, pad_projector=projector)
+    assert res["perfect"]["pad_contact_iou"] == 1.0 and res["perfect"]["pad_volumetric_iou"] == 1.0
+    assert res["zero"]["pad_contact_iou"] == 0.0

@@ -39,12 +39,15 @@ def serve(folder):
             pass
 
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(Quiet, directory=str(folder)))
-    server.timeout = 5
     thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
     thread.start()
+    watchdog = threading.Timer(120, server.shutdown)  # a hung test still ends the server
+    watchdog.daemon = True
+    watchdog.start()
     try:
         yield f"http://127.0.0.1:{server.server_address[1]}"
     finally:
+        watchdog.cancel()
         server.shutdown()
         server.server_close()
         thread.join(5)

@@ -101,13 +101,9 @@ def interpolate(attr: np.ndarray, faces: np.ndarray, face: np.ndarray, l1: np.nd
     return a[:, 0] + l1[:, None] * (a[:, 1] - a[:, 0]) + l2[:, None] * (a[:, 2] - a[:, 0])
 
 
-def render_mesh(vertices, faces, vertex_colors, K, world_to_cam, width, height, background=None,
-                cull_backfaces=False) -> np.ndarray:
-    """Render a triangle mesh with per-vertex RGB colours (float in [0, 1] or uint8) -> (H, W, 3) uint8 RGB.
-
-    Colours are interpolated across faces as given (shade them first, e.g. with ``shade``).
-    ``background`` is an (H, W, 3) uint8 image, black when None.
-    """
+def rasterize_layer(vertices, faces, vertex_colors, K, world_to_cam, width, height, cull_backfaces=False):
+    """A mesh's visible fragments: (pixel index (N,), nearness 1/z (N,) float32, rgb (N, 3) float32),
+    one per covered pixel. Layers of separately drawn meshes combine with ``composite``."""
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     colors = np.asarray(vertex_colors)
@@ -121,12 +117,37 @@ def render_mesh(vertices, faces, vertex_colors, K, world_to_cam, width, height, 
         front &= np.einsum("ij,ij->i", normal, tri[:, 0]) < 0
     zs = np.where(z > NEAR_M, z, 1.0)
     xy = np.stack([K[0, 0] * pc[:, 0] / zs + K[0, 1] * pc[:, 1] / zs + K[0, 2], K[1, 1] * pc[:, 1] / zs + K[1, 2]], -1)
-    pix, face, l1, l2 = rasterize(xy, 1.0 / zs, faces, width, height, keep=front)
+    inv_z = 1.0 / zs
+    pix, face, l1, l2 = rasterize(xy, inv_z, faces, width, height, keep=front)
+    near = interpolate(inv_z[:, None].astype(np.float32), faces, face, l1, l2)[:, 0]
+    return pix, near, interpolate(colors, faces, face, l1, l2)
+
+
+def composite(layers, width, height, background=None, near=None) -> np.ndarray:
+    """Nearest fragment per pixel over the background -> (H, W, 3) uint8.
+
+    ``near`` (H*W,) float32, optional: nearness already in ``background`` (e.g. pre-drawn static
+    parts); it is updated in place with the layers' winners.
+    """
     out = np.zeros((height * width, 3), np.uint8) if background is None else np.array(background, np.uint8).reshape(-1, 3)
-    if pix.size:
-        rgb = interpolate(colors, faces, face, l1, l2)
-        out[pix] = (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    near = np.full(width * height, -np.inf, np.float32) if near is None else near
+    for pix, layer_near, rgb in layers:
+        win = layer_near > near[pix]
+        idx = pix[win]
+        near[idx] = layer_near[win]
+        out[idx] = (np.clip(rgb[win], 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
     return out.reshape(height, width, 3)
+
+
+def render_mesh(vertices, faces, vertex_colors, K, world_to_cam, width, height, background=None,
+                cull_backfaces=False) -> np.ndarray:
+    """Render a triangle mesh with per-vertex RGB colours (float in [0, 1] or uint8) -> (H, W, 3) uint8 RGB.
+
+    Colours are interpolated across faces as given (shade them first, e.g. with ``shade``).
+    ``background`` is an (H, W, 3) uint8 image, black when None.
+    """
+    layer = rasterize_layer(vertices, faces, vertex_colors, K, world_to_cam, width, height, cull_backfaces)
+    return composite([layer], width, height, background)
 
 
 def vertex_normal_operator(faces: np.ndarray, num_vertices: int) -> sp.csr_matrix:
@@ -157,12 +178,13 @@ def blanch(skin_rgb: np.ndarray, pressure_kpa: np.ndarray, half_kpa: float = 6.0
 def procedural_background(seed: int, width: int, height: int) -> np.ndarray:
     """A table-top-like texture (smooth colour noise plus grain and stripes), fixed by the seed."""
     rng = np.random.default_rng(seed)
-    base = rng.uniform(0.25, 0.8, size=3)
+    grey = rng.uniform(0.3, 0.7)
+    base = grey + 0.35 * (rng.uniform(0.2, 0.8, size=3) - 0.5)  # muted, table-like colours
     out = np.zeros((height, width, 3), np.float32)
     tint = rng.uniform(0.6, 1.0, size=3).astype(np.float32)  # noise mostly in brightness, a little in hue
     for cells, amp in ((4, 0.16), (16, 0.07), (64, 0.035)):
         noise = rng.normal(0.0, 1.0, size=(cells * height // width + 2, cells + 2, 1)).astype(np.float32)
-        noise = noise * tint + 0.3 * rng.normal(0.0, 1.0, size=noise.shape[:2] + (3,)).astype(np.float32)
+        noise = noise * tint + 0.12 * rng.normal(0.0, 1.0, size=noise.shape[:2] + (3,)).astype(np.float32)
         out += amp * cv2.resize(noise, (width, height), interpolation=cv2.INTER_CUBIC)
     yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
     angle, period = rng.uniform(0, np.pi), rng.uniform(12, 60)

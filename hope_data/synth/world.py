@@ -455,8 +455,13 @@ def _hand_trajectory(rig, betas, grasp: _Grasp, tau, timing: _Timing, rng, body_
 # labels
 
 
-def _labels(verts, parts_world, contact_threshold_m, stiffness_kpa_per_mm):
-    """(distance (F,V), signed (F,V), contact, pressure) of hand vertices against the posed parts."""
+def physics_labels(verts, parts_world, contact_threshold_m=0.01, stiffness_kpa_per_mm=DEFAULT_STIFFNESS_KPA_PER_MM):
+    """Labels of hand vertices (F, V, 3) against parts [(Primitive, part_to_world (F, 4, 4))]:
+    (distance_m (F, V) float32, signed_m (F, V), contact (F, V) bool, pressure_kpa (F, V) float32).
+
+    pressure = stiffness [kPa/mm] x penetration depth [mm] (the exact analytic SDF), a linear soft
+    contact; the assert states the paper's prior, which the trajectories guarantee.
+    """
     n_frames, n_verts = verts.shape[:2]
     dist = np.full((n_frames, n_verts), np.inf)
     signed = np.full((n_frames, n_verts), np.inf)
@@ -517,7 +522,7 @@ def _cameras(rng, n, style, target, hand_dir, width, height) -> list[SynthCamera
         else:
             az = az0 + 2 * np.pi * c / max(n, 1) + rng.uniform(-0.3, 0.3)
             el = rng.uniform(np.radians(25), np.radians(65))
-            dist = rng.uniform(0.45, 0.7)
+            dist = rng.uniform(0.32, 0.5)
             eye = target + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
             fov = rng.uniform(45, 60)
         w2c = rnd.look_at(eye, target + rng.normal(0, 0.01, 3))
@@ -537,29 +542,50 @@ def _part_colors(prim: obj.Primitive, base: np.ndarray, rng) -> np.ndarray:
 
 
 def _render_frames(seq_rng, rig_by_hand, hands, part_list, part_poses, cameras, light, skins):
-    """JPEG bytes into every camera's ``images`` (one per frame)."""
-    statics = []
-    for part, _ in zip(part_list, part_poses):
+    """JPEG bytes into every camera's ``images`` (one per frame). Parts that never move are drawn
+    once per camera and composited under the per-frame hand."""
+    meshes = []
+    for part in part_list:
         v, f, n = part.prim.render_mesh()
-        statics.append((v, f, n, _part_colors(part.prim, part.color, seq_rng)))
+        meshes.append((v, f, n, _part_colors(part.prim, part.color, seq_rng)))
     backgrounds = [rnd.procedural_background(int(seq_rng.integers(2**31)), c.width, c.height) for c in cameras]
     n_frames = part_poses[0].shape[0]
+    static = [bool(np.allclose(pose, pose[:1])) for pose in part_poses]
+
+    def part_mesh(indices, t):
+        vs, fs, cs, off = [], [], [], 0
+        for i in indices:
+            v, f, n, c = meshes[i]
+            pose = part_poses[i][t]
+            vs.append(_apply(pose, v)), fs.append(f + off), cs.append(rnd.shade(c, n @ pose[:3, :3].T, light))
+            off += len(v)
+        return np.concatenate(vs), np.concatenate(fs), np.concatenate(cs)
+
+    static_ids = [i for i, st in enumerate(static) if st]
+    moving_ids = [i for i, st in enumerate(static) if not st]
+    bases = []  # per camera: the background with the static parts drawn, and their nearness
+    for cam, bg in zip(cameras, backgrounds):
+        near = np.full(cam.width * cam.height, -np.inf, np.float32)
+        if static_ids:
+            sv, sf, sc = part_mesh(static_ids, 0)
+            layer = rnd.rasterize_layer(sv, sf, sc, cam.K, cam.world_to_cam, cam.width, cam.height, True)
+            bg = rnd.composite([layer], cam.width, cam.height, bg, near)
+        bases.append((bg, near))
     for t in range(n_frames):
-        verts, faces, colors = [], [], []
-        offset = 0
+        verts, faces, colors, offset = [], [], [], 0
         for (hand, pressure), rig, skin in zip(hands, rig_by_hand, skins):
             hv = hand.vertices[t]
-            load = 0.5 * pressure[t] + 0.5 * (rig.smooth_op @ (rig.smooth_op @ pressure[t]))
-            col = rnd.shade(rnd.blanch(skin, load), rig.posed_normals(hv), light)
-            verts.append(hv), faces.append(rig.outward_faces + offset), colors.append(col)
+            load = 0.5 * pressure[t] + 0.5 * (rig.smooth_op @ (rig.smooth_op @ pressure[t]))  # blanching spreads a little
+            verts.append(hv), faces.append(rig.outward_faces + offset)
+            colors.append(rnd.shade(rnd.blanch(skin, load), rig.posed_normals(hv), light))
             offset += len(hv)
-        for (v, f, n, c), pose in zip(statics, part_poses):
-            verts.append(_apply(pose[t], v)), faces.append(f + offset)
-            colors.append(rnd.shade(c, n @ pose[t][:3, :3].T, light))
-            offset += len(v)
+        if moving_ids:
+            mv, mf, mc = part_mesh(moving_ids, t)
+            verts.append(mv), faces.append(mf + offset), colors.append(mc)
         V, Fc, C = np.concatenate(verts), np.concatenate(faces), np.concatenate(colors)
-        for cam, bg in zip(cameras, backgrounds):
-            img = rnd.render_mesh(V, Fc, C, cam.K, cam.world_to_cam, cam.width, cam.height, bg, cull_backfaces=True)
+        for cam, (bg, near) in zip(cameras, bases):
+            layer = rnd.rasterize_layer(V, Fc, C, cam.K, cam.world_to_cam, cam.width, cam.height, True)
+            img = rnd.composite([layer], cam.width, cam.height, bg, near.copy())
             cam.images.append(rnd.encode_jpeg(img))
 
 
@@ -749,6 +775,7 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
     synth_parts = [SynthPart(p.name, p.prim.vertices, p.prim.faces, pose) for p, pose in zip(parts, part_poses)]
     extra = {
         "primitives": [{"name": p.name, "kind": p.prim.kind, **p.prim.params} for p in parts],
+        "mano_dir": mano_dir,
         "contact_threshold_m": contact_threshold_m,
         "stiffness_kpa_per_mm": stiffness,
         "target_depth_m": grasp.depth,
@@ -768,7 +795,7 @@ def _label_checked(verts, parts_world, threshold, stiffness):
     local_min = np.min([prim.sdf(_apply(_inv(pose), verts).reshape(-1, 3)).min() for prim, pose in parts_world])
     if -local_min > min(MAX_PENETRATION_M, 0.8 * threshold):
         raise _TooDeep(f"a vertex goes {-local_min * 1000:.1f} mm deep")
-    return _labels(verts, parts_world, threshold, stiffness)
+    return physics_labels(verts, parts_world, threshold, stiffness)
 
 
 def make_sequences(source: str, n: int, frames: int, seed: int, mano_dir=None, *, width: int = 640,
@@ -784,7 +811,7 @@ def make_sequences(source: str, n: int, frames: int, seed: int, mano_dir=None, *
     for i in range(n):
         rng = np.random.default_rng([seed, 7919, i])
         kind = plan["kinds"][i % len(plan["kinds"])]
-        grasp = plan["grasps"][(i + i // len(plan["kinds"])) % len(plan["grasps"])]
+        grasp = plan["grasps"][(i // len(plan["kinds"]) + i % len(plan["kinds"])) % len(plan["grasps"])]
         side = "left" if rng.uniform() < plan["left"] else "right"
         out.append(make_sequence(
             kind, grasp, frames, int(rng.integers(2**31)), mano_dir, side=side,

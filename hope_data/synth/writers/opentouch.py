@@ -185,12 +185,12 @@ def raw_readings(pressure_kpa: np.ndarray, taxel_avg, sub_bary: np.ndarray, sub_
 # ---------------------------------------------------------------------------------------------- images
 
 def _frame_jpegs(seq: SynthSequence, cam, K: np.ndarray, width: int, height: int) -> list[bytes]:
-    """The camera's own JPEGs when they match the scene's calibration, else grey frames with the
-    projected joints drawn as white dots (with the scene's K)."""
+    """The camera's own JPEGs when they match the scene's calibration (up to the rounding of the
+    int64 principal point), else grey frames with the projected joints drawn as white dots."""
     import cv2
 
     n = seq.num_frames
-    if len(cam.images) == n and (cam.width, cam.height) == (width, height) and np.allclose(cam.K, K):
+    if len(cam.images) == n and (cam.width, cam.height) == (width, height) and np.allclose(cam.K, K, atol=1.0):
         return list(cam.images)
     out = []
     for t in range(n):

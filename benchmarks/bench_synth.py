@@ -1,0 +1,102 @@
+"""Synthetic world speed on one core: scene generation (grasp solve, MANO, physics labels), rendering,
+and the issue's budget: four sources x 2 sequences x 30 frames at 640x480, written, in under 30 s.
+
+Frames/s counts sequence frames (one time step, all its cameras). Writers that are not in this
+release are skipped.
+"""
+from __future__ import annotations
+
+import importlib
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+BUDGET_SOURCES = ("opentouch", "pvdb", "dexycb", "arctic")
+BUDGET_S = 30.0
+
+
+def _writer(source: str):
+    try:
+        return importlib.import_module(f"hope_data.synth.writers.{source}")
+    except ModuleNotFoundError:
+        return None
+
+
+def run(quick: bool) -> list[dict]:
+    import inspect
+
+    import torch
+
+    from hope_data.standin import write_standin_mano
+    from hope_data.synth import render as rnd
+    from hope_data.synth import world
+
+    torch.set_num_threads(1)
+    n_seq, frames = (1, 10) if quick else (2, 30)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        mano_dir = Path(tmp) / "mano"
+        write_standin_mano(mano_dir)
+        world.make_sequence("box", "wrap", 2, 0, mano_dir, render=False)  # warm caches (rig, layer)
+
+        t0 = time.perf_counter()
+        seqs = [world.make_sequence(k, g, frames, 1, mano_dir, render=False)
+                for k, g in (("box", "wrap"), ("pad", "fingertip_press"), ("cylinder", "pinch"))]
+        dt = time.perf_counter() - t0
+        rows.append({"name": "scene generation, no render (3 kinds)", "value": len(seqs) * frames / dt, "unit": "frames/s"})
+
+        seq = world.make_sequence("articulated_box", "palm_press", frames, 2, mano_dir, render=False, two_hands=True)
+        rig = world.hand_rig(str(mano_dir), "right")
+        K = rnd.intrinsics(640, 480, 55.0)
+        w2c = rnd.look_at(seq.hand.vertices[0].mean(0) + [0.25, -0.25, 0.3], seq.hand.vertices[0].mean(0))
+        bg = rnd.procedural_background(0, 640, 480)
+        colors = rnd.shade(np.tile(rnd.SKIN_TONES_RGB[1], (778, 1)), rig.posed_normals(seq.hand.vertices[0]), np.ones(3))
+        reps = 10 if quick else 40
+        t0 = time.perf_counter()
+        for i in range(reps):
+            img = rnd.render_mesh(seq.hand.vertices[i % frames], rig.outward_faces, colors, K, w2c, 640, 480, bg, True)
+        t_render = (time.perf_counter() - t0) / reps
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            rnd.encode_jpeg(img)
+        t_jpeg = (time.perf_counter() - t0) / reps
+        rows.append({"name": "render_mesh, hand only, 640x480", "value": t_render * 1000, "unit": "ms/image", "target": 40.0})
+        rows.append({"name": "JPEG encode 640x480 q90", "value": t_jpeg * 1000, "unit": "ms/image"})
+
+        total, missing = 0.0, []
+        for source in (*BUDGET_SOURCES, "mow"):
+            module = _writer(source)
+            if module is None:
+                missing.append(source)
+                continue
+            out = Path(tmp) / source
+            t0 = time.perf_counter()
+            seqs = world.make_sequences(source, n_seq, frames, 0, mano_dir)
+            t_make = time.perf_counter() - t0
+            kwargs = {"mano_dir": mano_dir} if "mano_dir" in inspect.signature(module.write).parameters else {}
+            module.write(out, seqs, **kwargs)
+            dt = time.perf_counter() - t0
+            n_frames = sum(s.num_frames for s in seqs)
+            n_images = sum(len(c.images) for s in seqs for c in s.cameras)
+            rows.append({"name": f"{source}: make + render + write ({n_images} images)", "value": n_frames / dt,
+                         "unit": "frames/s", "reference": f"{t_make:.1f} s of {dt:.1f} s in make_sequences"})
+            if source in BUDGET_SOURCES:
+                total += dt
+        if not missing or set(missing) <= {"mow"}:
+            rows.append({"name": f"{'/'.join(BUDGET_SOURCES)} x {n_seq} seq x {frames} frames, total", "value": total,
+                         "unit": "s", "target": BUDGET_S if not quick else None,
+                         "ratio": total / BUDGET_S if not quick else None})
+        for source in missing:
+            rows.append({"name": f"{source} writer", "value": "skipped (not in this release)", "unit": ""})
+    return rows
+
+
+if __name__ == "__main__":
+    import sys
+
+    for row in run(quick="--quick" in sys.argv):
+        extra = "  ".join(f"{k}={row[k]}" for k in ("reference", "target", "ratio") if row.get(k) is not None)
+        value = f"{row['value']:.3g}" if isinstance(row["value"], float) else row["value"]
+        print(f"{row['name']:60s} {value:>10} {row['unit']:10s} {extra}")
