@@ -421,6 +421,7 @@ def _split_to_radius(tris: np.ndarray, target: float) -> tuple[np.ndarray, np.nd
 
 _GRID_NODES = 1 << 17  # lattice size cap: bounds the clamp grid's build (~0.1-0.3 s) and memory
 _GRID_MIN_POINTS = 512  # a query_within call this large (one hand) builds the grid for its bound
+_CHUNK_POINTS = 1024  # measured: libigl takes ~1.5x longer per point in calls of 1e5 points
 
 
 def _load_igl():
@@ -583,14 +584,21 @@ class PointMeshDistance:
         distance = np.full(n, bound)
         closest = np.full((n, 3), np.nan)
         face = np.full(n, -1, dtype=np.int64)
-        todo = np.arange(n)
-        if np.isfinite(bound) and n:
+        if np.isfinite(bound) and n >= _GRID_MIN_POINTS and (self._clamp_grid is None or self._clamp_grid.clamp < bound):
+            self._clamp_grid = _ClampGrid(self, bound)
+        for start in range(0, n, _CHUNK_POINTS):  # chunks keep the temporaries (and libigl) in cache
+            part = slice(start, min(n, start + _CHUNK_POINTS))
+            self._run_chunk(p[part], bound, distance[part], closest[part], face[part])
+        return distance.reshape(shape), closest.reshape(*shape, 3), face.reshape(shape)
+
+    def _run_chunk(self, p, bound, distance, closest, face):
+        """Fill the chunk's output views for points p (N, 3)."""
+        todo = np.arange(len(p))
+        if np.isfinite(bound):
             lo, hi = self._box
             gap = np.maximum(np.maximum(lo - p, p - hi), 0.0)
             todo = np.flatnonzero(np.einsum("ij,ij->i", gap, gap) < bound * bound)
             grid = self._clamp_grid
-            if n >= _GRID_MIN_POINTS and len(todo) and (grid is None or grid.clamp < bound):
-                grid = self._clamp_grid = _ClampGrid(self, bound)
             if grid is not None and grid.clamp >= bound and len(todo):
                 todo = todo[grid.undecided(p[todo], bound)]
         if len(todo):
@@ -598,7 +606,6 @@ class PointMeshDistance:
             inside = d < bound
             todo = todo[inside]
             distance[todo], closest[todo], face[todo] = d[inside], q[inside], f[inside]
-        return distance.reshape(shape), closest.reshape(*shape, 3), face.reshape(shape)
 
     def _exact(self, p: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(distance, closest (N, 3), face) for points p (N, 3); exact where distance < bound."""

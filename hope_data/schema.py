@@ -64,7 +64,7 @@ def check_major(version: str, where: str) -> None:
         raise HopeError(f"{where}: field 'schema_version' is {version!r}, not a semantic version") from None
     if major not in READABLE_MAJORS:
         readable = ", ".join(f"{m}.x" for m in READABLE_MAJORS)
-        raise HopeError(f"{where}: schema version {version} is not readable by this toolkit "
+        raise HopeError(f"{where}: field 'schema_version' is {version}, not readable by this toolkit "
                         f"(it reads schema {readable}); convert again or use a matching toolkit release")
 
 

@@ -98,8 +98,8 @@ def _validate_one(store) -> list[str]:
         defects.append(f"{where}: track table: field 'track_id' is not unique")
     for a in range(0, n, VALIDATE_CHUNK):
         b = min(n, a + VALIDATE_CHUNK)
-        frames = {k: store.read(k, a, b) for k in FRAME_FIELDS}
         try:
+            frames = {k: store.read(k, a, b) for k in FRAME_FIELDS}
             check_frames(frames, store.attrs, f"{where}: frames {a}..{b - 1}")
         except HopeError as e:
             defects.append(str(e))

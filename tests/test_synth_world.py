@@ -209,3 +209,22 @@ def test_bad_kind_or_grasp_is_a_one_line_error(mano_dir):
         world.make_sequence("pad", "wrap", 5, 0, mano_dir)
     with pytest.raises(HopeError, match="field 'kind'"):
         world.make_sequence("teapot", "wrap", 5, 0, mano_dir)
+
+
+def test_cli_writes_the_layout_and_passes_writer_flags(tmp_path, mano_dir):
+    from typer.testing import CliRunner
+
+    from hope_data.synth.cli import app
+
+    runner = CliRunner()
+    out = tmp_path / "pv"
+    res = runner.invoke(app, ["pvdb", str(out), "--sequences", "1", "--frames", "3", "--seed", "2", "--mano-dir",
+                              str(mano_dir), "--width", "64", "--height", "48", "--cameras", "1", "--retake",
+                              "--participant", "9001_cli"])
+    assert res.exit_code == 0, res.output
+    seq_dirs = sorted(p.name for p in (out / "data" / "test" / "9001_cli").iterdir())
+    assert any("retake" in name for name in seq_dirs) and len(seq_dirs) == 2
+    assert all(len(list((out / "data" / "test" / "9001_cli" / n / "force").iterdir())) == 3 for n in seq_dirs)
+    bad = runner.invoke(app, ["pvdb", str(tmp_path / "x"), "--frames", "2", "--mano-dir", str(mano_dir), "--no-such"])
+    assert bad.exit_code == 1 and "error: hope-synth: option '--no-such'" in bad.output
+    assert len([line for line in bad.output.splitlines() if line.startswith("error")]) == 1
