@@ -221,7 +221,7 @@ def test_major_version_2_is_refused_with_readable_versions(tmp_path):
     idx = json.loads(idx_path.read_text())
     idx["schema_version"] = "2.1.0"
     idx_path.write_text(json.dumps(idx))
-    with pytest.raises(HopeError, match=r"index\.json: schema version 2\.1\.0 .*1\.x"):
+    with pytest.raises(HopeError, match=r"index\.json: field .schema_version. is 2\.1\.0, not readable .*1\.x"):
         ClipStream([tmp_path / "s" / "wds" / "train"])
 
 
