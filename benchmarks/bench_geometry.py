@@ -3,7 +3,14 @@
 Point-to-mesh: 778 points against a 10,000-face torus (a handle-like object, 0.05/0.02 m radii),
 ratio against trimesh.proximity.closest_point in the same run with the distances asserted equal
 (trimesh breaks near-ties within 1e-8 m^2 by face normal and may then report the farther of two
-faces; such points are checked against a brute-force exact distance instead).
+faces; such points are checked against a brute-force exact distance instead). The reference needs
+rtree (trimesh's candidate search); without it those rows say so and carry no ratio. Every engine
+available is measured: "igl" (libigl's compiled AABB tree) and "numpy" (the pure-numpy fallback).
+
+Times are best-of-N process CPU time (time.process_time): the figures are per core, and stay
+meaningful on a machine shared with other jobs, where wall time mostly measures the scheduler.
+The converters' case loops over distinct frames (a hand jittered by ~2 mm per frame), not one
+frame repeated, so no cache or branch history is reused across calls more than in a converter.
 """
 from __future__ import annotations
 
@@ -20,10 +27,19 @@ def _best_time(fn, repeats: int) -> float:
     fn()
     best = float("inf")
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return best
+
+
+def _engines() -> list[str]:
+    try:
+        import igl  # noqa: F401
+
+        return ["igl", "numpy"]
+    except ImportError:
+        return ["numpy"]
 
 
 def _object():
@@ -58,45 +74,54 @@ def _check_against_trimesh(d, d_tm, points, mesh):
 
 def run(quick: bool) -> list[dict]:
     rng = np.random.default_rng(0)
-    repeats = 2 if quick else 5
+    repeats = 3 if quick else 7
     mesh = _object()
     rows = []
-    t_build = _best_time(lambda: geometry.PointMeshDistance(mesh.vertices, mesh.faces), repeats)
-    rows.append({"name": f"PointMeshDistance build, {len(mesh.faces)} faces", "value": t_build * 1e3, "unit": "ms"})
-    pmd = geometry.PointMeshDistance(mesh.vertices, mesh.faces)
     try:
         import rtree  # noqa: F401  (trimesh.proximity needs it)
         have_rtree = True
     except ImportError:
         have_rtree = False
-    for label, pts in _point_sets(mesh, rng).items():
-        ours = _best_time(lambda: pmd.query(pts), repeats)
-        row = {"name": f"point-to-mesh query, 778 pts ({label}) vs {len(mesh.faces)} faces", "value": ours * 1e3, "unit": "ms", "target": "ratio >= 20"}
-        if have_rtree:
-            ref = _best_time(lambda: trimesh.proximity.closest_point(mesh, pts), 1)
-            d = pmd.query(pts)[0]
-            d_tm = trimesh.proximity.closest_point(mesh, pts)[1]
-            ties = _check_against_trimesh(d, d_tm, pts, mesh)
-            row.update(reference=ref * 1e3, ratio=ref / ours, note=f"trimesh near-ties {ties}")
-        else:
-            row["note"] = "trimesh reference skipped: rtree not installed"
-        rows.append(row)
-    # the converters' case: clamp at 50 mm, one hand per frame, most vertices beyond the clamp
-    bound = 0.05
-    for gap in (0.0, 0.03):
-        hand = _hand_cloud(rng, gap)
-        exact = pmd.query(hand)[0]
-        within = pmd.query_within(hand, bound)[0]
-        np.testing.assert_allclose(within, np.minimum(exact, bound), atol=1e-12)
-        frac = float((exact < bound).mean())
-        n_frames = 20 if quick else 100
-        per_frame = _best_time(lambda: pmd.query_within(hand, bound), repeats)
-        frames = hand[None] + rng.normal(scale=0.002, size=(n_frames, 1, 3))
-        batched = _best_time(lambda: pmd.query_within(frames, bound), 1) / n_frames
-        rows.append({"name": f"converter case: query_within 50 mm, one call per frame ({frac:.0%} of vertices within 50 mm)",
-                     "value": 1.0 / per_frame, "unit": "frames/s", "target": ">= 1000"})
-        rows.append({"name": f"converter case: query_within 50 mm, {n_frames} frames per call ({frac:.0%} within)",
-                     "value": 1.0 / batched, "unit": "frames/s", "target": ">= 1000"})
+    point_sets = _point_sets(mesh, rng)
+    references = {}
+    if have_rtree:
+        for label, pts in point_sets.items():
+            references[label] = (_best_time(lambda: trimesh.proximity.closest_point(mesh, pts), 1 if quick else 2),
+                                 trimesh.proximity.closest_point(mesh, pts)[1])
+    bound = 0.05  # the converters' clamp (converters/distance_contact.py, 50 mm)
+    n_frames = 30 if quick else 100
+    hands = {gap: _hand_cloud(rng, gap) for gap in (0.0, 0.03)}
+    moves = rng.normal(scale=0.002, size=(n_frames, 1, 3))  # distinct frames of a hand jittering by ~2 mm
+    for engine in _engines():
+        t_build = _best_time(lambda: geometry.PointMeshDistance(mesh.vertices, mesh.faces, engine=engine), repeats)
+        rows.append({"name": f"[{engine}] PointMeshDistance build, {len(mesh.faces)} faces", "value": t_build * 1e3, "unit": "ms"})
+        pmd = geometry.PointMeshDistance(mesh.vertices, mesh.faces, engine=engine)
+        for label, pts in point_sets.items():
+            ours = _best_time(lambda: pmd.query(pts), repeats)
+            row = {"name": f"[{engine}] point-to-mesh query, 778 pts ({label}) vs {len(mesh.faces)} faces", "value": ours * 1e3, "unit": "ms", "target": "ratio >= 20"}
+            if have_rtree:
+                ref, d_tm = references[label]
+                ties = _check_against_trimesh(pmd.query(pts)[0], d_tm, pts, mesh)
+                row.update(reference=ref * 1e3, ratio=ref / ours, note=f"trimesh near-ties {ties}")
+            else:
+                row["note"] = "trimesh reference skipped: rtree not installed"
+            rows.append(row)
+        # the converters' case: clamp at 50 mm, one hand per frame, most vertices beyond the clamp
+        t0 = time.process_time()
+        pmd.query_within(hands[0.0], bound)  # the first hand-sized call builds the clamp grid
+        rows.append({"name": f"[{engine}] first query_within 50 mm (builds the clamp grid, once per mesh)", "value": (time.process_time() - t0) * 1e3, "unit": "ms"})
+        for gap, hand in hands.items():
+            frames = hand[None] + moves
+            exact = pmd.query(frames)[0]
+            within = pmd.query_within(frames, bound)[0]
+            np.testing.assert_allclose(within, np.minimum(exact, bound), atol=1e-12)
+            frac = float((exact < bound).mean())
+            per_frame = _best_time(lambda: [pmd.query_within(f, bound) for f in frames], max(2, repeats // 2)) / n_frames
+            batched = _best_time(lambda: pmd.query_within(frames, bound), max(2, repeats // 2)) / n_frames
+            rows.append({"name": f"[{engine}] converter case: query_within 50 mm, one call per frame ({frac:.0%} of vertices within 50 mm)",
+                         "value": 1.0 / per_frame, "unit": "frames/s", "target": ">= 1000"})
+            rows.append({"name": f"[{engine}] converter case: query_within 50 mm, {n_frames} frames per call ({frac:.0%} within)",
+                         "value": 1.0 / batched, "unit": "frames/s", "target": ">= 1000"})
     # smoothing on the 778-vertex stand-in hand (or a torus of similar size without it)
     try:
         from hope_data.mano import load_mano_arrays

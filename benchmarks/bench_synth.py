@@ -65,28 +65,30 @@ def run(quick: bool) -> list[dict]:
         rows.append({"name": "render_mesh, hand only, 640x480", "value": t_render * 1000, "unit": "ms/image", "target": 40.0})
         rows.append({"name": "JPEG encode 640x480 q90", "value": t_jpeg * 1000, "unit": "ms/image"})
 
-        total, missing = 0.0, []
+        total, total_cpu, missing = 0.0, 0.0, []
         for source in (*BUDGET_SOURCES, "mow"):
             module = _writer(source)
             if module is None:
                 missing.append(source)
                 continue
             out = Path(tmp) / source
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             seqs = world.make_sequences(source, n_seq, frames, 0, mano_dir)
             t_make = time.perf_counter() - t0
             kwargs = {"mano_dir": mano_dir} if "mano_dir" in inspect.signature(module.write).parameters else {}
             module.write(out, seqs, **kwargs)
-            dt = time.perf_counter() - t0
+            dt, cpu = time.perf_counter() - t0, time.process_time() - c0
             n_frames = sum(s.num_frames for s in seqs)
             n_images = sum(len(c.images) for s in seqs for c in s.cameras)
             rows.append({"name": f"{source}: make + render + write ({n_images} images)", "value": n_frames / dt,
                          "unit": "frames/s", "reference": f"{t_make:.1f} s of {dt:.1f} s in make_sequences"})
             if source in BUDGET_SOURCES:
                 total += dt
+                total_cpu += cpu
         if not missing or set(missing) <= {"mow"}:
             rows.append({"name": f"{'/'.join(BUDGET_SOURCES)} x {n_seq} seq x {frames} frames, total", "value": total,
                          "unit": "s", "target": BUDGET_S if not quick else None,
+                         "reference": f"{total_cpu:.1f} s CPU time (wall time counts other processes' load)",
                          "ratio": total / BUDGET_S if not quick else None})
         for source in missing:
             rows.append({"name": f"{source} writer", "value": "skipped (not in this release)", "unit": ""})

@@ -8,9 +8,7 @@ Layout and conventions: ../shared/formats/arctic.md.
 """
 from __future__ import annotations
 
-import importlib
 import json
-import pickle
 from pathlib import Path
 from typing import Annotated, Iterator
 
@@ -28,6 +26,7 @@ from converters.distance_contact import (
 from hope_data.cli_common import Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with, run_cli
 from hope_data.convert import Converter
 from hope_data.errors import HopeError
+from hope_data.safe_pickle import load_saved_dict
 from hope_data.store import Track
 
 FPS = 30.0  # capture rate (inference; only used for timestamp_ns)
@@ -42,63 +41,6 @@ def find_data_root(raw: Path) -> Path:
     raise HopeError(f"{raw}: no raw_seqs/ folder (expected RAW = arctic_data/data or a folder above it)")
 
 
-class _SavedDictUnpickler(pickle.Unpickler):
-    """Admits numpy's array reconstruction only (like safe_pickle.NUMPY_ARRAY_ONLY) but, unlike it, the
-    object dtype, which ``np.save`` of a dict needs for its 0-d holder; contents are checked after.
-    (Belongs in hope_data.safe_pickle; kept here until that module offers it.)"""
-
-    _ALLOWED = {("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.multiarray", "_reconstruct"),
-                ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "scalar"),
-                ("numpy._core.multiarray", "scalar")}
-
-    def __init__(self, fh, label: str):
-        super().__init__(fh, encoding="latin1")
-        self.label = label
-
-    def find_class(self, module, name):
-        if (module, name) not in self._ALLOWED:
-            raise HopeError(f"{self.label}: pickle asks for class {module}.{name}, which is not allowed")
-        return getattr(importlib.import_module(module.replace("numpy.core.", "numpy._core.")), name)
-
-
-def _numeric_only(obj, label: str, depth: int = 0):
-    if isinstance(obj, dict) and depth < 3:
-        return {str(k): _numeric_only(v, label, depth + 1) for k, v in obj.items()}
-    if isinstance(obj, np.ndarray) and obj.dtype.kind in "biuf":
-        return obj
-    if isinstance(obj, (int, float)) and not isinstance(obj, bool):
-        return np.asarray(obj)
-    raise HopeError(f"{label}: holds a {type(obj).__name__}, expected dicts of numeric arrays")
-
-
-def load_pickled_npy(path: Path) -> dict:
-    """``np.save`` of a dict of numeric arrays, read through a restricted unpickler."""
-    from numpy.lib import format as npformat
-
-    if not path.is_file():
-        raise HopeError(f"{path}: file is missing")
-    with open(path, "rb") as fh:
-        try:
-            version = npformat.read_magic(fh)
-            header = npformat.read_array_header_1_0 if version == (1, 0) else npformat.read_array_header_2_0
-            shape, _, dtype = header(fh)
-        except ValueError as e:
-            raise HopeError(f"{path}: not a .npy file ({e})") from None
-        if not dtype.hasobject or shape != ():
-            raise HopeError(f"{path}: holds a {dtype} array of shape {shape}, expected a saved dict")
-        try:
-            obj = _SavedDictUnpickler(fh, str(path)).load()
-        except HopeError:
-            raise
-        except Exception as e:  # truncated or corrupt stream
-            raise HopeError(f"{path}: truncated or unreadable pickle ({type(e).__name__}: {e})") from None
-    if isinstance(obj, np.ndarray) and obj.shape == ():
-        obj = obj.item()
-    if not isinstance(obj, dict):
-        raise HopeError(f"{path}: holds {type(obj).__name__}, expected a dict")
-    return _numeric_only(obj, str(path))
-
-
 def _field(d: dict, key: str, path: Path, shape: tuple, where: str) -> np.ndarray:
     if not isinstance(d, dict) or key not in d:
         raise HopeError(f"{path}: field '{where}{key}' is missing")
@@ -111,7 +53,7 @@ def _field(d: dict, key: str, path: Path, shape: tuple, where: str) -> np.ndarra
 
 
 def read_mano(path: Path, n_frames: int) -> dict[str, dict[str, np.ndarray]]:
-    data = load_pickled_npy(path)
+    data = load_saved_dict(path, label=str(path))
     out = {}
     for side in ("right", "left"):
         if not isinstance(data, dict) or side not in data:
@@ -134,29 +76,6 @@ def axis_angle_to_matrix(rotvec: np.ndarray) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
     return Rotation.from_rotvec(np.asarray(rotvec, np.float64).reshape(-1, 3)).as_matrix().reshape(*np.shape(rotvec)[:-1], 3, 3)
-
-
-def matrix_to_axis_angle(mat: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(np.asarray(mat).reshape(-1, 3, 3)).as_rotvec().reshape(*np.shape(mat)[:-2], 3)
-
-
-def rest_root_joint(arrays, betas: np.ndarray) -> np.ndarray:
-    """(F, 3) rest-pose root joint of the shaped template: the centre of MANO's global rotation."""
-    shaped = arrays.v_template[None] + np.einsum("vck,fk->fvc", arrays.shapedirs, betas)
-    return np.einsum("v,fvc->fc", arrays.J_regressor[0], shaped)
-
-
-def mano_to_camera(global_orient, transl, root, world_to_cam) -> tuple[np.ndarray, np.ndarray]:
-    """World-frame MANO (global_orient, transl) as camera-frame parameters giving the same mesh.
-
-    v = R (x - J0) + J0 + t; in the camera C v + T = (C R)(x - J0) + J0 + [C (J0 + t) + T - J0].
-    """
-    rc, tc = world_to_cam[..., :3, :3], world_to_cam[..., :3, 3]
-    orient = matrix_to_axis_angle(rc @ axis_angle_to_matrix(global_orient))
-    trans = np.einsum("fij,fj->fi", rc, root + transl) + tc - root
-    return orient, trans
 
 
 class ObjectTemplate:
@@ -309,7 +228,7 @@ class ArcticConverter(Converter):
         return ("val" if sid in VAL_SUBJECTS else "test" if sid in TEST_SUBJECTS else "train"), False
 
     def convert_unit(self, unit: str) -> Iterator[Track]:
-        from hope_data.mano import get_layer, load_mano_arrays
+        from hope_data.mano import get_layer, load_mano_arrays, mano_vertices, rest_wrist_joint, transform_mano_to_frame
 
         sid, seq = unit.split("/")
         base = self.root / "raw_seqs" / sid
@@ -351,7 +270,7 @@ class ArcticConverter(Converter):
             arrays = load_mano_arrays(self.mano_dir, side)
             h = mano[side]
             absolute = h["pose"] + arrays.hands_mean[None]
-            verts = _mano_vertices(get_layer(self.mano_dir, side), h["rot"], absolute, h["shape"], h["trans"])
+            verts = mano_vertices(get_layer(self.mano_dir, side), h["rot"], absolute, h["shape"], h["trans"])
             world[side] = (arrays, absolute, verts)
         labeller = DistanceLabeller(parts, threshold_mm=self.threshold_mm, clamp_mm=self.clamp_mm)
         labels = {}
@@ -387,7 +306,8 @@ class ArcticConverter(Converter):
             for side in ("right", "left"):
                 arrays, absolute, _ = world[side]
                 h = mano[side]
-                orient, transl = mano_to_camera(h["rot"][rows], h["trans"][rows], rest_root_joint(arrays, h["shape"][rows]), w2c)
+                orient, transl = transform_mano_to_frame(h["rot"][rows], h["trans"][rows], w2c[:, :3, :3], w2c[:, :3, 3],
+                                                         rest_wrist_joint(arrays, h["shape"][rows]))
                 fr = Track.empty_labels(len(rows))
                 fr["mano_valid"][:] = True
                 fr["mano_global_orient"][:] = orient
@@ -409,20 +329,11 @@ class ArcticConverter(Converter):
 
     @staticmethod
     def _egocam(path: Path, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
-        data = load_pickled_npy(path)
+        data = load_saved_dict(path, label=str(path))
         rot = _field(data, "R_k_cam_np", path, (n_frames, 3, 3), "")
         trans = _field(data, "T_k_cam_np", path, (n_frames, 3, 1), "")
         K = _field(data, "intrinsics", path, (3, 3), "")
         return pose_matrix(rot, trans[..., 0]), K
-
-
-def _mano_vertices(layer, global_orient, hand_pose, betas, transl) -> np.ndarray:
-    import torch
-
-    as_t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)  # noqa: E731
-    with torch.no_grad():
-        out = layer(as_t(global_orient), as_t(hand_pose), as_t(betas), as_t(transl))
-    return out.vertices.double().numpy()
 
 
 def command(

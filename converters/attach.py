@@ -54,10 +54,11 @@ def attach_mano(out: str | Path, estimates: str | Path, fmt: str, name: str, *, 
         est = load_estimates(_track_file(root, info, fmt), fmt, side=info.side, num_frames=info.length,
                              mano_dir=mano_dir)
         if est.camera_K is not None:
-            from converters.estimates.hawor import rest_wrist
+            from hope_data.mano import load_mano_arrays, rest_wrist_joint
 
             K = camera_K[info.start]
-            est = est.in_camera(K, rest_wrist(mano_dir, info.side, est.betas) if mano_dir else None)
+            wrist = rest_wrist_joint(load_mano_arrays(mano_dir, info.side), est.betas) if mano_dir else None
+            est = est.in_camera(K, wrist)
         sl = slice(info.start, info.start + info.length)
         for key, attr, _ in FIELDS:
             arrays[key][sl] = getattr(est, attr)

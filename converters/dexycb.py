@@ -223,7 +223,7 @@ class DexYCBConverter(Converter):
 
     # -- one sequence ----------------------------------------------------------------------------
     def convert_unit(self, unit: str) -> Iterator[Track]:
-        from hope_data.mano import get_layer, load_mano_arrays, pca_to_axis_angle
+        from hope_data.mano import get_layer, load_mano_arrays, mano_vertices, pca_to_axis_angle
 
         subject, sequence = unit.split("/")
         seq_dir = self.raw / subject / sequence
@@ -274,8 +274,8 @@ class DexYCBConverter(Converter):
         hand_pose_all = np.asarray(hand_pose_all, np.float64).reshape(len(serials), n_frames, 45)
 
         ref_pose_m = pose_m[ref, frames_idx]
-        ref_verts = _mano_vertices(get_layer(self.mano_dir, side), ref_pose_m[:, 0:3],
-                                   hand_pose_all[ref, frames_idx], betas, ref_pose_m[:, 48:51])
+        ref_verts = mano_vertices(get_layer(self.mano_dir, side), ref_pose_m[:, 0:3],
+                                  hand_pose_all[ref, frames_idx], betas, ref_pose_m[:, 48:51])
         part_poses = []
         for o in object_rows:
             rt = pose_y[ref, frames_idx, o]
@@ -317,17 +317,6 @@ class DexYCBConverter(Converter):
 
 def _is_subject_dir(name: str) -> bool:
     return bool(_SUBJECT_RE.match(name))
-
-
-def _mano_vertices(layer, global_orient, hand_pose, betas, transl) -> np.ndarray:
-    """(F, 778, 3) float64 vertices of the flat-hand-mean layer for absolute axis-angle poses."""
-    import torch
-
-    n = len(global_orient)
-    as_t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)  # noqa: E731
-    with torch.no_grad():
-        out = layer(as_t(global_orient), as_t(hand_pose), as_t(np.broadcast_to(betas, (n, 10))), as_t(transl))
-    return out.vertices.double().numpy()
 
 
 def command(

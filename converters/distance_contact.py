@@ -20,6 +20,7 @@ frame (the other hand, triangles straddling two parts) are queried exactly per f
 from __future__ import annotations
 
 import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -29,7 +30,10 @@ DEFAULT_THRESHOLD_MM = 10.0
 DEFAULT_CLAMP_MM = 50.0
 DEFAULT_GRID_MM = 3.0
 _CHUNK_POINTS = 1 << 17
-_FIELD_CACHE: dict[str, "PartDistanceField"] = {}  # per process: one structure per distinct part mesh
+# Per process, least recently used first: one structure per distinct part mesh. Bounded, since
+# MOW has a model per image (512 x ~5 MB); DexYCB (21 objects) and ARCTIC (22 parts) fit whole.
+_FIELD_CACHE: "OrderedDict[str, PartDistanceField]" = OrderedDict()
+FIELD_CACHE_SIZE = 64
 _CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.float64)
 
 
@@ -127,8 +131,12 @@ def part_field(part: RigidPart, clamp_mm: float, grid_mm: float) -> PartDistance
     v = np.ascontiguousarray(part.vertices, np.float64)
     f = np.ascontiguousarray(part.faces, np.int64)
     key = hashlib.sha1(v.tobytes() + f.tobytes() + f"{clamp_mm}/{grid_mm}".encode()).hexdigest()
-    if key not in _FIELD_CACHE:
+    if key in _FIELD_CACHE:
+        _FIELD_CACHE.move_to_end(key)
+    else:
         _FIELD_CACHE[key] = PartDistanceField(v, f, clamp_m=clamp_mm / 1000.0, step_m=grid_mm / 1000.0)
+        while len(_FIELD_CACHE) > FIELD_CACHE_SIZE:
+            _FIELD_CACHE.popitem(last=False)
     return _FIELD_CACHE[key]
 
 

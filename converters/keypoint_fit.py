@@ -41,49 +41,6 @@ def check_joint_order(landmarks: np.ndarray, valid: np.ndarray, *, lo: float = 0
             f"MediaPipe order")
 
 
-class JointsOnly(torch.nn.Module):
-    """The 21 joints of a `ManoLayer`, skinning only the 5 fingertip vertices (the full layer skins
-    all 778 per call, about 20x the work a joint fit needs). Uses the layer's own buffers."""
-
-    def __init__(self, layer):
-        super().__init__()
-        self.layer = layer
-        cols = (layer.tip_ids[:, None] * 3 + torch.arange(3)).reshape(-1)
-        self.register_buffer("tip_template", layer.v_template[:, cols])  # (1, 15)
-        self.register_buffer("tip_blend", layer.blendshapes[:, cols])  # (10 + 135, 15)
-        self.register_buffer("tip_weights", layer.weights[layer.tip_ids])  # (5, 16)
-
-    def forward(self, global_orient, hand_pose, betas, transl):
-        from hope_data.mano import NUM_JOINTS, axis_angle_to_matrix
-
-        lay = self.layer
-        b = global_orient.shape[0]
-        dtype = lay.v_template.dtype
-        pose = torch.cat([global_orient.to(dtype), lay.full_hand_pose(hand_pose.to(dtype))], 1).reshape(b, NUM_JOINTS, 3)
-        rot = axis_angle_to_matrix(pose)
-        betas = betas.to(dtype)
-        joints = torch.addmm(lay.J_template, betas, lay.J_shapedirs).reshape(b, NUM_JOINTS, 3)
-        eye = torch.eye(3, dtype=dtype)
-        coeffs = torch.cat([betas, (rot[:, 1:] - eye).reshape(b, 135)], 1)
-        tips = torch.addmm(self.tip_template, coeffs, self.tip_blend).reshape(b, 5, 3)
-        r_world, t_world = [None] * NUM_JOINTS, [None] * NUM_JOINTS
-        r_world[0], t_world[0] = rot[:, 0], joints[:, 0]
-        for js, ps in lay.levels:
-            rp = torch.stack([r_world[p] for p in ps], 1)
-            tp = torch.stack([t_world[p] for p in ps], 1)
-            rj = rp @ rot[:, js]
-            tj = (rp @ (joints[:, js] - joints[:, ps]).unsqueeze(-1)).squeeze(-1) + tp
-            for i, j in enumerate(js):
-                r_world[j], t_world[j] = rj[:, i], tj[:, i]
-        r_all, t_all = torch.stack(r_world, 1), torch.stack(t_world, 1)
-        shift = t_all - (r_all @ joints.unsqueeze(-1)).squeeze(-1)
-        a = torch.cat([r_all, shift.unsqueeze(-1)], -1).reshape(b, NUM_JOINTS, 12)
-        t_tip = torch.matmul(self.tip_weights, a).reshape(b, 5, 3, 4)
-        tip_pos = (t_tip[..., :3] @ tips.unsqueeze(-1)).squeeze(-1) + t_tip[..., 3]
-        offset = transl.to(dtype).unsqueeze(1)
-        return torch.cat([t_all + offset, tip_pos + offset], 1)[:, lay.openpose_order]
-
-
 def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """Rotations R (B,3,3) minimising |R src - dst| over centred point sets (B, n, 3)."""
     h = np.einsum("bni,bnj->bij", src - src.mean(1, keepdims=True), dst - dst.mean(1, keepdims=True))
@@ -116,7 +73,7 @@ def fit_keypoints(layer, targets: np.ndarray, valid: np.ndarray | None = None, *
 
 
 def _fit(layer, targets, valid, *, iterations, lr, pose_prior, shape_prior, fit_shape, device) -> KeypointFit:
-    model = JointsOnly(layer)
+    joints_of = layer.joints  # skins only the 5 fingertip vertices
     targets = np.asarray(targets, np.float64)
     t_count = targets.shape[0]
     ok = np.isfinite(targets).all(axis=(1, 2))
@@ -131,7 +88,7 @@ def _fit(layer, targets, valid, *, iterations, lr, pose_prior, shape_prior, fit_
     b = tgt.shape[0]
     dtype = torch.float32
     with torch.no_grad():
-        rest = model(torch.zeros(1, 3), torch.zeros(1, 45), torch.zeros(1, 10), torch.zeros(1, 3))[0].double().numpy()
+        rest = joints_of(torch.zeros(1, 3), torch.zeros(1, 45), torch.zeros(1, 10), torch.zeros(1, 3))[0].double().numpy()
     # Closed-form rigid start: joints = R (J - J0) + J0 + t for the flat hand.
     src = np.repeat(rest[None, list(PALM_JOINTS)] - rest[None, :1], b, 0)
     dst = tgt[:, list(PALM_JOINTS)] - tgt[:, :1]
@@ -148,14 +105,14 @@ def _fit(layer, targets, valid, *, iterations, lr, pose_prior, shape_prior, fit_
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iterations, eta_min=lr * 0.02)
     for it in range(iterations):
         opt.zero_grad()
-        joints = model(go, pose, shape.expand(b, 10), tr)
+        joints = joints_of(go, pose, shape.expand(b, 10), tr)
         loss = ((joints - target_t) ** 2).sum(-1).mean() + pose_prior * (pose ** 2).mean() \
             + shape_prior * (shape ** 2).mean()
         loss.backward()
         opt.step()
         sched.step()
     with torch.no_grad():
-        joints = model(go, pose, shape.expand(b, 10), tr).double().cpu().numpy()
+        joints = joints_of(go, pose, shape.expand(b, 10), tr).double().cpu().numpy()
     err = out_nan.copy()
     err[ok] = np.linalg.norm(joints - tgt, axis=-1).mean(1)
     full = lambda x, w: _scatter(x, ok, w)  # noqa: E731

@@ -535,7 +535,7 @@ class OpenTouchConverter(Converter):
 
     def _attach_estimates(self, frames, meta, side, unit, n, K):
         from converters.estimates import load_estimates
-        from hope_data.mano import get_layer
+        from hope_data.mano import get_layer, rest_wrist_joint
 
         scene, _, clip = unit.partition("::")
         folder = self.estimates / scene
@@ -550,12 +550,7 @@ class OpenTouchConverter(Converter):
         if est.num_frames < n:
             raise HopeError(f"{candidates[0]}: estimates cover {est.num_frames} frames, clip {clip} has {n}")
         if est.camera_K is not None:
-            rest = get_layer(self.mano_dir, side)
-            import torch
-
-            with torch.no_grad():
-                wrist = rest(torch.zeros(1, 3), torch.zeros(1, 45), torch.zeros(1, 10), torch.zeros(1, 3)).joints[0, 0]
-            est = est.in_camera(K, wrist.double().numpy())
+            est = est.in_camera(K, rest_wrist_joint(get_layer(self.mano_dir, side), np.zeros(10)))
         for name, value in (("mano_global_orient", est.global_orient), ("mano_hand_pose", est.hand_pose),
                             ("mano_betas", est.betas), ("mano_transl", est.transl)):
             frames[name] = np.asarray(value[:n], np.float32)

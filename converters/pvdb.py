@@ -436,9 +436,9 @@ class PVDBConverter(Converter):
             est_path = estimates_path(self.estimates, participant, sequence, c, self.fmt)
             est = load_estimates(est_path, self.fmt, side=side, num_frames=n, mano_dir=self.mano_dir)
             if est.camera_K is not None:
-                from converters.estimates.hawor import rest_wrist
+                from hope_data.mano import rest_wrist_joint
 
-                est = est.in_camera(cam.K, rest_wrist(self.mano_dir, side, est.betas))
+                est = est.in_camera(cam.K, rest_wrist_joint(arrays, est.betas))
             verts = pose_vertices(layer, est)
             pressure, pvalid = lift_pressure(verts, cam, kpa_padded, palmar, est.valid, self.max_height_m)
             frames = Track.empty_labels(n)

@@ -475,8 +475,8 @@ class _ClampGrid:
     mesh's box dilated by the clamp (beyond it the box test decides). Cheap node bounds first:
     with k the distance to the nearest search-proxy centroid (a point on the surface) and R the
     largest proxy radius, ``k - R <= d <= k``. Only nodes in the band where that leaves the
-    decision open get an exact value (with the compiled engine; the numpy one keeps ``k - R``).
-    Nodes whose points must be searched anyway (``k + reach < clamp``) keep the cheap bound.
+    decision open get an exact value; nodes whose points must be searched anyway
+    (``k + reach < clamp``) keep the cheap bound.
     """
 
     def __init__(self, pmd: "PointMeshDistance", clamp: float):
@@ -497,9 +497,10 @@ class _ClampGrid:
         k = tree.query(nodes[near], distance_upper_bound=cap + radius)[0]  # inf: no proxy in reach
         lower = np.minimum(np.maximum(k - radius, 0.0), cap)
         band = np.flatnonzero((lower < cap) & (k + reach >= clamp))
-        if pmd._igl is not None and len(band):
-            exact = np.sqrt(pmd._igl.closest(nodes[near[band]])[0])
-            lower[band] = np.minimum(exact, cap)
+        # the numpy engine (~30 us a point) only pays for exact values where k - R is looser than
+        # the lattice itself (R > reach: coarse meshes, whose queries are cheap anyway)
+        if len(band) and (pmd._igl is not None or radius > reach):
+            lower[band] = np.minimum(pmd._exact(nodes[near[band]], cap)[0], cap)
         self.value[near] = lower
 
     def undecided(self, p: np.ndarray, bound: float) -> np.ndarray:
@@ -546,7 +547,9 @@ class PointMeshDistance:
         self._igl = None if igl is None else _IglEngine(igl, verts, faces, self._degenerate)
         self._neighbours = int(neighbours)
         self._max_proxies_per_face = float(max_proxies_per_face)
-        self._proxies = None  # the numpy search structures, built on first need
+        self._proxies = None  # the numpy search structures: built now for that engine, else on first need
+        if self._igl is None:
+            self._proxy_search()
         self._clamp_grid: _ClampGrid | None = None
         used = verts[np.unique(faces)]
         self._box = (used.min(axis=0), used.max(axis=0))

@@ -264,6 +264,11 @@ class ManoLayer(nn.Module):
         self.register_buffer("faces", torch.as_tensor(arrays.faces, dtype=torch.int64))
         self.register_buffer("tip_ids", torch.as_tensor(FINGERTIP_VERTEX_IDS, dtype=torch.int64))
         self.register_buffer("openpose_order", torch.as_tensor(OPENPOSE_ORDER, dtype=torch.int64))
+        # the fingertip rows of the template, blend shapes and weights, for `joints` (derived, not saved)
+        tip_cols = (self.tip_ids[:, None] * 3 + torch.arange(3)).reshape(-1)
+        self.register_buffer("tip_template", self.v_template[:, tip_cols].clone(), persistent=False)  # (1, 15)
+        self.register_buffer("tip_blendshapes", self.blendshapes[:, tip_cols].clone(), persistent=False)  # (145, 15)
+        self.register_buffer("tip_weights", self.weights[self.tip_ids].clone(), persistent=False)  # (5, 16)
         parents = [int(p) for p in arrays.parents]
         self.parents = parents
         depth = [0] * NUM_JOINTS
@@ -280,8 +285,10 @@ class ManoLayer(nn.Module):
             hand_pose = hand_pose @ self.hand_components
         return hand_pose + self.hand_mean
 
-    def forward(self, global_orient: torch.Tensor, hand_pose: torch.Tensor,
-                betas: torch.Tensor | None = None, transl: torch.Tensor | None = None) -> ManoOutput:
+    def _skinning(self, global_orient: torch.Tensor, hand_pose: torch.Tensor,
+                  betas: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Blend coefficients [betas, pose_feature] (B, 145), posed joints (B, 16, 3) and the skinning
+        transforms (B, 16, 12), each x -> R x + (t - R J) flattened row-major."""
         B = global_orient.shape[0]
         want = self.num_pca_comps if self.use_pca else 45
         if hand_pose.shape != (B, want) or global_orient.shape != (B, 3):
@@ -299,7 +306,6 @@ class ManoLayer(nn.Module):
         eye = torch.eye(3, dtype=dtype, device=rot.device)
         pose_feature = (rot[:, 1:] - eye).reshape(B, 135)
         coeffs = torch.cat([betas, pose_feature], 1)
-        v_posed = torch.addmm(self.v_template, coeffs, self.blendshapes).reshape(B, NUM_VERTS, 3)
 
         # kinematic chain level by level (3 levels for MANO)
         R_world: list = [None] * NUM_JOINTS
@@ -315,19 +321,90 @@ class ManoLayer(nn.Module):
                 R_world[j], t_world[j] = Rj[:, i], tj[:, i]
         R_all = torch.stack(R_world, 1)
         t_all = torch.stack(t_world, 1)
-        # skinning transforms: x -> R x + (t - R J)
         shift = t_all - (R_all @ joints.unsqueeze(-1)).squeeze(-1)
         A = torch.cat([R_all, shift.unsqueeze(-1)], -1).reshape(B, NUM_JOINTS, 12)
+        return coeffs, t_all, A
+
+    @staticmethod
+    def _transform_points(T: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        # column by column: cheaper than a (B,V,3,3) product and sum on CPU
+        return T[..., 0] * v[..., 0:1] + T[..., 1] * v[..., 1:2] + T[..., 2] * v[..., 2:3] + T[..., 3]
+
+    def forward(self, global_orient: torch.Tensor, hand_pose: torch.Tensor,
+                betas: torch.Tensor | None = None, transl: torch.Tensor | None = None) -> ManoOutput:
+        coeffs, t_all, A = self._skinning(global_orient, hand_pose, betas)
+        B = coeffs.shape[0]
+        v_posed = torch.addmm(self.v_template, coeffs, self.blendshapes).reshape(B, NUM_VERTS, 3)
         T = torch.matmul(self.weights, A).reshape(B, NUM_VERTS, 3, 4)
-        # column by column: cheaper than a (B,778,3,3) product and sum on CPU
-        verts = (T[..., 0] * v_posed[..., 0:1] + T[..., 1] * v_posed[..., 1:2]
-                 + T[..., 2] * v_posed[..., 2:3] + T[..., 3])
+        verts = self._transform_points(T, v_posed)
         if transl is not None:
-            transl = transl.to(dtype).unsqueeze(1)
+            transl = transl.to(coeffs.dtype).unsqueeze(1)
             verts = verts + transl
             t_all = t_all + transl
         joints21 = torch.cat([t_all, verts[:, self.tip_ids]], 1)[:, self.openpose_order]
         return ManoOutput(vertices=verts, joints=joints21)
+
+    def joints(self, global_orient: torch.Tensor, hand_pose: torch.Tensor,
+               betas: torch.Tensor | None = None, transl: torch.Tensor | None = None) -> torch.Tensor:
+        """The (B, 21, 3) joints of `forward`, skinning only the 5 fingertip vertices (a joint fit
+        needs about 1/20 of the full layer's work). Differentiable like `forward`."""
+        coeffs, t_all, A = self._skinning(global_orient, hand_pose, betas)
+        B = coeffs.shape[0]
+        tips_posed = torch.addmm(self.tip_template, coeffs, self.tip_blendshapes).reshape(B, 5, 3)
+        T = torch.matmul(self.tip_weights, A).reshape(B, 5, 3, 4)
+        joints = torch.cat([t_all, self._transform_points(T, tips_posed)], 1)
+        if transl is not None:
+            joints = joints + transl.to(coeffs.dtype).unsqueeze(1)
+        return joints[:, self.openpose_order]
+
+
+def mano_vertices(layer: ManoLayer, global_orient: Any, hand_pose: Any, betas: Any, transl: Any) -> np.ndarray:
+    """(N, 778, 3) float64 vertices of `layer` for numpy parameters (betas (10,) or (N, 10)), no autograd."""
+    n = len(global_orient)
+    as_t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)  # noqa: E731
+    with torch.no_grad():
+        out = layer(as_t(global_orient), as_t(hand_pose), as_t(np.broadcast_to(betas, (n, layer.num_betas))),
+                    as_t(transl))
+    return out.vertices.double().numpy()
+
+
+def rest_wrist_joint(model: ManoArrays | ManoLayer, betas: np.ndarray) -> np.ndarray:
+    """The wrist (root) joint J0 of the shaped template at zero pose and translation: betas (..., 10) -> (..., 3).
+
+    J0 = J_regressor[0] @ (v_template + shapedirs @ betas) is linear in betas. It is the centre of MANO's
+    global rotation, which `transform_mano_to_frame` needs. From `ManoArrays` it is float64; from a
+    `ManoLayer` it is the layer's own (float32) value, the same as `layer(...).joints[:, 0]` at zero pose.
+    """
+    betas = np.asarray(betas, np.float64)
+    if isinstance(model, ManoLayer):
+        j_template = model.J_template[0, :3].detach().cpu().double().numpy()
+        j_shapedirs = model.J_shapedirs[:, :3].detach().cpu().double().numpy()  # (10, 3)
+        return j_template + betas @ j_shapedirs
+    jreg0 = np.asarray(model.J_regressor)[0]
+    return jreg0 @ model.v_template + betas @ np.einsum("v,vcb->bc", jreg0, model.shapedirs)
+
+
+def transform_mano_to_frame(global_orient: np.ndarray, transl: np.ndarray, R: np.ndarray, t: np.ndarray,
+                            rest_wrist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """MANO parameters posed in frame A -> (global_orient, transl) giving the same mesh in frame B,
+    where x_B = R x_A + t. Shapes: global_orient, transl (N, 3); R (3, 3) or (N, 3, 3); t and
+    rest_wrist (3,) or (N, 3) (rest_wrist from `rest_wrist_joint` for the hand's betas).
+
+    MANO rotates the hand about its rest wrist joint J0, not the origin (the template's wrist is not at
+    the origin): v_A = G (x - J0) + J0 + T. So R v_A + t = (R G)(x - J0) + J0 + [R (J0 + T) + t - J0]:
+    the new orientation is R G and the new translation R (J0 + T) + t - J0. Rows whose orientation
+    is not finite come back NaN.
+    """
+    from scipy.spatial.transform import Rotation
+
+    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
+    global_orient = np.asarray(global_orient, np.float64)
+    wrist = np.asarray(rest_wrist, np.float64)
+    G = Rotation.from_rotvec(np.nan_to_num(global_orient)).as_matrix()
+    orient = Rotation.from_matrix(R @ G).as_rotvec()
+    orient[~np.isfinite(global_orient).all(-1)] = np.nan
+    moved = np.einsum("...ij,...j->...i", R, wrist + np.asarray(transl, np.float64)) + t - wrist
+    return orient, moved
 
 
 @functools.lru_cache(maxsize=8)

@@ -13,7 +13,13 @@ Allow-lists:
 `restricted_joblib_load` reads joblib dumps (HaWoR results): joblib writes each array as a
 `joblib.numpy_pickle.NumpyArrayWrapper` record followed by the raw array bytes in the stream.
 Supported: uncompressed, zlib, gzip, bz2, xz and lzma files; lz4 and the pre-0.10 multi-file
-format are refused. joblib itself is not needed.
+format are refused. joblib itself is not needed. With `allow_torch_tensors=True` it also admits
+plain torch tensors (`TORCH_TENSOR_NAMES`), each storage rebuilt by `torch.load(weights_only=True)`.
+
+`load_saved_dict` reads an `np.save`d dict (a 0-d object array wrapping a dict of numeric arrays,
+ARCTIC's raw_seqs): the object dtype is admitted for that holder only, the contents are checked after.
+
+`load_plain_npz` reads an npz of plain arrays (`allow_pickle=False`) into a dict.
 """
 
 from __future__ import annotations
@@ -167,24 +173,27 @@ def _py2_name(module: str, name: str) -> tuple[str, str]:
     return _compat_pickle.IMPORT_MAPPING.get(module, module), name
 
 
-def _resolve(module: str, name: str, allowed: dict[str, set[str]], label: str) -> Any:
+def _resolve(module: str, name: str, allowed: dict[str, set[str]], label: str,
+             substitutes: dict[tuple[str, str], Any] = _SUBSTITUTES) -> Any:
     module, name = _py2_name(module, name)
     if name not in allowed.get(module, ()):
         raise HopeError(f"{label}: pickle asks for class {module}.{name}, which is not allowed")
-    if (module, name) in _SUBSTITUTES:
-        return _SUBSTITUTES[(module, name)]
+    if (module, name) in substitutes:
+        return substitutes[(module, name)]
     target = "scipy.sparse" if module in _SPARSE_MODULES else _numpy_module(module)
     return getattr(importlib.import_module(target), name)
 
 
 class _RestrictedUnpickler(pickle.Unpickler):
-    def __init__(self, file: BinaryIO, allowed: dict[str, set[str]], label: str, encoding: str):
+    def __init__(self, file: BinaryIO, allowed: dict[str, set[str]], label: str, encoding: str,
+                 substitutes: dict[tuple[str, str], Any] = _SUBSTITUTES):
         super().__init__(file, encoding=encoding)
         self._allowed = allowed
         self._label = label
+        self._substitutes = substitutes
 
     def find_class(self, module: str, name: str) -> Any:
-        return _resolve(module, name, self._allowed, self._label)
+        return _resolve(module, name, self._allowed, self._label, self._substitutes)
 
 
 def _label_of(fileobj_or_path: Any, label: str | None) -> str:
@@ -237,6 +246,77 @@ def load_numpy_array(path: str | Path, *, label: str | None = None) -> np.ndarra
     return obj
 
 
+# ---------------------------------------------------------------- np.save'd dicts
+
+# numpy's reconstruction names only (as NUMPY_ARRAY_ONLY) but, unlike it, the object dtype, which the
+# 0-d holder of an `np.save`d dict needs; what the holder wraps is checked after loading.
+SAVED_DICT_ALLOWED: dict[str, set[str]] = {
+    "numpy": {"ndarray", "dtype"},
+    "numpy.core.multiarray": {"_reconstruct", "scalar"},
+    "numpy._core.multiarray": {"_reconstruct", "scalar"},
+}
+
+
+def _numeric_or_object_dtype(*args: Any) -> np.dtype:
+    dtype = np.dtype(*args)
+    if dtype.kind not in _NUMERIC_KINDS and dtype.kind != "O":
+        raise _DtypeRefused(str(dtype))
+    return dtype
+
+
+_SAVED_DICT_SUBSTITUTES = {**_SUBSTITUTES, ("numpy", "dtype"): _numeric_or_object_dtype}
+
+
+def _numeric_only(obj: Any, label: str, depth: int = 0) -> Any:
+    if isinstance(obj, dict) and depth < 3:
+        return {str(k): _numeric_only(v, label, depth + 1) for k, v in obj.items()}
+    if isinstance(obj, np.ndarray) and obj.dtype.kind in "biuf":
+        return obj
+    if isinstance(obj, (int, float)) and not isinstance(obj, bool):
+        return np.asarray(obj)
+    raise HopeError(f"{label}: holds a {type(obj).__name__}, expected dicts of numeric arrays")
+
+
+def load_saved_dict(path: str | Path, *, label: str | None = None) -> dict:
+    """`np.save` of a dict (nested up to 3 deep) of numeric arrays and numbers, without running its pickle.
+
+    Any class but numpy's array reconstruction is refused; so is any leaf that is not a numeric
+    (or bool) array or a Python int/float (those become 0-d arrays). Keys become str.
+    """
+    from numpy.lib import format as npformat
+
+    label = _label_of(path, label)
+    path = Path(path)
+    if not path.is_file():
+        raise HopeError(f"{label}: file is missing")
+    with open(path, "rb") as fh:
+        try:
+            version = npformat.read_magic(fh)
+            header = npformat.read_array_header_1_0 if version == (1, 0) else npformat.read_array_header_2_0
+            shape, _, dtype = header(fh)
+        except ValueError as e:
+            raise HopeError(f"{label}: not a .npy file ({e})") from None
+        if not dtype.hasobject or shape != ():
+            raise HopeError(f"{label}: holds a {dtype} array of shape {shape}, expected a saved dict")
+        unpickler = _RestrictedUnpickler(fh, SAVED_DICT_ALLOWED, label, "latin1", _SAVED_DICT_SUBSTITUTES)
+        obj = _run_load(unpickler, label)
+    if isinstance(obj, np.ndarray) and obj.shape == ():
+        obj = obj.item()
+    if not isinstance(obj, dict):
+        raise HopeError(f"{label}: holds {type(obj).__name__}, expected a dict")
+    return _numeric_only(obj, label)
+
+
+def load_plain_npz(path: str | Path, *, label: str | None = None) -> dict[str, np.ndarray]:
+    """Every array of an npz, read with allow_pickle=False (an object array is a HopeError)."""
+    label = _label_of(path, label)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except ValueError as e:
+        raise HopeError(f"{label}: not a plain npz ({e})") from None
+
+
 # ---------------------------------------------------------------- joblib
 
 class _JoblibArrayRecord:
@@ -255,20 +335,58 @@ JOBLIB_ALLOWED: dict[str, set[str]] = {
 _JOBLIB_SUBSTITUTES = {("joblib.numpy_pickle", "NumpyArrayWrapper"): _JoblibArrayRecord}
 
 
+# What a plain torch tensor pickles to (torch's Tensor/storage reducers): the storage bytes are a
+# torch.save archive, rebuilt by torch's own weights-only loader; backward hooks arrive as an OrderedDict.
+TORCH_TENSOR_NAMES: dict[str, set[str]] = {
+    "torch._utils": {"_rebuild_tensor_v2"},
+    "torch.storage": {"_load_from_bytes"},
+    "collections": {"OrderedDict"},
+}
+
+
+def _torch_storage_from_bytes(data: bytes) -> Any:
+    import torch
+
+    return torch.load(io.BytesIO(data), weights_only=True, map_location="cpu")
+
+
+def _torch_tensor_rebuilder(label: str) -> Any:
+    def rebuild(storage, offset, size, stride, requires_grad=False, hooks=None, metadata=None):
+        import torch
+        from torch._utils import _rebuild_tensor_v2
+
+        if not isinstance(storage, (torch.TypedStorage, torch.UntypedStorage)) or hooks:
+            raise HopeError(f"{label}: tensor record is not a plain storage")
+        return _rebuild_tensor_v2(storage, offset, size, stride, False, type(hooks)() if hooks is not None else None)
+
+    return rebuild
+
+
+def _merged(*allow_lists: dict[str, set[str]]) -> dict[str, set[str]]:
+    out: dict[str, set[str]] = {}
+    for allowed in allow_lists:
+        for module, names in allowed.items():
+            out.setdefault(module, set()).update(names)
+    return out
+
+
 class _JoblibUnpickler(pickle._Unpickler):  # type: ignore[name-defined]
     # joblib's format needs a hook on BUILD, which only the pure-Python unpickler allows
     dispatch = pickle._Unpickler.dispatch.copy()  # type: ignore[attr-defined]
 
-    def __init__(self, file: BinaryIO, label: str):
+    def __init__(self, file: BinaryIO, label: str, *, allow_torch_tensors: bool = False):
         super().__init__(file, encoding="latin1")
         self._file = file
         self._label = label
+        self._allowed = JOBLIB_ALLOWED
+        self._substitutes = {**_SUBSTITUTES, **_JOBLIB_SUBSTITUTES}
+        if allow_torch_tensors:
+            self._allowed = _merged(JOBLIB_ALLOWED, TORCH_TENSOR_NAMES)
+            self._substitutes[("torch._utils", "_rebuild_tensor_v2")] = _torch_tensor_rebuilder(label)
+            self._substitutes[("torch.storage", "_load_from_bytes")] = _torch_storage_from_bytes
 
     def find_class(self, module: str, name: str) -> Any:
-        module, name = _py2_name(module, name)
-        if (module, name) in _JOBLIB_SUBSTITUTES:
-            return _JOBLIB_SUBSTITUTES[(module, name)]
-        return _resolve(module, name, JOBLIB_ALLOWED, self._label)
+        return _resolve(module, name, self._allowed, self._label, self._substitutes)
 
     def load_build(self) -> None:
         pickle._Unpickler.load_build(self)  # type: ignore[attr-defined]
@@ -307,8 +425,9 @@ _DECOMPRESSORS = (
 )
 
 
-def restricted_joblib_load(path: str | Path, *, label: str | None = None) -> Any:
-    """Load a joblib dump of dicts/lists/tuples of numeric numpy arrays and scalars."""
+def restricted_joblib_load(path: str | Path, *, label: str | None = None, allow_torch_tensors: bool = False) -> Any:
+    """Load a joblib dump of dicts/lists/tuples of numeric numpy arrays and scalars (and, with
+    `allow_torch_tensors`, plain CPU-loaded torch tensors: no autograd hooks, requires_grad dropped)."""
     label = _label_of(path, label)
     try:
         raw = Path(path).read_bytes()
@@ -324,4 +443,4 @@ def restricted_joblib_load(path: str | Path, *, label: str | None = None) -> Any
                 except (OSError, EOFError, lzma.LZMAError, zlib.error) as e:
                     raise HopeError(f"{label}: broken {name}-compressed joblib file ({e})") from None
                 break
-    return _run_load(_JoblibUnpickler(io.BytesIO(raw), label), label)
+    return _run_load(_JoblibUnpickler(io.BytesIO(raw), label, allow_torch_tensors=allow_torch_tensors), label)

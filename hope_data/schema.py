@@ -82,10 +82,18 @@ def check_attrs(attrs: dict, where: str) -> None:
                         f"{attrs['pressure_unit']!r}")
 
 
-def distance_threshold_mm(rule: dict) -> float | None:
+def distance_threshold(rule: dict) -> tuple[float, str] | None:
+    """(threshold, unit) of a distance contact rule; None for other rules."""
     if rule.get("kind") != "distance":
         return None
-    return float(rule["threshold_mm"]) if "threshold_mm" in rule else float(rule["threshold"])
+    if "threshold_mm" in rule:
+        return float(rule["threshold_mm"]), "mm"
+    return float(rule["threshold"]), str(rule.get("unit", "mm"))
+
+
+def distance_unit(attrs: dict) -> str:
+    """Unit of object_distance_mm in this store: mm, or the store's distance_unit (e.g. MOW units)."""
+    return str(attrs.get("distance_unit", "mm"))
 
 
 def check_frames(frames: dict[str, np.ndarray], attrs: dict, where: str) -> int:
@@ -132,8 +140,12 @@ def check_frames(frames: dict[str, np.ndarray], attrs: dict, where: str) -> int:
         bad = int(np.count_nonzero(c[both] != (p[both] > float(rule["threshold"]))))
         raise HopeError(f"{where}: field 'contact' disagrees with the force rule pressure > {rule['threshold']} "
                         f"{rule['unit']} on {bad} vertex-frames")
-    thr = distance_threshold_mm(rule)
-    if thr is not None:
+    rule_thr = distance_threshold(rule)
+    if rule_thr is not None:
+        thr, unit = rule_thr
+        if unit != distance_unit(attrs):
+            raise HopeError(f"{where}: field 'contact_rule' threshold is in {unit}, object_distance_mm is stored in "
+                            f"{distance_unit(attrs)} (store attribute distance_unit)")
         # float16 storage can round a distance across the threshold: ignore vertices within one
         # float16 step of it.
         step = float(np.spacing(np.float16(thr)))

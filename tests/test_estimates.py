@@ -53,7 +53,7 @@ def test_hope_npz_roundtrip_and_flags(tmp_path, side):
 @pytest.mark.parametrize("side", ["right", "left"])
 @pytest.mark.parametrize("fmt", ["hamer", "wilor"])
 def test_hamer_wilor_roundtrip(tmp_path, mano_dir, side, fmt):
-    from converters.estimates.hawor import rest_wrist
+    from hope_data.mano import load_mano_arrays, rest_wrist_joint
 
     h = known_hand(side)
     p = w.write_hamer(tmp_path / "e.npz", h, K_REAL, (1920, 1080), mano_dir, missing=(1,), other_hand=True)
@@ -74,7 +74,7 @@ def test_hamer_wilor_roundtrip(tmp_path, mano_dir, side, fmt):
     uvw = np.array([[f, 0, 960], [0, f, 540], [0, 0, 1]]) @ est.transl[0]
     assert np.allclose(uvw[:2] / uvw[2], raw["box_center"][row] + np.array([tx, ty]) * raw["box_size"][row] * s / 2)
     # re-expressed for the real camera, the known pose comes back
-    back = est.in_camera(K_REAL, rest_wrist(mano_dir, side, est.betas))
+    back = est.in_camera(K_REAL, rest_wrist_joint(load_mano_arrays(mano_dir, side), est.betas))
     check_roundtrip(back, h, np.array([1, 0, 1, 1, 1, 1], bool))
 
 
@@ -103,8 +103,7 @@ def test_hamer_cam_t_and_sides_checked(tmp_path, mano_dir):
 @pytest.mark.parametrize("side", ["right", "left"])
 def test_hawor_world_result_to_camera(tmp_path, mano_dir, side):
     """Posing MANO in the SLAM world and moving vertices by the inverse camera pose equals posing in camera."""
-    from converters.estimates.hawor import rest_wrist
-    from hope_data.mano import get_layer
+    from hope_data.mano import get_layer, load_mano_arrays, rest_wrist_joint
 
     h = known_hand(side, n=8)
     folder = w.write_hawor(tmp_path / "v", h, K_REAL, (1920, 1080), mano_dir, missing=(3,), nan_frames=(6,))
@@ -112,9 +111,9 @@ def test_hawor_world_result_to_camera(tmp_path, mano_dir, side):
     valid = np.array([1, 1, 1, 0, 1, 1, 0, 1], bool)
     assert np.array_equal(est.valid, valid)
     # independent route: world-space vertices from the file, moved with the SLAM trajectory
-    from converters.estimates.hawor import load_joblib_with_tensors
+    from hope_data.safe_pickle import restricted_joblib_load
 
-    trans, rot, pose, betas, _ = load_joblib_with_tensors(folder / "world_space_res.pth")
+    trans, rot, pose, betas, _ = restricted_joblib_load(folder / "world_space_res.pth", allow_torch_tensors=True)
     hi = 0 if side == "left" else 1
     slam = np.load(next((folder / "SLAM").glob("*.npz")))
     Rc2w = Rotation.from_quat(slam["traj"][:, 3:]).as_matrix()
@@ -127,13 +126,13 @@ def test_hawor_world_result_to_camera(tmp_path, mano_dir, side):
     expect = np.einsum("nji,nvj->nvi", Rc2w[v], vw - tc2w[v][:, None])
     assert np.abs(vc - expect).max() < 1e-5
     # and the known camera-frame pose comes back once re-expressed for the real camera
-    back = est.in_camera(K_REAL, rest_wrist(mano_dir, side, est.betas))
+    back = est.in_camera(K_REAL, rest_wrist_joint(load_mano_arrays(mano_dir, side), est.betas))
     assert np.allclose(back.transl[v], h.transl[v], atol=1e-5)
     assert same_rotations(back.global_orient[v], h.global_orient[v])
     # without the SLAM file the camera-space chunks give the same pose on observed frames
     for f in (folder / "SLAM").glob("*.npz"):
         f.unlink()
-    chunks = load_estimates(folder, "hawor", side=side, num_frames=8).in_camera(K_REAL, rest_wrist(mano_dir, side, h.betas))
+    chunks = load_estimates(folder, "hawor", side=side, num_frames=8).in_camera(K_REAL, rest_wrist_joint(load_mano_arrays(mano_dir, side), h.betas))
     ok = valid & chunks.valid
     assert np.allclose(chunks.transl[ok], h.transl[ok], atol=1e-5)
     with pytest.raises(HopeError, match="the video has 9"):

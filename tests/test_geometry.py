@@ -8,6 +8,13 @@ import trimesh
 
 from hope_data import geometry as g
 
+try:
+    import igl  # noqa: F401  (the compiled engine; the numpy one is always tested)
+
+    ENGINES = ["numpy", "igl"]
+except ImportError:
+    ENGINES = ["numpy"]
+
 
 def brute_distance(points, tris):
     """Exact distance by trimesh's own per-pair kernel over every (point, triangle) pair."""
@@ -44,13 +51,15 @@ MESHES = {
 }
 
 
+@pytest.mark.parametrize("engine", ENGINES)
 @pytest.mark.parametrize("name", sorted(MESHES))
-def test_query_matches_brute_force(name):
+def test_query_matches_brute_force(name, engine):
     rng = np.random.default_rng(1)
     mesh = MESHES[name]()
     mesh.vertices += rng.normal(scale=1e-3, size=mesh.vertices.shape)  # break symmetries
     pts = sample_points(mesh, rng)
-    pmd = g.PointMeshDistance(mesh.vertices, mesh.faces)
+    pmd = g.PointMeshDistance(mesh.vertices, mesh.faces, engine=engine)
+    assert pmd.engine == engine
     d, closest, face = pmd.query(pts)
     ref = brute_distance(pts, mesh.triangles)
     np.testing.assert_allclose(d, ref, atol=1e-9)
@@ -60,7 +69,8 @@ def test_query_matches_brute_force(name):
     assert on_face.max() < 1e-9
 
 
-def test_random_soup_with_degenerate_triangles():
+@pytest.mark.parametrize("engine", ENGINES)
+def test_random_soup_with_degenerate_triangles(engine):
     rng = np.random.default_rng(2)
     tris = rng.uniform(-0.05, 0.05, size=(120, 3, 3)) * rng.uniform(0.05, 1.0, size=(120, 1, 1))
     tris += rng.uniform(-0.05, 0.05, size=(120, 1, 3))
@@ -70,7 +80,7 @@ def test_random_soup_with_degenerate_triangles():
     verts, faces = tris.reshape(-1, 3), np.arange(360).reshape(120, 3)
     pts = rng.uniform(-0.12, 0.12, size=(60, 3))
     pts[:12] = tris[:12].mean(axis=1) + 1e-4
-    d, _, _ = g.PointMeshDistance(verts, faces).query(pts)
+    d, closest, face = g.PointMeshDistance(verts, faces, engine=engine).query(pts)
     assert np.isfinite(d).all()
     ref = np.empty(len(pts))
     for i, p in enumerate(pts):  # every triangle as its three edges, or its interior projection
@@ -86,6 +96,7 @@ def test_random_soup_with_degenerate_triangles():
                     best = min(best, abs(np.dot(p - t[0], n)))
         ref[i] = best
     np.testing.assert_allclose(d, ref, atol=1e-9)
+    np.testing.assert_allclose(g.point_triangle_distance(closest, tris[face]), 0.0, atol=1e-9)
 
 
 def test_point_triangle_kernel_regions():
@@ -99,11 +110,12 @@ def test_point_triangle_kernel_regions():
     assert g.point_triangle_distance(np.ones((1, 3)), degenerate)[0] == pytest.approx(np.sqrt(3))
 
 
-def test_query_within_agrees_below_bound_and_clamps_above():
+@pytest.mark.parametrize("engine", ENGINES)
+def test_query_within_agrees_below_bound_and_clamps_above(engine):
     rng = np.random.default_rng(3)
     mesh = trimesh.creation.torus(0.05, 0.02, major_sections=32, minor_sections=16)
     pts = sample_points(mesh, rng)
-    pmd = g.PointMeshDistance(mesh.vertices, mesh.faces)
+    pmd = g.PointMeshDistance(mesh.vertices, mesh.faces, engine=engine)
     d, c, f = pmd.query(pts)
     for bound in (0.002, 0.01, 0.05):
         dw, cw, fw = pmd.query_within(pts.reshape(-1, 2, 3), bound)  # leading dims kept
@@ -112,6 +124,50 @@ def test_query_within_agrees_below_bound_and_clamps_above():
         np.testing.assert_allclose(dw[below], d[below], atol=1e-12)
         np.testing.assert_allclose(cw[below], c[below], atol=1e-12)
         assert (dw[~below] == bound).all() and (fw[~below] == -1).all() and np.isnan(cw[~below]).all()
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_query_within_hand_sized_calls_use_the_clamp_grid_exactly(engine):
+    # >= 512 points per call builds the lattice of lower bounds; results must not change
+    rng = np.random.default_rng(4)
+    mesh = trimesh.creation.torus(0.05, 0.02, major_sections=16, minor_sections=8)
+    mesh.vertices += rng.normal(scale=1e-3, size=mesh.vertices.shape)
+    pts = rng.uniform(mesh.bounds[0] - 0.06, mesh.bounds[1] + 0.06, size=(1200, 3))
+    pts[:200] = sample_points(mesh, rng)[:200]
+    ref = brute_distance(pts, mesh.triangles)
+    pmd = g.PointMeshDistance(mesh.vertices, mesh.faces, engine=engine)
+    for bound, grid_clamp in ((0.03, 0.03), (0.01, 0.03), (0.05, 0.05)):  # a smaller bound reuses, a larger rebuilds
+        d, closest, face = pmd.query_within(pts, bound)
+        assert pmd._clamp_grid is not None and pmd._clamp_grid.clamp == grid_clamp
+        below = ref < bound
+        np.testing.assert_allclose(d, np.minimum(ref, bound), atol=1e-9)
+        assert (face[~below] == -1).all() and (face[below] >= 0).all()
+        np.testing.assert_allclose(np.linalg.norm(closest[below] - pts[below], axis=1), d[below], atol=1e-12)
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_clamp_grid_values_are_lower_bounds_that_decide_far_nodes(engine):
+    rng = np.random.default_rng(5)
+    mesh = trimesh.creation.icosphere(1, radius=0.04)
+    pmd = g.PointMeshDistance(mesh.vertices, mesh.faces, engine=engine)
+    grid = g._ClampGrid(pmd, 0.02)
+    axes = [grid.origin[a] + grid.step * np.arange(grid.shape[a]) for a in range(3)]
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    pick = rng.choice(len(nodes), 600, replace=False)
+    exact = brute_distance(nodes[pick], mesh.triangles)
+    assert (grid.value[pick] <= exact + 1e-12).all()
+    reach = grid.step * np.sqrt(3) / 2
+    decided = grid.value >= 0.02 + reach - 1e-12
+    assert decided.mean() > 0.3  # most of the dilated box is beyond the clamp
+    # points are undecided exactly when their node's bound cannot prove them >= bound
+    p = nodes[pick] + rng.uniform(-0.5, 0.5, size=(600, 3)) * grid.step
+    far = ~grid.undecided(p, 0.02)
+    assert (brute_distance(p[far], mesh.triangles) >= 0.02 - 1e-12).all() and far.any()
+
+
+def test_engine_argument_is_checked():
+    with pytest.raises(ValueError, match="engine"):
+        g.PointMeshDistance(np.eye(3), [[0, 1, 2]], engine="fast")
 
 
 def test_vertex_areas_numpy_torch_batched():

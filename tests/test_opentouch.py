@@ -180,7 +180,7 @@ def test_labels_join_by_key_then_timestamp(world):
 def test_keypoint_fit_recovers_known_pose(mano_dir):
     import torch
 
-    from converters.keypoint_fit import JointsOnly, check_joint_order, fit_keypoints
+    from converters.keypoint_fit import check_joint_order, fit_keypoints
     from hope_data.mano import get_layer
 
     layer = get_layer(mano_dir, "right")
@@ -193,7 +193,7 @@ def test_keypoint_fit_recovers_known_pose(mano_dir):
     with torch.no_grad():
         truth = layer(*(torch.tensor(x, dtype=torch.float32) for x in (go, pose, betas, transl))).joints.double().numpy()
     with torch.no_grad():  # the fit's joints-only forward is the layer's own joints
-        fast = JointsOnly(layer)(*(torch.tensor(x, dtype=torch.float32) for x in (go, pose, betas, transl)))
+        fast = layer.joints(*(torch.tensor(x, dtype=torch.float32) for x in (go, pose, betas, transl)))
     np.testing.assert_allclose(fast.double().numpy(), truth, atol=1e-6)
     assert check_joint_order(truth, np.ones(b, bool)) is None
     fit = fit_keypoints(layer, truth, iterations=400)

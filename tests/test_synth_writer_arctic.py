@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from converters.arctic import load_pickled_npy
+from hope_data.safe_pickle import load_saved_dict
 from hope_data.synth.world import make_sequence
 from hope_data.synth.writers import arctic as writer
 
@@ -28,7 +28,7 @@ def test_raw_seqs_hold_the_real_keys_and_units(written, mano_dir):
 
     seq, data, records = written
     sid, name = records[0]["unit"].split("/")
-    mano = load_pickled_npy(data / "raw_seqs" / sid / f"{name}.mano.npy")
+    mano = load_saved_dict(data / "raw_seqs" / sid / f"{name}.mano.npy")
     for side in ("right", "left"):
         d = mano[side]
         assert {k: d[k].shape for k in d} == {"rot": (N, 3), "pose": (N, 45), "trans": (N, 3), "shape": (N, 10),
@@ -40,7 +40,7 @@ def test_raw_seqs_hold_the_real_keys_and_units(written, mano_dir):
     assert obj.shape == (N, 7)
     np.testing.assert_allclose(obj[:, 4:7], seq.parts[0].part_to_world[:, :3, 3] * 1000)  # millimetres
     np.testing.assert_allclose(obj[:, 0], seq.articulation)
-    ego = load_pickled_npy(data / "raw_seqs" / sid / f"{name}.egocam.dist.npy")
+    ego = load_saved_dict(data / "raw_seqs" / sid / f"{name}.egocam.dist.npy")
     assert ego["R_k_cam_np"].shape == (N, 3, 3) and ego["T_k_cam_np"].shape == (N, 3, 1)
 
 

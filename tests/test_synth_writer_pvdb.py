@@ -40,8 +40,7 @@ def pad_sequence(mano_dir, *, side="right", frames=3, tilt_deg=0.0, lift_m=0.0, 
                  n_cams=4) -> SynthSequence:
     """A flat hand lying palm-down over the pad centre, optionally tilted about the pad's x axis."""
     from hope_data.geometry import estimate_palm_normal
-    from hope_data.mano import get_layer, load_mano_arrays
-    from hope_data.synth.writers.estimates import rest_wrist_joint
+    from hope_data.mano import get_layer, load_mano_arrays, rest_wrist_joint
 
     arrays = load_mano_arrays(mano_dir, side)
     layer = get_layer(mano_dir, side)
@@ -50,7 +49,7 @@ def pad_sequence(mano_dir, *, side="right", frames=3, tilt_deg=0.0, lift_m=0.0, 
     align, _ = Rotation.align_vectors([[0, 0, -1.0]], [normal])
     R_pad = Rotation.from_euler("x", tilt_deg, degrees=True) * align
     betas = np.linspace(-0.5, 0.5, 10) * 0.3
-    j0 = rest_wrist_joint(mano_dir, side, betas[None])[0]
+    j0 = rest_wrist_joint(arrays, betas[None])[0]
     rest = (arrays.v_template + arrays.shapedirs @ betas - j0) @ R_pad.as_matrix().T + j0
     centre = np.array([185 * PITCH / 2, 105 * PITCH / 2, 0.0])
     go_pad = np.repeat(R_pad.as_rotvec()[None], frames, 0)

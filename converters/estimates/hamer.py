@@ -25,6 +25,7 @@ from scipy.spatial.transform import Rotation
 
 from converters.estimates import Estimates, flip_to_left
 from hope_data.errors import HopeError
+from hope_data.safe_pickle import load_plain_npz
 
 CROP_FOCAL = 5000.0
 CROP_SIZE = 256.0
@@ -61,11 +62,7 @@ def rotmats_to_axis_angle(mats: np.ndarray, path: Path, field: str) -> np.ndarra
 
 
 def load_hamer(path: Path, *, fmt: str, side: str | None, num_frames: int | None) -> Estimates:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except ValueError as e:
-        raise HopeError(f"{path}: not a plain npz ({e})") from None
+    d = load_plain_npz(path, label=str(path))
     required = ("frame", "is_right", "global_orient", "hand_pose", "betas", "pred_cam", "box_center", "box_size",
                 "img_size")
     for key in required:

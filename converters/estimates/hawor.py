@@ -21,57 +21,11 @@ from scipy.spatial.transform import Rotation
 from converters.estimates import Estimates
 from converters.estimates.hamer import rotmats_to_axis_angle
 from hope_data.errors import HopeError
+from hope_data.safe_pickle import load_plain_npz, restricted_joblib_load
 
 HAND_INDEX = {"left": 0, "right": 1}
 DEFAULT_FOCAL = 600.0
 CHUNK_NAME = re.compile(r"^(\d+)_(\d+)\.json$")
-
-
-def _torch_storage_from_bytes(data: bytes):
-    import io
-
-    import torch
-
-    # The storage bytes are a torch.save archive: read them with torch's own weights-only loader.
-    return torch.load(io.BytesIO(data), weights_only=True, map_location="cpu")
-
-
-def _torch_rebuild_tensor(storage, offset, size, stride, requires_grad=False, hooks=None, metadata=None):
-    import torch
-    from torch._utils import _rebuild_tensor_v2
-
-    if not isinstance(storage, (torch.TypedStorage, torch.UntypedStorage)) or hooks:
-        raise HopeError("world_space_res.pth: tensor record is not a plain storage")
-    return _rebuild_tensor_v2(storage, offset, size, stride, False, type(hooks)() if hooks is not None else None)
-
-
-# HaWoR dumps torch tensors with joblib: admit exactly the three names a tensor needs, each rebuilt
-# by torch's weights-only path. (Belongs in hope_data.safe_pickle; kept here until it is there.)
-_TORCH_NAMES = {("torch._utils", "_rebuild_tensor_v2"): _torch_rebuild_tensor,
-                ("torch.storage", "_load_from_bytes"): _torch_storage_from_bytes}
-
-
-def load_joblib_with_tensors(path: Path):
-    """Restricted joblib load (hope_data.safe_pickle) that also admits plain torch tensors."""
-    import collections
-    import io
-
-    from hope_data import safe_pickle
-
-    base = safe_pickle._JoblibUnpickler
-
-    class _Unpickler(base):
-        def find_class(self, module, name):
-            if (module, name) in _TORCH_NAMES:
-                return _TORCH_NAMES[(module, name)]
-            if (module, name) == ("collections", "OrderedDict"):
-                return collections.OrderedDict
-            return base.find_class(self, module, name)
-
-    raw = path.read_bytes()
-    if not raw.startswith(b"\x80"):  # compressed dumps: the shared loader handles arrays only
-        return safe_pickle.restricted_joblib_load(path, label=str(path))
-    return safe_pickle._run_load(_Unpickler(io.BytesIO(raw), str(path)), str(path))
 
 
 def _as_numpy(x, path: Path, field: str) -> np.ndarray:
@@ -81,15 +35,6 @@ def _as_numpy(x, path: Path, field: str) -> np.ndarray:
         return np.asarray(x)
     except Exception:
         raise HopeError(f"{path}: field '{field}' is a {type(x).__name__}, expected an array") from None
-
-
-def rest_wrist(mano_dir, side: str, betas: np.ndarray) -> np.ndarray:
-    """The MANO wrist joint with zero pose and translation, per row of betas (N, 10) -> (N, 3)."""
-    from hope_data.mano import load_mano_arrays
-
-    a = load_mano_arrays(mano_dir, side)
-    jr = np.asarray(a.J_regressor)[0]
-    return jr @ a.v_template + betas @ np.einsum("v,vcb->cb", jr, a.shapedirs).T
 
 
 def _camera_K(folder: Path, slam: dict | None, notes: list[str]) -> np.ndarray | None:
@@ -132,7 +77,9 @@ def _pick_side(valid: np.ndarray, side: str | None, path: Path) -> str:
 
 
 def _load_world(world: Path, slam_path: Path, side, num_frames, mano_dir) -> Estimates:
-    res = load_joblib_with_tensors(world)
+    from hope_data.mano import load_mano_arrays, rest_wrist_joint, transform_mano_to_frame
+
+    res = restricted_joblib_load(world, label=str(world), allow_torch_tensors=True)
     if not isinstance(res, (list, tuple)) or len(res) != 5:
         raise HopeError(f"{world}: expected a list [trans, rot, hand_pose, betas, valid], got {type(res).__name__}")
     names = ("trans", "rot", "hand_pose", "betas", "valid")
@@ -149,11 +96,7 @@ def _load_world(world: Path, slam_path: Path, side, num_frames, mano_dir) -> Est
     if num_frames is not None and n != num_frames:
         raise HopeError(f"{world}: estimates cover {n} frames, the video has {num_frames}: "
                         "an estimates file for another video?")
-    try:
-        with np.load(slam_path, allow_pickle=False) as z:
-            slam = {k: z[k] for k in z.files}
-    except ValueError as e:
-        raise HopeError(f"{slam_path}: not a plain npz ({e})") from None
+    slam = load_plain_npz(slam_path, label=str(slam_path))
     for key in ("traj", "scale"):
         if key not in slam:
             raise HopeError(f"{slam_path}: field '{key}' missing")
@@ -171,13 +114,11 @@ def _load_world(world: Path, slam_path: Path, side, num_frames, mano_dir) -> Est
     b = betas[h].astype(np.float64)
     finite = np.isfinite(b).all(1)
     j0 = np.zeros((n, 3))
-    j0[finite] = rest_wrist(mano_dir, side, b[finite])
-    R_w = Rotation.from_rotvec(np.nan_to_num(rot[h].astype(np.float64))).as_matrix()
-    go = Rotation.from_matrix(np.einsum("nji,njk->nik", R_c2w, R_w)).as_rotvec()
-    go[~np.isfinite(rot[h]).all(1)] = np.nan
-    wrist_c = np.einsum("nji,nj->ni", R_c2w, j0 + trans[h] - t_c2w)
+    j0[finite] = rest_wrist_joint(load_mano_arrays(mano_dir, side), b[finite])
+    R_w2c = R_c2w.transpose(0, 2, 1)
+    go, transl = transform_mano_to_frame(rot[h], trans[h], R_w2c, -np.einsum("nij,nj->ni", R_w2c, t_c2w), j0)
     notes = [f"{world}: world-space result moved to the camera frame with {slam_path.name}"]
-    return Estimates(global_orient=go, hand_pose=pose[h].astype(np.float64), betas=b, transl=wrist_c - j0,
+    return Estimates(global_orient=go, hand_pose=pose[h].astype(np.float64), betas=b, transl=transl,
                      valid=valid[h].copy(), side=side, frame_ids=np.arange(n, dtype=np.int64), source="hawor",
                      path=str(world), camera_K=_camera_K(world.parent, slam, notes), notes=notes)
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from converters.estimates import Estimates
 from hope_data.errors import HopeError
+from hope_data.safe_pickle import load_plain_npz
 
 REQUIRED = {"global_orient": 3, "hand_pose": 45, "betas": 10, "transl": 3}
 
@@ -33,11 +34,7 @@ def write_hope_npz(path: str | Path, global_orient, hand_pose, betas, transl, va
 
 
 def load_hope_npz(path: Path, *, side: str | None = None) -> Estimates:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except ValueError as e:
-        raise HopeError(f"{path}: not a plain npz ({e})") from None
+    data = load_plain_npz(path, label=str(path))
     for key in (*REQUIRED, "valid", "side"):
         if key not in data:
             raise HopeError(f"{path}: field '{key}' missing")

@@ -71,26 +71,27 @@ def rasterize(xy: np.ndarray, inv_depth: np.ndarray, faces: np.ndarray, width: i
     iz = inv_depth[faces[tid]].astype(np.float64)
     dz1, dz2 = iz[:, 1] - iz[:, 0], iz[:, 2] - iz[:, 0]
     az, bz, cz = a1 * dz1 + a2 * dz2, b1 * dz1 + b2 * dz2, iz[:, 0] + c1 * dz1 + c2 * dz2
-    coef = np.stack([a1, b1, c1, a2, b2, c2, az, bz, cz], 1).astype(np.float32)
+    a1, b1, c1, a2, b2, c2, az, bz, cz = (x.astype(np.float32) for x in (a1, b1, c1, a2, b2, c2, az, bz, cz))
 
-    local = np.arange(int(counts.sum()), dtype=np.int64) - np.repeat(np.cumsum(counts) - counts, counts)
-    owner = np.repeat(np.arange(tid.size), counts)
-    bw_o = bw[owner]
-    px = (xmin[owner] + local % bw_o).astype(np.float32)
-    py = (ymin[owner] + local // bw_o).astype(np.float32)
-    c = coef[owner]
-    l1 = c[:, 0] * px + c[:, 1] * py + c[:, 2]
-    l2 = c[:, 3] * px + c[:, 4] * py + c[:, 5]
+    n = int(counts.sum())
+    owner = np.repeat(np.arange(tid.size, dtype=np.int32), counts)
+    local = np.arange(n, dtype=np.int32) - np.repeat((np.cumsum(counts) - counts).astype(np.int32), counts)
+    bw_o = bw.astype(np.int32)[owner]
+    row = local // bw_o
+    px = (xmin.astype(np.int32)[owner] + local - row * bw_o).astype(np.float32)
+    py = (ymin.astype(np.int32)[owner] + row).astype(np.float32)
+    l1 = a1[owner] * px + b1[owner] * py + c1[owner]
+    l2 = a2[owner] * px + b2[owner] * py + c2[owner]
     eps = np.float32(-1e-6)
-    inside = (l1 >= eps) & (l2 >= eps) & (l1 + l2 <= 1 - eps)
-    owner, l1, l2, px, py, c = owner[inside], l1[inside], l2[inside], px[inside], py[inside], c[inside]
-    near = c[:, 6] * px + c[:, 7] * py + c[:, 8]
+    inside = np.flatnonzero((l1 >= eps) & (l2 >= eps) & (l1 + l2 <= 1 - eps))
+    owner, l1, l2, px, py = owner[inside], l1[inside], l2[inside], px[inside], py[inside]
+    near = az[owner] * px + bz[owner] * py + cz[owner]
     pix = py.astype(np.int64) * width + px.astype(np.int64)
     zbuf = np.full(width * height, -np.inf, dtype=np.float32)
     np.maximum.at(zbuf, pix, near)
-    win = near >= zbuf[pix]
+    win = np.flatnonzero(near >= zbuf[pix])
     pix, owner, l1, l2 = pix[win], owner[win], l1[win], l2[win]
-    # Exact depth ties (shared edges) keep the first fragment, so the output is order-independent of numpy internals.
+    # Exact depth ties (shared edges through a pixel centre) keep the first fragment.
     pix, first = np.unique(pix, return_index=True)
     return pix, tid[owner[first]], l1[first], l2[first]
 

@@ -1,9 +1,8 @@
 """Scenes of the synthetic world: grasps solved for contact, smooth trajectories, physics labels.
 
-A grasp is first solved in the hand's own frame (zero global orient and translation): the hold
-pose's vertices are computed, and the object is placed, or sized, so that the deepest hand vertex
-sits exactly ``depth`` inside it (exact analytic SDFs). The object is then put on a table in the
-world, and the hand's trajectory is a chain of smooth-step key poses relative to the object
+A grasp is first solved in the hand's own frame (hope_data.synth.grasps): the hold pose's vertices
+are computed, and the object is placed, or sized, so that the deepest hand vertex sits exactly
+``depth`` inside it (exact analytic SDFs). The object is then put on a table in the world, and the hand's trajectory is a chain of smooth-step key poses relative to the object
 (approach, touch or close, hold, release, retreat). Labels follow from the geometry:
 
 - distance_m: exact unsigned distance to every part's mesh (hope_data.geometry.PointMeshDistance)
@@ -25,7 +24,9 @@ from hope_data import geometry
 from hope_data.errors import HopeError
 from hope_data.synth import objects as obj
 from hope_data.synth import render as rnd
-from hope_data.synth.hand_rig import HandRig, hand_rig, rigid_to_mano
+from hope_data.synth.grasps import (Grasp, NoGrasp, apply_tf, hold_vertices, inv_tf, pinch_grasp, press_grasp, tf,
+                                    unit, wrap_grasp)
+from hope_data.synth.hand_rig import hand_rig, rigid_to_mano
 from hope_data.synth.sequence import SynthCamera, SynthHand, SynthPart, SynthSequence
 
 KINDS = ("box", "sphere", "cylinder", "articulated_box", "pad")
@@ -48,42 +49,6 @@ SOURCE_PLANS = {
 }
 MAX_PENETRATION_M = 0.006  # a retried grasp never pushes any vertex deeper than this
 DEFAULT_STIFFNESS_KPA_PER_MM = 8.0
-
-
-# ------------------------------------------------------------------------------------------------
-# small rigid-motion helpers
-
-
-def _tf(R=None, t=None) -> np.ndarray:
-    T = np.eye(4)
-    if R is not None:
-        T[:3, :3] = R
-    if t is not None:
-        T[:3, 3] = t
-    return T
-
-
-def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
-    return p @ T[..., :3, :3].swapaxes(-1, -2) + T[..., None, :3, 3] if T.ndim == 3 else p @ T[:3, :3].T + T[:3, 3]
-
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    R = T[..., :3, :3].swapaxes(-1, -2)
-    out = np.zeros_like(T)
-    out[..., :3, :3] = R
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", R, T[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def _unit(v):
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def _rotation_taking(a: np.ndarray, b: np.ndarray, spin: float = 0.0) -> np.ndarray:
-    """Rotation mapping unit a onto unit b, followed by a spin about b."""
-    r, _ = Rotation.align_vectors(b[None], a[None])
-    return Rotation.from_rotvec(spin * _unit(b)).as_matrix() @ r.as_matrix()
 
 
 def smootherstep(x: np.ndarray) -> np.ndarray:
@@ -110,252 +75,6 @@ class _Part:
     name: str
     prim: obj.Primitive
     color: np.ndarray  # (3,) base RGB
-
-
-def _union_sdf(points: np.ndarray, parts: list[tuple[obj.Primitive, np.ndarray]]) -> np.ndarray:
-    """Signed distance to the union of primitives posed by part->frame transforms (points in that frame)."""
-    return np.min([prim.sdf(_apply(_inv(T), points)) for prim, T in parts], axis=0)
-
-
-@dataclass
-class _Grasp:
-    curls: np.ndarray  # (5,) hold curls
-    spread: float
-    open_curls: np.ndarray  # (5,) shape far from the object
-    pre_curls: np.ndarray  # (5,) shape at first touch
-    close_mode: bool  # True: arrive open then close the fingers (pinch, wrap); False: pre-shape then press
-    u: np.ndarray  # approach direction in the hand frame (hand -> object)
-    T_hand_body: np.ndarray  # (4, 4) contacted body's frame -> hand frame at hold
-    depth: float
-    press: bool
-
-
-def _hold_vertices(rig: HandRig, betas, curls, spread) -> np.ndarray:
-    curls = np.atleast_2d(curls)
-    z = np.zeros((len(curls), 3))
-    return rig.forward(z, rig.pose_from_curls(curls, spread), np.asarray(betas)[None], z)[0]
-
-
-def _solve_size(fn, lo: float, hi: float, depth: float, iters: int = 40) -> float:
-    """Largest-to-smallest bisection of a size whose min SDF over the hand is -depth (min SDF falls with size)."""
-    for _ in range(iters):
-        mid = 0.5 * (lo + hi)
-        if fn(mid) > -depth:
-            lo = mid
-        else:
-            hi = mid
-    return 0.5 * (lo + hi)
-
-
-def _solve_press(verts, u, target, parts_in_body, q_body, m_body, spin, depth) -> np.ndarray:
-    """Body->hand transform putting surface point q (outward normal m) under ``target`` along u, at
-    the offset where the deepest hand vertex is ``depth`` inside the union of the body's parts."""
-    R = _rotation_taking(m_body, -u, spin)
-    base = (verts - target) @ R + q_body  # body-frame vertices at offset s = 0
-    ru = R.T @ u
-
-    def min_sdf(s_values):  # body placed at offset s along u: p_body = base - s * R^T u
-        pts = base[None] - np.asarray(s_values)[:, None, None] * ru
-        return _union_sdf(pts, parts_in_body).min(axis=1)
-
-    s_hi = ((verts - target) @ u).max() + 0.03
-    s = np.arange(s_hi, s_hi - 0.25, -0.002)  # thinner than the thinnest part (8 mm lid)
-    hit = np.flatnonzero(min_sdf(s) <= -depth)
-    if hit.size == 0 or hit[0] == 0:
-        raise _NoGrasp("press solve found no contact")
-    hi, lo = s[hit[0] - 1], s[hit[0]]  # hi: shallower than depth, lo: at least as deep
-    for _ in range(10):  # each round shrinks the bracket five-fold
-        mids = np.linspace(hi, lo, 6)[1:-1]
-        vals = min_sdf(mids)
-        deep = np.flatnonzero(vals <= -depth)
-        k = deep[0] if deep.size else len(mids)
-        hi, lo = (mids[k - 1] if k > 0 else hi), (mids[k] if k < len(mids) else lo)
-    return _tf(R, target + 0.5 * (hi + lo) * u - R @ q_body)
-
-
-class _NoGrasp(RuntimeError):
-    pass
-
-
-def _random_curls(rng, lo, hi) -> np.ndarray:
-    return rng.uniform(np.broadcast_to(lo, 5), np.broadcast_to(hi, 5))
-
-
-def _press_grasp(rig, betas, rng, grasp, parts_in_body, q_body, m_body, depth) -> _Grasp:
-    for _ in range(12):
-        if grasp == "palm_press":
-            curls = _random_curls(rng, [0.0, -0.06, -0.06, -0.06, -0.06], [0.2, 0.05, 0.05, 0.05, 0.05])
-            spread = rng.uniform(0.0, 0.8)
-            verts = _hold_vertices(rig, betas, curls, spread)[0]
-            region = rig.palmar  # a flat hand: palm and finger pads meet the surface together
-            u = _unit(rig.palm_normal + rng.normal(0, 0.08, 3))
-        else:
-            pressing = [[1], [1, 2], [1, 2, 3], [0], [2], [1]][rng.integers(0, 6)]
-            curls = _random_curls(rng, [0.3, 0.6, 0.6, 0.6, 0.6], [0.6, 0.95, 0.95, 0.95, 0.95])
-            curls[pressing] = rng.uniform(0.2, 0.45, len(pressing))
-            spread = rng.uniform(0.0, 0.5)
-            z = np.zeros((1, 3))
-            verts, joints = rig.forward(z, rig.pose_from_curls(curls, spread), betas[None], z)
-            verts, joints = verts[0], joints[0]
-            u = _fingertip_direction(rig, verts, joints, pressing, rng)
-            if u is None:
-                continue
-            region = rig.distal[pressing].any(axis=0)
-        target = verts[rig.palm_region if grasp == "palm_press" else region].mean(axis=0)
-        T = _solve_press(verts, u, target, parts_in_body, q_body, m_body, rng.uniform(-np.pi, np.pi), depth)
-        sdf = _union_sdf(verts, [(p, T @ Tp) for p, Tp in parts_in_body])
-        touching = sdf < 0
-        if touching.any() and region[touching].mean() >= 0.6:
-            open_curls = np.clip(curls * rng.uniform(0.1, 0.5), -0.05, None)
-            return _Grasp(curls, spread, open_curls, curls, False, u, T, depth, True)
-    raise _NoGrasp("no press grasp found")
-
-
-def _fingertip_direction(rig, verts, joints, pressing, rng):
-    """A press direction whose extreme hand vertices are the pressing fingertips' distal pulp.
-
-    A fingertip's surface normals sweep from its pad normal to its distal direction; pressing
-    along a direction in between puts the rounded pulp, not the palm or a knuckle, on the surface.
-    """
-    pad_n = _unit(rig.posed_normals(verts)[rig.tip_pads[pressing].any(axis=0)].sum(axis=0))
-    distal_dir = _unit(sum(_unit(joints[4 + 4 * k] - joints[3 + 4 * k]) for k in pressing))
-    tips = rig.distal[pressing].any(axis=0)
-    valid = []
-    for w in np.linspace(0.0, 1.0, 11):
-        u = _unit((1 - w) * pad_n + w * distal_dir)
-        if len(pressing) >= 2:  # tilt so every pressing fingertip reaches the plane together
-            ext = np.stack([verts[rig.distal[k]][np.argmax(verts[rig.distal[k]] @ u)] for k in pressing])
-            if len(ext) == 2:
-                e = _unit(ext[1] - ext[0])
-                u = _unit(u - (u @ e) * e)
-            else:
-                n = np.linalg.svd(ext - ext.mean(0))[2][-1]
-                u = _unit(n * np.sign(n @ u))
-        h = verts @ u
-        margin = h[tips].max() - h[~tips].max()  # how far the tips reach beyond everything else
-        if margin > 0.004:
-            valid.append(u)
-    return valid[int(rng.integers(len(valid)))] if valid else None
-
-
-def _pinch_grasp(rig, betas, rng, kind, depth) -> tuple[_Grasp, obj.Primitive]:
-    n_cand = 24
-    all_curls = rng.uniform([0.45, 0.3, 0.5, 0.6, 0.6], [0.8, 0.6, 0.9, 0.95, 0.95], (n_cand, 5))
-    spreads = rng.uniform(0.0, 0.3, n_cand)
-    z = np.zeros((n_cand, 3))
-    all_verts = rig.forward(z, rig.pose_from_curls(all_curls, spreads), np.broadcast_to(betas, (n_cand, 10)), z)[0]
-    for curls, spread, verts in zip(all_curls, spreads, all_verts):
-        thumb, index = verts[rig.tip_pads[0]], verts[rig.tip_pads[1]]
-        d = np.linalg.norm(thumb[:, None] - index[None], axis=-1)
-        i, j = np.unravel_index(np.argmin(d), d.shape)
-        gap = d[i, j]
-        if not 0.02 <= gap <= 0.07:
-            continue
-        e = _unit(index[j] - thumb[i])
-        centre = 0.5 * (index[j] + thumb[i])
-        a1 = _unit(np.cross(e, rig.palm_normal))
-        a2 = np.cross(e, a1)
-        other = rng.uniform(0.01, 0.022, 2)
-        hh = rng.uniform(0.012, 0.03)
-        best = None
-        for phi in rng.uniform(0, np.pi) + np.arange(4) * np.pi / 4:  # the roll that leaves most room
-            axis = np.cos(phi) * a1 + np.sin(phi) * a2
-            R = np.stack([e, np.cross(axis, e), axis], 1)
-            if kind == "box":
-                make = lambda r: obj.make_box((r, other[0], other[1]))  # noqa: E731
-            elif kind == "cylinder":
-                make = lambda r: obj.make_cylinder(r, hh)  # noqa: E731
-            else:
-                make = obj.make_sphere
-            T = _tf(R, centre)
-            local = _apply(_inv(T), verts)
-            r = _solve_size(lambda x: make(x).sdf(local).min(), 0.002, gap / 2 + 0.03, depth)  # noqa: B023
-            if best is None or r > best[0]:
-                best = (r, make, T)
-            if kind == "sphere":
-                break
-        r, make, T = best
-        prim = make(r)
-        sdf = prim.sdf(_apply(_inv(T), verts))
-        if r < 0.008 or sdf[rig.tip_pads[0]].min() > 0.003 or sdf[rig.tip_pads[1]].min() > 0.003:
-            continue
-        u, pre = _pinch_approach(rig, betas, curls, spread, prim, T, e, centre - verts[rig.palm_region].mean(axis=0))
-        if u is None:
-            continue
-        open_curls = curls * rng.uniform(0.1, 0.3)
-        return _Grasp(curls, spread, open_curls, pre, True, u, T, depth, False), prim
-    raise _NoGrasp("no pinch grasp found")
-
-
-def _pinch_approach(rig, betas, curls, spread, prim, T, e, outward):
-    """Approach direction and pre-shape (thumb and index opened) along which the object comes
-    between the fingers and the fingers close on it without cutting into it anywhere."""
-    a1 = _unit(outward - (outward @ e) * e)
-    a2 = np.cross(e, a1)
-    angles = np.radians([0, 30, -30, 60, -60, 90, -90])
-    dirs = np.cos(angles)[:, None] * a1 + np.sin(angles)[:, None] * a2
-    scales = np.array([0.3, 0.5, 0.7])
-    pres = np.tile(curls, (len(scales), 1))
-    pres[:, [0, 1]] *= scales[:, None]
-    w = np.linspace(0.0, 1.0, 5)[:, None, None]
-    closing = (pres[None] * (1 - w) + curls[None, None] * w).reshape(-1, 5)  # (5 * scales, 5)
-    closing_verts = _hold_vertices(rig, betas, closing, spread).reshape(5, len(scales), -1, 3)
-    inv = _inv(T)
-    close_pen = -prim.sdf(_apply(inv, closing_verts.reshape(-1, 3))).reshape(5, len(scales), -1).min(axis=(0, 2))
-    steps = np.linspace(0.0, 0.12, 25)
-    best = (np.inf, None, None)
-    for k in range(len(scales)):
-        local = _apply(inv, closing_verts[0, k])  # hand at the pre-shape; the object slides in along -d
-        for d in dirs:
-            shift = (inv[:3, :3] @ d)[None, :] * steps[:, None]  # hand backed off along -d == object ahead
-            pen = -prim.sdf(local[None] - shift[:, None, :]).min()
-            score = max(pen, close_pen[k])
-            if score < best[0]:
-                best = (score, d, pres[k])
-    if best[0] > -prim.sdf(_apply(inv, closing_verts[-1, 0])).min() + 0.0025:
-        return None, None
-    return best[1], best[2]
-
-
-def _wrap_grasp(rig, betas, rng, kind, depth) -> tuple[_Grasp, obj.Primitive]:
-    for _ in range(12):
-        base = rng.uniform(0.5, 0.8)
-        curls = np.clip(base + rng.normal(0, 0.05, 5), 0.3, 0.95)
-        curls[0] = rng.uniform(0.35, 0.7)
-        spread = rng.uniform(0.0, 0.3)
-        verts = _hold_vertices(rig, betas, curls, spread)[0]
-        palm = verts[rig.palm_region].mean(axis=0)
-        tilt = Rotation.from_rotvec(rig.palm_normal * rng.uniform(-0.25, 0.25)).as_matrix()
-        axis = tilt @ rig.lateral
-        x = rig.palm_normal - (rig.palm_normal @ axis) * axis
-        x = _unit(x)
-        R = np.stack([x, np.cross(axis, x), axis], 1)
-        hh = rng.uniform(0.05, 0.09)
-        ratio = rng.uniform(0.7, 1.0)
-        if kind == "box":
-            make = lambda r: obj.make_box((r, r * ratio, hh))  # noqa: E731
-        elif kind == "cylinder":
-            make = lambda r: obj.make_cylinder(r, hh)  # noqa: E731
-        else:
-            make = obj.make_sphere
-        best = None
-        for guess in (0.02, 0.025, 0.03, 0.035, 0.045):
-            T = _tf(R, palm + rig.palm_normal * guess + rig.forward_dir * rng.uniform(0.0, 0.02))
-            local = _apply(_inv(T), verts)
-            r = _solve_size(lambda s: make(s).sdf(local).min(), 0.003, 0.08, depth)  # noqa: B023
-            sdf = make(r).sdf(local)
-            score = int((np.abs(sdf) < 0.004).sum())
-            if r >= 0.015 and (best is None or score > best[0]):
-                best = (score, r, T)
-        if best is None or best[0] < 20:
-            continue
-        _, r, T = best
-        prim = make(r)
-        u = _unit(T[:3, 3] - palm)
-        open_curls = curls * rng.uniform(0.0, 0.2)
-        pre = curls * 0.2
-        return _Grasp(curls, spread, open_curls, pre, True, u, T, depth, False), prim
-    raise _NoGrasp("no wrap grasp found")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -416,13 +135,13 @@ def _timing(rng) -> _Timing:
     return _Timing(touch, hold, release, release + rng.uniform(0.08, 0.12))
 
 
-def _hand_trajectory(rig, betas, grasp: _Grasp, tau, timing: _Timing, rng, body_to_world):
+def _hand_trajectory(rig, betas, grasp: Grasp, tau, timing: _Timing, rng, body_to_world):
     """Per-frame MANO parameters of a hand following ``grasp`` on a body moving as body_to_world (F, 4, 4)."""
     tm = timing
     u = grasp.u
     far = rng.uniform(0.09, 0.15)
     pre = rng.uniform(0.015, 0.025) if not grasp.close_mode else 0.003
-    lat0, lat1 = (_unit(np.cross(u, rng.normal(size=3))) * rng.uniform(0.02, 0.06) for _ in range(2))
+    lat0, lat1 = (unit(np.cross(u, rng.normal(size=3))) * rng.uniform(0.02, 0.06) for _ in range(2))
     wob0, wob1 = rng.normal(0, 0.2, 3), rng.normal(0, 0.2, 3)
     back = _keyed(tau, [(0, far), (tm.touch, pre), (tm.hold, 0.0), (tm.release, 0.0), (tm.leave, pre), (1, far)])
     # sideways drift and wrist wobble settle while the hand is still a few cm away, and resume only once it is
@@ -441,12 +160,12 @@ def _hand_trajectory(rig, betas, grasp: _Grasp, tau, timing: _Timing, rng, body_
     curls = _keyed(tau, curl_keys)
     hand_pose = rig.pose_from_curls(curls, grasp.spread)
 
-    pivot = _hold_vertices(rig, betas, grasp.curls, grasp.spread)[0][rig.palm_region].mean(axis=0)
+    pivot = hold_vertices(rig, betas, grasp.curls, grasp.spread)[0][rig.palm_region].mean(axis=0)
     offsets = np.zeros((len(tau), 4, 4))
     for i in range(len(tau)):
         Rw = Rotation.from_rotvec(wobble[i]).as_matrix()
-        offsets[i] = _tf(Rw, pivot - Rw @ pivot - back[i] * u + lateral[i])
-    G = body_to_world @ _inv(grasp.T_hand_body)[None] @ offsets  # hand frame -> world, per frame
+        offsets[i] = tf(Rw, pivot - Rw @ pivot - back[i] * u + lateral[i])
+    G = body_to_world @ inv_tf(grasp.T_hand_body)[None] @ offsets  # hand frame -> world, per frame
     go, transl = rigid_to_mano(G[:, :3, :3], G[:, :3, 3], rig.root_joint(betas))
     return go, hand_pose, transl
 
@@ -467,7 +186,7 @@ def physics_labels(verts, parts_world, contact_threshold_m=0.01, stiffness_kpa_p
     signed = np.full((n_frames, n_verts), np.inf)
     band = contact_threshold_m + 0.005
     for prim, part_to_world in parts_world:
-        local = _apply(_inv(part_to_world), verts).reshape(-1, 3)  # in the part frame
+        local = apply_tf(inv_tf(part_to_world), verts).reshape(-1, 3)  # in the part frame
         sdf = prim.sdf(local)
         # exact mesh distance where contact is decided; beyond the band the analytic distance,
         # which differs from the mesh's by at most its tessellation sagitta (0 for boxes, < 0.1 mm)
@@ -494,7 +213,7 @@ def pad_pressure_image(verts, faces, pressure_kpa, pad_to_world, blur_sigma_sens
     img = np.zeros(obj.PAD_ROWS * obj.PAD_COLS, np.float32)
     loaded = (pressure_kpa[faces] > 0).any(axis=1)
     if loaded.any():
-        local = _apply(_inv(pad_to_world), verts)
+        local = apply_tf(inv_tf(pad_to_world), verts)
         xy = local[:, :2] / obj.PAD_PITCH_M
         pix, face, l1, l2 = rnd.rasterize(xy, -local[:, 2], faces, obj.PAD_COLS, obj.PAD_ROWS, keep=loaded)
         img[pix] = rnd.interpolate(pressure_kpa[:, None].astype(np.float64), faces, face, l1, l2)[:, 0]
@@ -516,9 +235,9 @@ def _cameras(rng, n, style, target, hand_dir, width, height) -> list[SynthCamera
         if ego:  # behind and above the hand, looking down at the work (a head-mounted view)
             back = hand_dir.copy()
             back[2] = 0.0
-            back = _unit(back) if np.linalg.norm(back) > 1e-6 else np.array([1.0, 0, 0])
+            back = unit(back) if np.linalg.norm(back) > 1e-6 else np.array([1.0, 0, 0])
             eye = target + back * rng.uniform(0.18, 0.3) + np.array([0, 0, rng.uniform(0.3, 0.42)])
-            fov = rng.uniform(70, 85)
+            fov = rng.uniform(62, 78)
         else:
             az = az0 + 2 * np.pi * c / max(n, 1) + rng.uniform(-0.3, 0.3)
             el = rng.uniform(np.radians(25), np.radians(65))
@@ -534,7 +253,7 @@ def _part_colors(prim: obj.Primitive, base: np.ndarray, rng) -> np.ndarray:
     """Per-render-vertex colour: the base colour with a procedural band pattern in the part frame."""
     v, _, _ = prim.render_mesh()
     freq, phase = rng.uniform(20, 60), rng.uniform(0, 2 * np.pi)
-    axis = _unit(rng.normal(size=3))
+    axis = unit(rng.normal(size=3))
     band = 0.85 + 0.15 * np.sign(np.sin(v @ axis * freq + phase))
     if prim.kind == "pad":  # a dark sensor with a faint sensel grid
         band = 0.9 + 0.1 * ((np.floor(v[:, 0] / 0.01) + np.floor(v[:, 1] / 0.01)) % 2)
@@ -557,33 +276,43 @@ def _render_frames(seq_rng, rig_by_hand, hands, part_list, part_poses, cameras, 
         for i in indices:
             v, f, n, c = meshes[i]
             pose = part_poses[i][t]
-            vs.append(_apply(pose, v)), fs.append(f + off), cs.append(rnd.shade(c, n @ pose[:3, :3].T, light))
+            vs.append(apply_tf(pose, v)), fs.append(f + off), cs.append(rnd.shade(c, n @ pose[:3, :3].T, light))
             off += len(v)
         return np.concatenate(vs), np.concatenate(fs), np.concatenate(cs)
 
-    static_ids = [i for i, st in enumerate(static) if st]
-    moving_ids = [i for i, st in enumerate(static) if not st]
-    bases = []  # per camera: the background with the static parts drawn, and their nearness
-    for cam, bg in zip(cameras, backgrounds):
+    # Per camera, pre-drawn backgrounds: with the never-moving parts, and with every part at its
+    # first pose (used for the frames where nothing has moved yet or everything is back).
+    at_rest = np.stack([np.all(np.isclose(pose, pose[:1]), axis=(1, 2)) for pose in part_poses]).all(axis=0)
+    never_moving = [i for i, st in enumerate(static) if st]
+    moving = [i for i, st in enumerate(static) if not st]
+
+    def base(cam, bg, ids):
         near = np.full(cam.width * cam.height, -np.inf, np.float32)
-        if static_ids:
-            sv, sf, sc = part_mesh(static_ids, 0)
+        if ids:
+            sv, sf, sc = part_mesh(ids, 0)
             layer = rnd.rasterize_layer(sv, sf, sc, cam.K, cam.world_to_cam, cam.width, cam.height, True)
             bg = rnd.composite([layer], cam.width, cam.height, bg, near)
-        bases.append((bg, near))
+        return bg, near
+
+    bases = [base(cam, bg, never_moving) for cam, bg in zip(cameras, backgrounds)]
+    rest_bases = [base(cam, bg, list(range(len(part_list)))) for cam, bg in zip(cameras, backgrounds)] \
+        if moving and at_rest.any() else bases
     for t in range(n_frames):
         verts, faces, colors, offset = [], [], [], 0
         for (hand, pressure), rig, skin in zip(hands, rig_by_hand, skins):
             hv = hand.vertices[t]
-            load = 0.5 * pressure[t] + 0.5 * (rig.smooth_op @ (rig.smooth_op @ pressure[t]))  # blanching spreads a little
+            spread = pressure[t]
+            for _ in range(4):  # blanching reaches past the contact patch (pulp sides, nail bed)
+                spread = rig.smooth_op @ spread
+            load = pressure[t] + 3.0 * spread
             verts.append(hv), faces.append(rig.outward_faces + offset)
             colors.append(rnd.shade(rnd.blanch(skin, load), rig.posed_normals(hv), light))
             offset += len(hv)
-        if moving_ids:
-            mv, mf, mc = part_mesh(moving_ids, t)
+        if moving and not at_rest[t]:
+            mv, mf, mc = part_mesh(moving, t)
             verts.append(mv), faces.append(mf + offset), colors.append(mc)
         V, Fc, C = np.concatenate(verts), np.concatenate(faces), np.concatenate(colors)
-        for cam, (bg, near) in zip(cameras, bases):
+        for cam, (bg, near) in zip(cameras, rest_bases if at_rest[t] else bases):
             layer = rnd.rasterize_layer(V, Fc, C, cam.K, cam.world_to_cam, cam.width, cam.height, True)
             img = rnd.composite([layer], cam.width, cam.height, bg, near.copy())
             cam.images.append(rnd.encode_jpeg(img))
@@ -635,7 +364,7 @@ def _object_parts(kind, rng, grasp_name) -> tuple[list[_Part], dict]:
         q = np.array([r, 0.0, rng.uniform(-0.4, 0.4) * hh])
         return [_Part("body", obj.make_cylinder(r, hh), color())], {"q": q, "m": np.array([1.0, 0, 0]), "body": 0}
     r = rng.uniform(0.04, 0.08)
-    m = _unit(rng.normal(size=3))
+    m = unit(rng.normal(size=3))
     return [_Part("body", obj.make_sphere(r), color())], {"q": r * m, "m": m, "body": 0}
 
 
@@ -666,7 +395,7 @@ def make_sequence(kind: str, grasp: str, frames: int, seed: int, mano_dir=None, 
             return _build(kind, grasp, frames, rng, mano_dir, side, num_cameras, width, height, fps,
                           contact_threshold_m, stiffness_kpa_per_mm, render, two_hands, camera_style,
                           sequence_id or f"{kind}_{grasp}_{seed}")
-        except (_TooDeep, _NoGrasp) as exc:
+        except (_TooDeep, NoGrasp) as exc:
             last_error = exc
     raise RuntimeError(f"could not build a {kind}/{grasp} sequence for seed {seed}: {last_error}")
 
@@ -687,26 +416,25 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
         # the other parts as seen from the contacted body's frame at the hold-start articulation
         rel = [np.eye(4)] * len(parts)
         if kind == "articulated_box":
-            rel = [_tf(obj.rotation_z(angle0)), np.eye(4)]  # bottom in the lid's frame; the lid itself
-        grasp = _press_grasp(rig, betas, rng, grasp_name, [(p.prim, T) for p, T in zip(parts, rel)],
+            rel = [tf(obj.rotation_z(angle0)), np.eye(4)]  # bottom in the lid's frame; the lid itself
+        grasp = press_grasp(rig, betas, rng, grasp_name, [(p.prim, T) for p, T in zip(parts, rel)],
                              contact_face["q"], contact_face["m"], depth)
     else:
         body, angle0 = 0, 0.0
-        fn = _pinch_grasp if grasp_name == "pinch" else _wrap_grasp
+        fn = pinch_grasp if grasp_name == "pinch" else wrap_grasp
         grasp, prim = fn(rig, betas, rng, kind, depth)
         parts = [_Part("body", prim, rng.uniform(0.15, 0.9, 3))]
 
     # world: the object rests on the table (z = 0), the hand comes from above or the side
     R_rest_obj = _choose_rest(kind, rng, grasp.T_hand_body[:3, :3], grasp.u)  # body (or canonical) -> world
     n_frames = frames
-    tau = np.linspace(0.0, 1.0, n_frames) if n_frames > 1 else None
     timing = _timing(rng)
-    if tau is None:
-        tau = np.array([0.5 * (timing.hold + timing.release)])
+    # normalised time per frame; a single frame (MOW) is a snapshot in the middle of the hold
+    tau = np.linspace(0.0, 1.0, n_frames) if n_frames > 1 else np.array([0.5 * (timing.hold + timing.release)])
 
     # articulation and carry
     articulation = None
-    obj_to_world0 = _tf(R_rest_obj)
+    obj_to_world0 = tf(R_rest_obj)
     if kind == "articulated_box":
         angle1 = rng.uniform(0.0, 0.1)
         articulation = _keyed(tau, [(0, angle0), (timing.hold, angle0), (timing.release, angle1), (1, angle1)])
@@ -719,14 +447,14 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
         sx, sy = obj.PAD_COLS * obj.PAD_PITCH_M, obj.PAD_ROWS * obj.PAD_PITCH_M
         obj_to_world0[:3, 3] = -R_rest_obj @ np.array([sx / 2, sy / 2, 0.0])
     else:
-        lowest = min((_apply(obj_to_world0, p.prim.vertices)[:, 2].min() for p in parts))
+        lowest = min((apply_tf(obj_to_world0, p.prim.vertices)[:, 2].min() for p in parts))
         obj_to_world0[:3, 3] = [rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), -lowest]
     carry = np.tile(np.eye(4), (n_frames, 1, 1))
     carry[:, 2, 3] = lift
     obj_to_world = carry @ obj_to_world0[None]
     part_poses = [obj_to_world.copy() for _ in parts]
     if kind == "articulated_box":
-        lid = np.stack([_tf(obj.rotation_z(-a)) for a in articulation])
+        lid = np.stack([tf(obj.rotation_z(-a)) for a in articulation])
         part_poses[1] = obj_to_world @ lid
     body_to_world = part_poses[body]
 
@@ -744,7 +472,7 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
         betas2 = rng.normal(0.0, 0.5, 10)
         dims = contact_face["dims"]
         q2 = np.array([-dims["length"] * rng.uniform(0.35, 0.65), -dims["height"] * rng.uniform(0.4, 0.6), dims["width"] / 2])
-        g2 = _press_grasp(rig2, betas2, rng, "palm_press", [(parts[0].prim, np.eye(4))], q2, np.array([0, 0, 1.0]),
+        g2 = press_grasp(rig2, betas2, rng, "palm_press", [(parts[0].prim, np.eye(4))], q2, np.array([0, 0, 1.0]),
                           rng.uniform(0.0008, 0.003))
         t2 = _timing(rng)
         go2, hp2, tr2 = _hand_trajectory(rig2, betas2, g2, tau, t2, rng, part_poses[0])
@@ -760,12 +488,12 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
         pad_pressure = np.stack([pad_pressure_image(verts[t], rig.faces, pressure[t], pad_to_world) for t in range(n_frames)])
 
     hold_frame = int(np.argmin(np.abs(tau - 0.5 * (timing.hold + timing.release))))
-    obj_centre = np.mean([_apply(pose[hold_frame], p.prim.vertices).mean(0) for p, pose in zip(parts, part_poses)], axis=0)
+    obj_centre = np.mean([apply_tf(pose[hold_frame], p.prim.vertices).mean(0) for p, pose in zip(parts, part_poses)], axis=0)
     hand_centre = verts[hold_frame].mean(axis=0)
     target = 0.6 * obj_centre + 0.4 * hand_centre
     cameras = _cameras(rng, num_cameras, camera_style, target, hand_centre - obj_centre, width, height)
     if render:
-        light = _unit(np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.8, 2.0)]))
+        light = unit(np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.8, 2.0)]))
         all_hands = [(hand, rig)] + other_hands
         skin = rnd.SKIN_TONES_RGB[rng.integers(0, len(rnd.SKIN_TONES_RGB))] * rng.uniform(0.92, 1.05)
         skins = [np.clip(skin[None] * rng.uniform(0.97, 1.03, (778, 1)), 0, 1) for _ in all_hands]
@@ -792,7 +520,7 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
 
 
 def _label_checked(verts, parts_world, threshold, stiffness):
-    local_min = np.min([prim.sdf(_apply(_inv(pose), verts).reshape(-1, 3)).min() for prim, pose in parts_world])
+    local_min = np.min([prim.sdf(apply_tf(inv_tf(pose), verts).reshape(-1, 3)).min() for prim, pose in parts_world])
     if -local_min > min(MAX_PENETRATION_M, 0.8 * threshold):
         raise _TooDeep(f"a vertex goes {-local_min * 1000:.1f} mm deep")
     return physics_labels(verts, parts_world, threshold, stiffness)

@@ -36,21 +36,19 @@ class CameraHand:
     vertices: np.ndarray | None = None  # (N, 778, 3) camera frame, for crop boxes
 
 
-def rest_wrist_joint(mano_dir, side: str, betas: np.ndarray) -> np.ndarray:
-    from hope_data.mano import load_mano_arrays
+def _rest_wrist(mano_dir, side: str, betas: np.ndarray) -> np.ndarray:
+    from hope_data.mano import load_mano_arrays, rest_wrist_joint
 
-    a = load_mano_arrays(mano_dir, side)
-    shaped = a.v_template[None] + np.einsum("vcb,nb->nvc", a.shapedirs, betas)
-    return np.einsum("v,nvc->nc", np.asarray(a.J_regressor)[0], shaped)
+    return rest_wrist_joint(load_mano_arrays(mano_dir, side), betas)
 
 
 def hand_in_camera(hand, world_to_cam: np.ndarray, mano_dir) -> CameraHand:
-    """SynthHand (world frame) -> camera frame; MANO rotates about the rest wrist joint J0."""
-    R, t = world_to_cam[:3, :3], world_to_cam[:3, 3]
-    j0 = rest_wrist_joint(mano_dir, hand.side, np.asarray(hand.betas, np.float64)[None].repeat(len(hand.transl), 0))
-    go = Rotation.from_matrix(R @ Rotation.from_rotvec(hand.global_orient).as_matrix()).as_rotvec()
-    transl = (j0 + hand.transl) @ R.T + t - j0
-    verts = None if hand.vertices is None else hand.vertices @ R.T + t
+    """SynthHand (world frame) -> camera frame (hope_data.mano.transform_mano_to_frame)."""
+    from hope_data.mano import transform_mano_to_frame
+
+    j0 = _rest_wrist(mano_dir, hand.side, np.asarray(hand.betas, np.float64)[None].repeat(len(hand.transl), 0))
+    go, transl = transform_mano_to_frame(hand.global_orient, hand.transl, world_to_cam[:3, :3], world_to_cam[:3, 3], j0)
+    verts = None if hand.vertices is None else hand.vertices @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
     return CameraHand(hand.side, go, np.asarray(hand.hand_pose, np.float64), np.repeat(np.asarray(hand.betas)[None],
                       len(go), 0).astype(np.float64), transl, np.asarray(hand.present, bool).copy(), verts)
 
@@ -113,7 +111,7 @@ def write_hamer(path: Path, h: CameraHand, K: np.ndarray, image_size=(1920, 1080
     K_full = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
     rows = np.flatnonzero(valid)
     betas = a["betas"][rows]
-    j0 = rest_wrist_joint(mano_dir, h.side, np.nan_to_num(betas))
+    j0 = _rest_wrist(mano_dir, h.side, np.nan_to_num(betas))
     cam_t = _move_to_camera(a["transl"][rows], j0, np.asarray(K, np.float64), K_full)
     # Crop box: around the projected hand when vertices are known, else around the wrist.
     if h.vertices is not None:
@@ -164,12 +162,14 @@ def write_hawor(folder: Path, h: CameraHand, K: np.ndarray, image_size=(1920, 10
     import joblib
     import torch
 
+    from hope_data.mano import transform_mano_to_frame
+
     n, valid, a = _frames(h, missing, nan_frames, extra_frames)
     W, H = image_size
     focal = float(K[0, 0])
     K_h = np.array([[focal, 0, W / 2], [0, focal, H / 2], [0, 0, 1.0]])
     betas = a["betas"]
-    j0 = rest_wrist_joint(mano_dir, h.side, np.nan_to_num(betas))
+    j0 = _rest_wrist(mano_dir, h.side, np.nan_to_num(betas))
     transl_c = _move_to_camera(a["transl"], j0, np.asarray(K, np.float64), K_h)
     # A SLAM world that is not the camera: a fixed rotation and offset plus a slow drift.
     rng = np.random.default_rng(seed)
@@ -178,10 +178,7 @@ def write_hawor(folder: Path, h: CameraHand, K: np.ndarray, image_size=(1920, 10
     R_c2w = (R0 * drift).as_matrix()
     t_c2w = rng.normal(0, 0.3, 3) + np.outer(np.arange(n), rng.normal(0, 0.002, 3))
     scale = 1.7
-    R_c = Rotation.from_rotvec(np.nan_to_num(a["global_orient"])).as_matrix()
-    rot_w = Rotation.from_matrix(R_c2w @ R_c).as_rotvec()
-    trans_w = np.einsum("nij,nj->ni", R_c2w, j0 + transl_c) + t_c2w - j0
-    rot_w[np.isnan(a["global_orient"]).any(1)] = np.nan
+    rot_w, trans_w = transform_mano_to_frame(a["global_orient"], transl_c, R_c2w, t_c2w, j0)
     hand = 0 if h.side == "left" else 1
     world = {"trans": np.zeros((2, n, 3)), "rot": np.zeros((2, n, 3)), "pose": np.zeros((2, n, 45)),
              "betas": np.zeros((2, n, 10))}
