@@ -18,9 +18,11 @@ import typer
 from converters.distance_contact import (
     DEFAULT_CLAMP_MM,
     DEFAULT_THRESHOLD_MM,
+    ClampMmOption,
     DeformingSurface,
     DistanceLabeller,
     RigidPart,
+    ThresholdMmOption,
     pose_matrix,
 )
 from hope_data.cli_common import Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with, run_cli
@@ -342,10 +344,8 @@ def command(
     mano_dir: ManoDir = None,
     views: Annotated[str, typer.Option("--views", help="all | ego (view 0, protocol p2) | allo (views 1-8, p1).")] = "all",
     images: Annotated[str, typer.Option("--images", help="images (full, with intrinsics) | cropped_images.")] = "images",
-    threshold_mm: Annotated[float, typer.Option("--threshold-mm", help="Contact when distance < this (HACO: 10).")]
-    = DEFAULT_THRESHOLD_MM,
-    clamp_mm: Annotated[float, typer.Option("--clamp-mm", help="object_distance_mm is clamped at this value.")]
-    = DEFAULT_CLAMP_MM,
+    threshold_mm: ThresholdMmOption = DEFAULT_THRESHOLD_MM,
+    clamp_mm: ClampMmOption = DEFAULT_CLAMP_MM,
     other_hand: Annotated[bool, typer.Option("--other-hand/--no-other-hand", help="Count the other hand as a contact "
                                              "surface too (HACO does).")] = True,
     articulated_part: Annotated[int, typer.Option("--articulated-part", help="parts.json value that articulates "

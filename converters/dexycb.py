@@ -21,8 +21,10 @@ import yaml
 from converters.distance_contact import (
     DEFAULT_CLAMP_MM,
     DEFAULT_THRESHOLD_MM,
+    ClampMmOption,
     DistanceLabeller,
     RigidPart,
+    ThresholdMmOption,
     pose_matrix,
 )
 from hope_data.cli_common import Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with, run_cli
@@ -324,10 +326,8 @@ def command(
     out: Annotated[Path, typer.Argument(help="Output HOPE store folder.")],
     mano_dir: ManoDir = None,
     setup: Annotated[str, typer.Option("--setup", help="Official split setup s0|s1|s2|s3 for track splits.")] = "s0",
-    threshold_mm: Annotated[float, typer.Option("--threshold-mm", help="Contact when distance < this (HACO: 10).")]
-    = DEFAULT_THRESHOLD_MM,
-    clamp_mm: Annotated[float, typer.Option("--clamp-mm", help="object_distance_mm is clamped at this value.")]
-    = DEFAULT_CLAMP_MM,
+    threshold_mm: ThresholdMmOption = DEFAULT_THRESHOLD_MM,
+    clamp_mm: ClampMmOption = DEFAULT_CLAMP_MM,
     all_objects: Annotated[bool, typer.Option("--all-objects", help="Distance to every object in the scene, "
                                               "not only the grasped one.")] = False,
     split: Split = None,

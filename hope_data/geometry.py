@@ -7,7 +7,8 @@ Everything is in metres. Meshes are ``verts (V, 3)`` float and ``faces (F, 3)`` 
   Gaussian smoothing operator built from them (OpenTouch lifting, sigma = 5 mm, K = 2).
 - ``palmar_vertex_mask``: palm-side vertices of a flat-hand template from its own normals.
 - ``PointMeshDistance`` / ``point_triangle_distance``: exact unsigned point-to-triangle distance
-  (the HACO contact rule), with an acceleration structure built once per mesh.
+  (the HACO contact rule), with an acceleration structure built once per mesh (libigl's compiled
+  AABB tree when installed, else a numpy search) and, for clamped queries, a lattice of bounds.
 """
 from __future__ import annotations
 
@@ -584,6 +585,8 @@ class PointMeshDistance:
         shape = points.shape[:-1]
         p = np.ascontiguousarray(points.reshape(-1, 3))
         n = len(p)
+        if not np.isfinite(bound) and not np.isfinite(p).all():  # query_within leaves them at the bound
+            raise ValueError("points must be finite")
         distance = np.full(n, bound)
         closest = np.full((n, 3), np.nan)
         face = np.full(n, -1, dtype=np.int64)

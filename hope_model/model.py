@@ -13,23 +13,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hope_data.mano import axis_angle_to_matrix
 from hope_model.config import ModelConfig
 
 NUM_VERTICES = 778
-
-
-def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
-    """Rodrigues' formula, (..., 3) -> (..., 3, 3); exact at zero angle (Taylor terms)."""
-    theta2 = (axis_angle * axis_angle).sum(-1, keepdim=True).unsqueeze(-1)  # (..., 1, 1)
-    theta = theta2.clamp_min(1e-12).sqrt()
-    small = theta2 < 1e-8
-    sin_over = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)
-    cos_term = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / theta2.clamp_min(1e-12))
-    x, y, z = axis_angle.unbind(-1)
-    zero = torch.zeros_like(x)
-    skew = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(*axis_angle.shape[:-1], 3, 3)
-    eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device).expand_as(skew)
-    return eye + sin_over * skew + cos_term * (skew @ skew)
 
 
 def rotation_6d(axis_angle: torch.Tensor) -> torch.Tensor:

@@ -165,9 +165,15 @@ def test_clamp_grid_values_are_lower_bounds_that_decide_far_nodes(engine):
     assert (brute_distance(p[far], mesh.triangles) >= 0.02 - 1e-12).all() and far.any()
 
 
-def test_engine_argument_is_checked():
+def test_engine_argument_and_non_finite_points():
     with pytest.raises(ValueError, match="engine"):
         g.PointMeshDistance(np.eye(3), [[0, 1, 2]], engine="fast")
+    for engine in ENGINES:
+        pmd = g.PointMeshDistance(np.eye(3), [[0, 1, 2]], engine=engine)
+        with pytest.raises(ValueError, match="finite"):
+            pmd.query(np.array([[np.nan, 0.0, 0.0]]))
+        d, _, f = pmd.query_within(np.array([[np.nan, 0.0, 0.0], [0.0, 0.0, 0.0]]), 1.0)
+        assert d[0] == 1.0 and f[0] == -1 and d[1] == pytest.approx(1 / np.sqrt(3))
 
 
 def test_vertex_areas_numpy_torch_batched():

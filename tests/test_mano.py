@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 from hope_data.errors import HopeError
 from hope_data.mano import (FINGERTIP_VERTEX_IDS, OPENPOSE_ORDER, ManoLayer, axis_angle_to_matrix,
                             canonical_vertices, closed_faces, get_layer, load_mano_arrays, pca_to_axis_angle,
-                            resolve_mano_dir)
+                            resolve_mano_dir, rest_wrist_joint, transform_mano_to_frame)
 from hope_data.standin import mano_pickle_bytes, standin_arrays
 
 
@@ -204,3 +204,53 @@ def test_gradients_flow(mano_right):
     hp = torch.full((2, 45), 0.1, requires_grad=True)
     layer(go, hp).vertices.sum().backward()
     assert torch.isfinite(go.grad).all() and hp.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("use_pca", [False, True])
+def test_joints_only_path_matches_forward_with_gradients(mano_right, use_pca):
+    layer = ManoLayer(mano_right, use_pca=use_pca, num_pca_comps=9 if use_pca else 45, dtype=torch.float64)
+    go, hp, betas, transl = (x.requires_grad_() for x in _random_inputs(4, 9 if use_pca else 45, seed=5))
+    full = layer(go, hp, betas, transl).joints
+    fast = layer.joints(go, hp, betas, transl)
+    assert (fast - full).abs().max() < 1e-12
+    weights = torch.randn_like(full)
+    g_full = torch.autograd.grad((full * weights).sum(), (go, hp, betas, transl))
+    g_fast = torch.autograd.grad((layer.joints(go, hp, betas, transl) * weights).sum(), (go, hp, betas, transl))
+    for a, b in zip(g_full, g_fast):
+        assert (a - b).abs().max() < 1e-10
+    assert (layer.joints(go, hp) - layer(go, hp).joints).abs().max() < 1e-12  # betas/transl optional
+    assert not {"tip_template", "tip_blendshapes", "tip_weights"} & set(layer.state_dict())  # derived, not saved
+
+
+def test_rest_wrist_joint_from_arrays_and_layer(mano_right):
+    rng = np.random.default_rng(4)
+    betas = rng.normal(size=(3, 10))
+    # brute force: regress the wrist from the shaped template
+    expect = np.stack([mano_right.J_regressor[0] @ (mano_right.v_template + mano_right.shapedirs @ b) for b in betas])
+    assert np.allclose(rest_wrist_joint(mano_right, betas), expect, atol=1e-12)
+    assert np.allclose(rest_wrist_joint(mano_right, betas[0]), expect[0], atol=1e-12)
+    layer = ManoLayer(mano_right, dtype=torch.float64)
+    assert np.allclose(rest_wrist_joint(layer, betas), expect, atol=1e-12)
+    zero = torch.zeros(3, 3, dtype=torch.float64)
+    out = layer(zero, torch.zeros(3, 45, dtype=torch.float64), torch.tensor(betas))
+    assert np.allclose(out.joints[:, 0].numpy(), expect, atol=1e-12)
+
+
+@pytest.mark.parametrize("per_frame", [False, True])
+def test_transform_mano_to_frame_moves_the_mesh_rigidly(mano_right, per_frame):
+    layer = ManoLayer(mano_right, dtype=torch.float64)
+    go, hp, betas, transl = (x.numpy() for x in _random_inputs(5, seed=7))
+    n = len(go)
+    R = Rotation.random(n if per_frame else 1, random_state=1).as_matrix()
+    t = np.random.default_rng(8).normal(size=(n if per_frame else 1, 3))
+    R, t = (R, t) if per_frame else (R[0], t[0])
+    go_b, transl_b = transform_mano_to_frame(go, transl, R, t, rest_wrist_joint(mano_right, betas))
+    as_t = torch.tensor
+    with torch.no_grad():
+        v_a = layer(as_t(go), as_t(hp), as_t(betas), as_t(transl)).vertices.numpy()
+        v_b = layer(as_t(go_b), as_t(hp), as_t(betas), as_t(transl_b)).vertices.numpy()
+    moved = np.einsum("nij,nvj->nvi", R, v_a) + t[:, None] if per_frame else v_a @ R.T + t
+    assert np.abs(v_b - moved).max() < 1e-10
+    go[2] = np.nan
+    go_nan, _ = transform_mano_to_frame(go, transl, R, t, rest_wrist_joint(mano_right, betas))
+    assert np.isnan(go_nan[2]).all() and np.allclose(go_nan[[0, 1, 3, 4]], go_b[[0, 1, 3, 4]])

@@ -12,7 +12,8 @@ import pytest
 
 from hope_data.errors import HopeError
 from hope_data.safe_pickle import (MANO_ALLOWED, NUMPY_ARRAY_ONLY, ChumpyReshapeStub, ChumpySelectStub,
-                                   ChumpyStub, load_numpy_array, restricted_joblib_load, restricted_load)
+                                   ChumpyStub, load_numpy_array, load_plain_npz, load_saved_dict,
+                                   restricted_joblib_load, restricted_load)
 
 
 class _Evil:
@@ -137,3 +138,83 @@ def test_joblib_refuses_objects_and_classes(tmp_path):
     path.write_bytes(path.read_bytes()[:40])
     with pytest.raises(HopeError, match="bad.pkl"):
         restricted_joblib_load(path)
+
+
+@pytest.mark.parametrize("compress", [0, 3])
+def test_joblib_torch_tensors_only_when_asked(tmp_path, compress):
+    torch = pytest.importorskip("torch")
+    joblib = pytest.importorskip("joblib")
+    tensors = [torch.arange(12, dtype=torch.float32).reshape(3, 4), torch.tensor([[1, 2], [3, 4]]).t()]
+    path = tmp_path / "res.pth"
+    joblib.dump(tensors + [np.ones((2, 3), bool)], path, compress=compress)
+    back = restricted_joblib_load(path, allow_torch_tensors=True)
+    for got, want in zip(back[:2], tensors):  # strided views keep their values and strides
+        assert got.dtype == want.dtype and torch.equal(got, want) and got.stride() == want.stride()
+    assert np.array_equal(back[2], np.ones((2, 3), bool))
+    with pytest.raises(HopeError, match=r"res.pth: pickle asks for class torch\._utils\._rebuild_tensor_v2"):
+        restricted_joblib_load(path)
+    joblib.dump([tensors[0], _Evil()], path, compress=compress)  # tensors admitted, nothing else
+    with pytest.raises(HopeError, match="res.pth: pickle asks for class (posix|os).system"):
+        restricted_joblib_load(path, allow_torch_tensors=True)
+
+
+# ---------------------------------------------------------------- np.save'd dicts and npz
+
+def test_saved_dict_round_trip(tmp_path):
+    rng = np.random.default_rng(2)
+    data = {"right": {"rot": rng.normal(size=(4, 3)), "shape": rng.normal(size=10).astype(np.float32)},
+            "mask": rng.random(5) > 0.5, 7: 3, "err": 0.25}
+    path = tmp_path / "seq.mano.npy"
+    np.save(path, data)
+    back = load_saved_dict(path)
+    reference = np.load(path, allow_pickle=True).item()  # our own file: the unrestricted loader as oracle
+    assert back.keys() == {"right", "mask", "7", "err"}
+    for key in ("rot", "shape"):
+        got, want = back["right"][key], reference["right"][key]
+        assert got.dtype == want.dtype and np.array_equal(got, want)
+    assert np.array_equal(back["mask"], data["mask"]) and back["7"] == 3 and back["err"] == 0.25
+
+
+def test_saved_dict_refuses_classes_and_other_contents(tmp_path):
+    marker = tmp_path / "ran"
+
+    class _Runs:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    path = tmp_path / "evil.npy"
+    np.save(path, {"right": {"rot": _Runs()}})
+    with pytest.raises(HopeError, match=r"evil\.npy: pickle asks for class (posix|os)\.system, which is not allowed"):
+        load_saved_dict(path)
+    assert not marker.exists()
+    np.save(path, {"x": collections.OrderedDict(a=1)})
+    with pytest.raises(HopeError, match="evil.npy: pickle asks for class collections.OrderedDict"):
+        load_saved_dict(path)
+    np.save(path, {"name": "s01"})
+    with pytest.raises(HopeError, match="evil.npy: holds a str, expected dicts of numeric arrays"):
+        load_saved_dict(path)
+    np.save(path, {"x": np.array(["a"])})
+    with pytest.raises(HopeError, match="evil.npy: pickle holds an array of dtype <U1"):
+        load_saved_dict(path)
+    np.save(path, np.arange(3.0))
+    with pytest.raises(HopeError, match=r"evil.npy: holds a float64 array of shape \(3,\), expected a saved dict"):
+        load_saved_dict(path)
+    np.save(path, np.array([1, "a"], dtype=object))
+    with pytest.raises(HopeError, match="evil.npy: holds a object array of shape"):
+        load_saved_dict(path)
+    np.save(path, {"x": np.arange(100.0)})
+    path.write_bytes(path.read_bytes()[:-30])
+    with pytest.raises(HopeError, match="evil.npy: not a readable pickle"):
+        load_saved_dict(path)
+    with pytest.raises(HopeError, match="gone.npy: file is missing"):
+        load_saved_dict(tmp_path / "gone.npy")
+
+
+def test_plain_npz(tmp_path):
+    path = tmp_path / "a.npz"
+    np.savez(path, x=np.arange(3), side=np.array("left"))
+    back = load_plain_npz(path)
+    assert back.keys() == {"x", "side"} and np.array_equal(back["x"], np.arange(3)) and back["side"] == "left"
+    np.savez(path, x=np.array([{"a": 1}], dtype=object))
+    with pytest.raises(HopeError, match="a.npz: not a plain npz"):
+        load_plain_npz(path)
