@@ -54,7 +54,7 @@ def run(quick: bool) -> list[dict]:
     mesh, obj_pose, world = _scene(n_fast)
     part = RigidPart("box", np.asarray(mesh.vertices), np.asarray(mesh.faces))
     t0 = time.process_time()
-    lab = DistanceLabeller([part])
+    lab = DistanceLabeller([part], exact_distances=False)
     lab._fields[0].build_grid()  # one-time, per object part (cached per process)
     build_s = time.process_time() - t0
     t0 = time.process_time()
@@ -65,8 +65,8 @@ def run(quick: bool) -> list[dict]:
     naive_fps = n_naive / (time.process_time() - t0)
     exact = DistanceLabeller([part], exact_distances=True)
     t0 = time.process_time()
-    d_exact, c_exact = exact.distance_m(world[:n_naive * 4], [obj_pose[:n_naive * 4]])
-    exact_fps = n_naive * 4 / (time.process_time() - t0)
+    d_exact, c_exact = exact.distance_m(world, [obj_pose])
+    exact_fps = n_fast / (time.process_time() - t0)
     decided = np.abs(d_naive - 0.01) > 5e-6  # trimesh's closest point is good to ~1e-6 m only
     mismatch = int(np.count_nonzero(c_fast[:n_naive][decided] != (d_naive[decided] < 0.01)))
     near = float(np.mean(d_naive < 0.05))
@@ -74,14 +74,17 @@ def run(quick: bool) -> list[dict]:
         {"name": "faces", "value": len(mesh.faces), "unit": "faces"},
         {"name": "hand vertices within the 50 mm clamp", "value": round(100 * near, 1), "unit": "%"},
         {"name": "part structure build (once per object part)", "value": round(build_s, 2), "unit": "s"},
-        {"name": "fast labels", "value": round(fast_fps, 1), "unit": "frames/s/core", "target": ">= 1000"},
+        {"name": "grid-estimate labels (exact contact, approximate far field)", "value": round(fast_fps, 1), "unit": "frames/s/core"},
         {"name": "naive trimesh per frame (world coordinates)", "value": round(naive_fps, 2), "unit": "frames/s/core"},
-        {"name": "speed-up vs naive", "value": round(fast_fps / naive_fps, 1), "unit": "x", "target": ">= 30",
-         "reference": round(naive_fps, 2), "ratio": round(fast_fps / naive_fps, 1)},
-        {"name": "exact_distances=True labels", "value": round(exact_fps, 1), "unit": "frames/s/core"},
+        {"name": "speed-up of exact labels vs naive", "value": round(exact_fps / naive_fps, 1), "unit": "x", "target": ">= 30",
+         "reference": round(naive_fps, 2), "ratio": round(exact_fps / naive_fps, 1)},
+        {"name": "exact labels and distances (the converters' default)", "value": round(exact_fps, 1), "unit": "frames/s/core", "target": ">= 1000"},
         {"name": "contact label mismatches vs naive", "value": mismatch, "unit": "vertex-frames",
          "reference": int(decided.sum()), "target": "0"},
-        {"name": "max |field - naive| (fast)", "value": round(float(np.abs(d_fast[:n_naive] - np.minimum(d_naive, 0.05)).max()) * 1000, 3),
+        {"name": "exact label mismatches vs naive", "value": int(np.count_nonzero(c_exact[:n_naive][decided] != (d_naive[decided] < 0.01))),
+         "unit": "vertex-frames", "target": "0"},
+        {"name": "max |exact field - naive|", "value": round(float(np.abs(d_exact[:n_naive] - np.minimum(d_naive, 0.05)).max()) * 1000, 4), "unit": "mm"},
+        {"name": "max |grid field - naive|", "value": round(float(np.abs(d_fast[:n_naive] - np.minimum(d_naive, 0.05)).max()) * 1000, 3),
          "unit": "mm"},
     ]
 

@@ -166,7 +166,7 @@ class DistanceLabeller:
 
     def __init__(self, parts: Sequence[RigidPart], *, threshold_mm: float = DEFAULT_THRESHOLD_MM,
                  clamp_mm: float = DEFAULT_CLAMP_MM, grid_mm: float = DEFAULT_GRID_MM,
-                 exact_distances: bool = False):
+                 exact_distances: bool = True):
         if not (0 < threshold_mm <= clamp_mm):
             raise ValueError(f"need 0 < threshold_mm ({threshold_mm}) <= clamp_mm ({clamp_mm})")
         self.parts = list(parts)

@@ -11,7 +11,9 @@ Conventions (see shared/formats/mano.md):
   pose is `coeffs @ hands_components[:k]` for any k <= 45 (unlike smplx, which silently switches
   PCA off at k == 45).
 - Joints: 21 in OpenPose order (wrist, thumb x4, index x4, middle x4, ring x4, pinky x4), tips at
-  smplx's vertex ids 744, 320, 443, 554, 671.
+  smplx's vertex ids 744, 320, 443, 554, 671. `ManoLayer.joints` gives them alone, skinning only the tips.
+- Frames: the global rotation turns the hand about the rest wrist joint (`rest_wrist_joint`), so a
+  change of frame is not a rigid map of (global_orient, transl) alone: `transform_mano_to_frame`.
 """
 
 from __future__ import annotations
@@ -391,7 +393,7 @@ def transform_mano_to_frame(global_orient: np.ndarray, transl: np.ndarray, R: np
     rest_wrist (3,) or (N, 3) (rest_wrist from `rest_wrist_joint` for the hand's betas).
 
     MANO rotates the hand about its rest wrist joint J0, not the origin (the template's wrist is not at
-    the origin): v_A = G (x - J0) + J0 + T. So R v_A + t = (R G)(x - J0) + J0 + [R (J0 + T) + t - J0]:
+    the origin): v_A = G (x - J0) + J0 + T, x being the finger-posed hand before the global rotation. So R v_A + t = (R G)(x - J0) + J0 + [R (J0 + T) + t - J0]:
     the new orientation is R G and the new translation R (J0 + T) + t - J0. Rows whose orientation
     is not finite come back NaN.
     """
