@@ -1,0 +1,663 @@
+"""`make demo` (`python -m hope_model.demo --out demo_out`): the whole toolkit on synthetic data.
+
+Writes the stand-in hand, synthesises small raw datasets in the four source layouts (the
+synthetic world and each source's fixture writer), converts each with its real converter through
+`hope-convert`, packs and verifies webdataset shards, mixes the stores, trains VertexFormer with
+the small CPU config, scores it and the trivial baselines on the held-out split, runs
+`hope-predict` on a held-out video, and writes `OUT/report.md` with tables and pictures.
+
+No backbone weights can be downloaded here, so the demo trains with `model.use_rgb=false`
+(MANO inputs only); see the report's "Backbone" section. A source that fails to synthesise or
+convert is reported and skipped; the run exits non-zero only when training or evaluation fails.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import sys
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+from hope_data.errors import HopeError
+
+SOURCES = ("pvdb", "opentouch", "dexycb", "arctic")
+PVDB_TRAIN_PARTICIPANT, PVDB_TEST_PARTICIPANT = ("train_fold_1", "9002_gwydion_black"), ("test", "9010_cray_crane")
+# (kind, grasp) cycled per source; the sources' own object types, grasps chosen so that each
+# source also has grasps with large contact areas (a small model learns them in minutes).
+PLANS = {
+    "pvdb": [("pad", "palm_press"), ("pad", "fingertip_press")],
+    "opentouch": [("box", "wrap"), ("cylinder", "palm_press"), ("sphere", "pinch"), ("box", "fingertip_press")],
+    "dexycb": [("box", "wrap"), ("cylinder", "pinch"), ("sphere", "wrap"), ("cylinder", "wrap")],
+    "arctic": [("articulated_box", "palm_press"), ("articulated_box", "fingertip_press")],
+}
+CAMERA_STYLE = {"pvdb": "orbit", "opentouch": "ego", "dexycb": "orbit", "arctic": "ego+orbit"}
+OPENTOUCH_KPA_SCALE = 30.0  # the synthetic glove's full scale (writer p_max_kpa): relative x 30 = kPa
+
+
+@dataclass
+class DemoSize:
+    train_sequences: int = 6  # per source
+    test_sequences: int = 2  # per source
+    frames: int = 30
+    cameras: int = 2  # per sequence (OpenTouch: always 1, the head camera)
+    width: int = 160
+    height: int = 120
+    clip_len: int = 10
+    stride: int = 5
+    steps: int = 300
+    batch_size: int = 8
+    dim: int = 32
+    robustness: bool = True
+    predict_video: bool = True
+    pictures: bool = True
+
+
+SIZES = {
+    "full": DemoSize(),
+    # the test suite's reduced run: tiny data, a short training, no robustness sweep
+    "tiny": DemoSize(train_sequences=3, test_sequences=1, frames=20, cameras=1, width=64, height=48, clip_len=5,
+                     stride=3, steps=60, batch_size=8, dim=16, robustness=False, predict_video=False, pictures=False),
+}
+
+
+@dataclass
+class Stage:
+    name: str
+    seconds: float
+    ok: bool = True
+    note: str = ""
+
+
+@dataclass
+class SourceResult:
+    source: str
+    ok: bool = False
+    store: str | None = None
+    command: str = ""
+    error: str = ""
+    sequences: int = 0
+    info: dict = field(default_factory=dict)
+
+
+class Timer:
+    def __init__(self):
+        self.stages: list[Stage] = []
+
+    def run(self, name: str, fn, *args, critical: bool = False, **kwargs):
+        """Run a stage; a failure of a non-critical stage is recorded and returns None."""
+        t0 = time.perf_counter()
+        try:
+            value = fn(*args, **kwargs)
+        except (Exception, SystemExit) as e:  # noqa: BLE001 - every failure is reported in the report
+            self.stages.append(Stage(name, time.perf_counter() - t0, False, _one_line(e)))
+            print(f"[demo] {name}: FAILED: {_one_line(e)}", file=sys.stderr, flush=True)
+            if critical:
+                raise
+            return None
+        self.stages.append(Stage(name, time.perf_counter() - t0))
+        print(f"[demo] {name}: {self.stages[-1].seconds:.1f} s", flush=True)
+        return value
+
+
+def _one_line(e: BaseException) -> str:
+    if isinstance(e, SystemExit):
+        return f"exit code {e.code}"
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0] if text else ''}"
+
+
+def cli_run(argv: list) -> None:
+    """Run `hope-convert ARGS` in this process; raise on a non-zero exit (HopeError passes through)."""
+    from hope_data.cli import app
+
+    rc = app(args=[str(a) for a in argv], standalone_mode=False)
+    if isinstance(rc, int) and rc:
+        raise HopeError(f"hope-convert {argv[0]} exited with code {rc}")
+
+
+def shell_line(prog: str, argv: list, root: Path) -> str:
+    def show(a):
+        s = str(a)
+        return os.path.relpath(s, root) if os.path.isabs(s) else s
+
+    return " ".join([prog] + [show(a) for a in argv])
+
+
+# ------------------------------------------------------------------------------------------------
+# synthesis + conversion per source
+
+
+def make_world(source: str, n: int, size: DemoSize, seed: int, mano_dir: Path) -> list:
+    from hope_data.synth.world import make_sequence
+
+    plan = PLANS[source]
+    cameras = 1 if source == "opentouch" else size.cameras
+    rng = np.random.default_rng([seed, 17])
+    out = []
+    for i in range(n):
+        kind, grasp = plan[i % len(plan)]
+        side = "left" if source in ("pvdb", "dexycb") and rng.uniform() < 0.25 else "right"
+        out.append(make_sequence(kind, grasp, size.frames, int(rng.integers(2**31)), mano_dir, side=side,
+                                 num_cameras=cameras, width=size.width, height=size.height,
+                                 two_hands=(source == "arctic" and i % 2 == 1), camera_style=CAMERA_STYLE[source],
+                                 sequence_id=f"{source}_{seed}_{i:03d}_{kind}_{grasp}"))
+    return out
+
+
+def write_pvdb(raw: Path, train, test, mano_dir: Path) -> list:
+    from hope_data.synth.writers import estimates as est_writer
+    from hope_data.synth.writers import pvdb as writer
+
+    for seqs, (fold, participant) in ((train, PVDB_TRAIN_PARTICIPANT), (test, PVDB_TEST_PARTICIPANT)):
+        records = writer.write(raw, seqs, split=fold, participant=participant)
+        est_writer.write(raw / "estimates", seqs, fmt="hope", mano_dir=mano_dir, names=[r["name"] for r in records],
+                         participant=participant)
+    return ["pvdb", raw, "STORE", "--estimates", raw / "estimates", "--estimates-format", "hope", "--mano-dir", mano_dir]
+
+
+def write_opentouch(raw: Path, train, test, mano_dir: Path) -> list:
+    from hope_data.synth.writers import opentouch as writer
+    from hope_data.synth.writers.estimates import hand_in_camera, write_hope
+
+    seqs = train + test
+    clean = dict(nan_landmark_frames=False, stale_landmark_frames=False, mismatched_lengths=False, dead_taxels=0,
+                 low_rest_taxel=False, unlabelled_clip=False, timestamp_join_row=False)
+    info = writer.write(raw, seqs, mano_dir=mano_dir, **clean)
+    by_id = {s.sequence_id: s for s in seqs}
+    test_ids = {s.sequence_id for s in test}
+    splits = {"train": [], "test": []}
+    for key, clip in sorted(info["clips"].items()):
+        scene, name = key.split("::")
+        seq = by_id[clip["sequence_id"]]
+        # a hand reconstructor's output in the head camera (here: the synthetic ground truth)
+        write_hope(raw / "estimates" / scene / f"{name}.npz",
+                   hand_in_camera(seq.hand, np.asarray(clip["world_to_cam"], np.float64), mano_dir))
+        splits["test" if clip["sequence_id"] in test_ids else "train"].append(key)
+    (raw / "splits.json").write_text(json.dumps(splits, indent=1))
+    return ["opentouch", raw, "STORE", "--layout", info["layout"], "--subdiv-mesh", info["subdiv_mesh"],
+            "--mano-dir", mano_dir, "--kpa-scale", OPENTOUCH_KPA_SCALE, "--estimates", raw / "estimates",
+            "--estimates-format", "hope", "--split-file", raw / "splits.json"]
+
+
+def write_dexycb(raw: Path, train, test, mano_dir: Path) -> list:
+    from converters.dexycb import dexycb_split
+    from hope_data.synth.writers import dexycb as writer
+
+    # DexYCB's official s0 split: sequence index i of a subject (>= 2) is test when i % 5 == 4.
+    subject = 2
+    order, train_left, test_left = [], list(train), list(test)
+    for i in range(len(train) + len(test)):
+        want_test = dexycb_split("s0", subject, 0, i) == "test"
+        pool = test_left if (want_test and test_left) or not train_left else train_left
+        order.append(pool.pop(0))  # a sequence without a slot of its kind takes the split of its index
+    writer.write(raw, order, mano_dir=mano_dir, subject=subject)
+    return ["dexycb", raw, "STORE", "--mano-dir", mano_dir, "--setup", "s0"]
+
+
+def write_arctic(raw: Path, train, test, mano_dir: Path) -> list:
+    from hope_data.synth.writers import arctic as writer
+
+    records = writer.write(raw, train + test, mano_dir=mano_dir)
+    units = [r["unit"] for r in records]
+    n_train = len(train)
+    # ARCTIC's own split files (splits_json/protocol_p*.json): the demo holds out its last sequences
+    lists = {"train": units[:n_train], "val": [], "test": units[n_train:]}
+    for protocol in ("p1", "p2"):
+        (raw / "arctic_data" / "data" / "splits_json" / f"protocol_{protocol}.json").write_text(json.dumps(lists))
+    return ["arctic", raw, "STORE", "--mano-dir", mano_dir]
+
+
+WRITERS = {"pvdb": write_pvdb, "opentouch": write_opentouch, "dexycb": write_dexycb, "arctic": write_arctic}
+
+
+def build_source(source: str, root: Path, size: DemoSize, mano_dir: Path, seed: int, timer: Timer) -> tuple:
+    result = SourceResult(source)
+    raw, store = root / "raw" / source, root / "stores" / source
+    shutil.rmtree(raw, ignore_errors=True)
+    seqs = timer.run(f"{source}: synthesise", make_world, source, size.train_sequences + size.test_sequences, size,
+                     seed, mano_dir)
+    if seqs is None:
+        result.error = timer.stages[-1].note
+        return result, None
+    train, test = seqs[:size.train_sequences], seqs[size.train_sequences:]
+    result.sequences = len(seqs)
+    argv = timer.run(f"{source}: write raw layout", WRITERS[source], raw, train, test, mano_dir)
+    if argv is None:
+        result.error = timer.stages[-1].note
+        return result, None
+    argv = [store if a == "STORE" else a for a in argv] + ["--overwrite"]
+    result.command = shell_line("hope-convert", argv, root)
+    if timer.run(f"{source}: convert", cli_run, argv) is None and not timer.stages[-1].ok:
+        result.error = timer.stages[-1].note
+        return result, None
+    pack = ["pack", store, "--clip-len", size.clip_len, "--stride", size.stride]
+    if timer.run(f"{source}: pack shards", cli_run, pack) is None and not timer.stages[-1].ok:
+        result.error = timer.stages[-1].note
+        return result, None
+    timer.run(f"{source}: verify shards", cli_run, ["verify", store])
+    result.ok, result.store = True, str(store)
+    result.info = store_summary(store)
+    return result, test
+
+
+def store_summary(store: Path) -> dict:
+    from hope_data.store import open_store
+
+    s = open_store(store)
+    splits = {}
+    for t in s.tracks:
+        splits.setdefault(t.split, [0, 0])
+        splits[t.split][0] += 1
+        splits[t.split][1] += t.length
+    pack = json.loads((store / "wds" / "pack.json").read_text()) if (store / "wds" / "pack.json").is_file() else {}
+    shards = sum(len(json.loads(p.read_text()).get("shards", [])) for p in (store / "wds").glob("*/index.json"))
+    return {"frames": int(s.num_frames), "tracks": len(s.tracks), "splits": splits,
+            "pressure_unit": s.attrs.get("pressure_unit"), "contact_rule": s.attrs.get("contact_rule"),
+            "mano_origin": s.attrs.get("mano_origin"), "shards": shards, "pack": bool(pack) or shards > 0,
+            "failed_units": s.manifest.get("failed_units", {})}
+
+
+# ------------------------------------------------------------------------------------------------
+# training, evaluation
+
+
+def train_model(root: Path, stores: list[str], size: DemoSize, mano_dir: Path) -> dict:
+    import torch
+    import yaml
+
+    from hope_model.config import config_from_dict
+    from hope_model.train import train
+
+    torch.manual_seed(0)
+    mixture = root / "mixture.json"
+    cli_run(["mix", mixture] + sum((["--store", s] for s in stores), []))
+    raw = yaml.safe_load((Path(__file__).resolve().parent.parent / "configs" / "cpu_small.yaml").read_text()) \
+        if (Path(__file__).resolve().parent.parent / "configs" / "cpu_small.yaml").is_file() else {}
+    raw.setdefault("model", {}).update(dim=size.dim, use_rgb=False)
+    raw.setdefault("data", {}).update(stores=[], mixture=str(mixture), mano_dir=str(mano_dir), clip_len=size.clip_len,
+                                      stride=size.stride, num_workers=0)
+    raw.setdefault("train", {}).update(out=str(root / "run"), max_steps=size.steps, epochs=10_000, progress=False,
+                                       batch_size=size.batch_size, device="cpu", log_every=10)
+    cfg = config_from_dict(raw, where="demo config")
+    (root / "run").mkdir(parents=True, exist_ok=True)
+    (root / "run" / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+    return train(cfg)
+
+
+def evaluate_model(checkpoint: str, stores: list[str], size: DemoSize, mano_dir: Path, root: Path) -> dict:
+    """hope-eval's tables per store, and the pooled held-out split (every test track of every store)."""
+    from torch.utils.data import ConcatDataset
+
+    from hope_model.data import HandPoser, StoreClips
+    from hope_model.evaluate import (evaluate_checkpoint, evaluate_dataset, model_predictor, prior_predictor,
+                                     write_report, zero_predictor)
+    from hope_model.train import load_checkpoint, model_from_checkpoint
+
+    per_store = evaluate_checkpoint(checkpoint, stores, split="test", mano_dir=mano_dir, robustness=size.robustness)
+    write_report(per_store, root / "eval")
+    ckpt = load_checkpoint(checkpoint)
+    model, cfg = model_from_checkpoint(ckpt)
+    parts = [StoreClips(s, clip_len=cfg.data.clip_len, split="test", use_rgb=False, cover_all=True) for s in stores]
+    pooled = ConcatDataset([p for p in parts if len(p)])
+    predictors = {"vertexformer": model_predictor(model), "baseline_zero": zero_predictor,
+                  "baseline_prior": prior_predictor(ckpt["vertex_prior"])}
+    pooled_metrics = evaluate_dataset(pooled, predictors, poser=HandPoser(mano_dir), use_pose=cfg.model.use_pose)
+    return {"per_store": per_store, "pooled": pooled_metrics, "pooled_clips": len(pooled)}
+
+
+def baseline_checks(pooled: dict) -> list[dict]:
+    model = pooled["vertexformer"]
+    checks = []
+    for metric, better in (("vertex_f1", "higher"), ("mae_all", "lower")):
+        for base in ("baseline_zero", "baseline_prior"):
+            m, b = model[metric], pooled[base][metric]
+            ok = m > b if better == "higher" else m < b
+            checks.append({"metric": metric, "baseline": base, "model": m, "value": b, "better": better, "ok": bool(ok)})
+    return checks
+
+
+# ------------------------------------------------------------------------------------------------
+# pictures
+
+
+def track_predictions(model, cfg, store, track_index: int, mano_dir) -> dict:
+    """Ground truth and model output for every frame of one track (the hope-predict windowing)."""
+    from types import SimpleNamespace
+
+    from hope_model.data import HandPoser
+    from hope_model.predict import run_model
+
+    info = store.tracks[track_index]
+    fields = ["pressure", "pressure_valid", "contact", "contact_valid", "mano_global_orient", "mano_hand_pose",
+              "mano_betas", "mano_transl", "mano_valid", "camera_K", "timestamp_ns"]
+    frames = store.clip(track_index, 0, info.length, fields=fields, images=True)
+    est = SimpleNamespace(hand_pose=frames["mano_hand_pose"], betas=frames["mano_betas"],
+                          global_orient=frames["mano_global_orient"], transl=frames["mano_transl"], side=info.side,
+                          num_frames=info.length)
+    prob, pressure = run_model(model, cfg, est, HandPoser(mano_dir), None, None)
+    return {"frames": frames, "prob": prob, "pressure": pressure, "info": info}
+
+
+def pick_track(store, split: str = "test") -> int | None:
+    """The held-out track with the most labelled contact (a picture worth looking at)."""
+    best, best_score = None, -1.0
+    for t in store.tracks:
+        if t.split != split:
+            continue
+        c = store.read("contact", t.start, t.start + t.length) & store.read("contact_valid", t.start, t.start + t.length)
+        score = float(c.sum())
+        if score > best_score:
+            best, best_score = t.index, score
+    return best
+
+
+def make_pictures(root: Path, results: list[SourceResult], checkpoint: str, mano_dir: Path, history: list[dict]) -> dict:
+    from hope_data import render as R
+    from hope_data.store import open_store
+    from hope_model.train import load_checkpoint, model_from_checkpoint
+
+    pics = root / "pictures"
+    pics.mkdir(parents=True, exist_ok=True)
+    verts, faces, joints = R.template_mesh(mano_dir)
+    out: dict = {"sources": {}}
+    stores = {r.source: open_store(r.store) for r in results if r.ok}
+    out["coverage"] = R.coverage_figure(pics / "coverage.png", verts, faces,
+                                        {s: R.store_coverage(st) for s, st in stores.items()}, joints=joints)
+    if history:
+        steps = np.array([h["step"] for h in history], float)
+        out["loss"] = R.force_figure(pics / "training_loss.png",
+                                     {k: (steps, np.array([h[k] for h in history])) for k in ("loss", "loss_contact", "loss_pressure")},
+                                     ylabel="loss", xlabel="step", title="training loss (BCE contact + L1 pressure)")
+    ckpt = load_checkpoint(checkpoint)
+    model, cfg = model_from_checkpoint(ckpt)
+    for source, store in stores.items():
+        idx = pick_track(store)
+        if idx is None:
+            continue
+        p = track_predictions(model, cfg, store, idx, mano_dir)
+        fr, info = p["frames"], p["info"]
+        unit = store.attrs.get("pressure_unit", "relative")
+        has_p = bool(np.any(fr["pressure_valid"]))
+        load = np.where(fr["pressure_valid"], fr["pressure"], 0.0).sum(1)
+        touching = (fr["contact"] & fr["contact_valid"]).sum(1)
+        peak = int(np.argmax(load)) if has_p and load.max() > 0 else int(np.argmax(touching))
+        vmax = float(max(np.max(np.where(fr["pressure_valid"], fr["pressure"], 0.0)), p["pressure"][peak].max(), 1e-6))
+        gt = {"name": "ground truth", "contact": fr["contact"][peak], "contact_valid": fr["contact_valid"][peak]}
+        pred = {"name": "VertexFormer", "contact": p["prob"][peak] >= 0.5}
+        if has_p:
+            gt.update(pressure=fr["pressure"][peak], pressure_valid=fr["pressure_valid"][peak])
+            pred.update(pressure=p["pressure"][peak], pressure_valid=np.ones(778, bool))
+        entry = {"track": idx, "track_id": info.track_id, "frame": peak}
+        entry["labels"] = R.label_figure(pics / f"{source}_labels.png", verts, faces, [gt, pred], joints=joints,
+                                         pressure_unit=unit, vmax=vmax,
+                                         title=f"{source}, held-out track {idx} ({info.side} hand), frame {peak}")
+        t = (fr["timestamp_ns"] - fr["timestamp_ns"][0]) / 1e9
+        ok = np.asarray(fr["mano_valid"], bool)
+        if ok.any():
+            posed = R.posed_vertices(mano_dir, info.side, fr)
+            side_faces = R.faces_for(mano_dir, info.side)
+            if has_p:
+                gt_force = R.frame_forces(np.where(fr["pressure_valid"], fr["pressure"], 0.0), posed, side_faces, unit)
+                pred_force = R.frame_forces(np.where(fr["pressure_valid"], p["pressure"], 0.0), posed, side_faces, unit)
+                entry["force"] = R.force_figure(pics / f"{source}_force.png",
+                                                {"ground truth": (t, np.where(ok, gt_force, np.nan)),
+                                                 "VertexFormer": (t, np.where(ok, pred_force, np.nan))},
+                                                ylabel=R.force_label(unit),
+                                                title=f"{source}, held-out track {idx}: force over the labelled vertices")
+            else:
+                entry["force"] = R.force_figure(pics / f"{source}_contact_count.png",
+                                                {"ground truth": (t, touching.astype(float)),
+                                                 "VertexFormer": (t, ((p["prob"] >= 0.5) & fr["contact_valid"]).sum(1).astype(float))},
+                                                ylabel="vertices in contact", title=f"{source}, held-out track {idx}: contact")
+            if fr["images"]:
+                picks = np.unique(np.clip([peak - 6, peak, peak + 6], 0, info.length - 1))
+                picks = [i for i in picks if ok[i]]
+                images, titles = [], []
+                for label, frame_of in (("ground truth", lambda i: {k: fr[k][i] for k in ("contact", "contact_valid", "pressure", "pressure_valid")}),
+                                        ("VertexFormer", lambda i: {"contact": p["prob"][i] >= 0.5, "contact_valid": np.ones(778, bool),
+                                                                    "pressure": p["pressure"][i], "pressure_valid": np.full(778, has_p)})):
+                    for i in picks:
+                        rgb = R.decode_rgb(fr["images"][i], f"{source} frame {i}")
+                        images.append(R.overlay_mesh(rgb, posed[i], side_faces, R.vertex_colors_for(frame_of(i), unit, vmax), fr["camera_K"][i]))
+                        titles.append(f"{label}, frame {i}")
+                entry["overlay"] = R.image_grid_figure(pics / f"{source}_overlay.png", images, titles, columns=len(picks),
+                                                       title=f"{source}, held-out track {idx}: labels on the projected mesh")
+        out["sources"][source] = entry
+    return out
+
+
+def predict_on_video(root: Path, test_seqs: list, checkpoint: str, mano_dir: Path) -> dict:
+    """Write a held-out PVDB camera's frames as an mp4 and run hope-predict on it."""
+    import cv2
+
+    from hope_data.synth.writers.estimates import hand_in_camera, write_hope
+    from hope_model import predict
+
+    seq = max(test_seqs, key=lambda s: float(s.pressure_kpa.sum()))
+    cam = seq.cameras[0]
+    folder = root / "predict"
+    folder.mkdir(parents=True, exist_ok=True)
+    video = folder / "input.mp4"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), seq.fps, (cam.width, cam.height))
+    for jpeg in cam.images:
+        writer.write(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR))
+    writer.release()
+    estimates = folder / "input_estimates.npz"
+    write_hope(estimates, hand_in_camera(seq.hand, np.asarray(cam.world_to_cam, np.float64), mano_dir))
+    K = cam.K
+    argv = [video, "--estimates", estimates, "--estimates-format", "hope", "--checkpoint", checkpoint,
+            "--mano-dir", mano_dir, "--out", folder / "out", "--intrinsics", f"{K[0, 0]:.3f},{K[1, 1]:.3f},{K[0, 2]:.3f},{K[1, 2]:.3f}"]
+    predict.main([str(a) for a in argv])
+    with np.load(folder / "out" / "predictions.npz", allow_pickle=False) as z:
+        force = z["force"]
+    areas_gt = _gt_force(seq, mano_dir)
+    return {"command": shell_line("hope-predict", argv, root), "out": folder / "out", "sequence": seq.sequence_id,
+            "peak_force_pred": float(np.nanmax(force)), "peak_force_gt": float(np.max(areas_gt)),
+            "frames": int(len(force))}
+
+
+def _gt_force(seq, mano_dir) -> np.ndarray:
+    from hope_data import render as R
+
+    return R.frame_forces(seq.pressure_kpa, seq.hand.vertices, R.faces_for(mano_dir, seq.hand.side), "kPa")
+
+
+# ------------------------------------------------------------------------------------------------
+# report
+
+
+COLUMNS = ("vertex_f1", "vertex_precision", "vertex_recall", "frame_f1", "haco_f1", "mae_all", "rmse_all", "mae_contact",
+           "mae_non_contact")
+
+
+def _f(v) -> str:
+    return "n/a" if v is None else f"{v:.4f}" if isinstance(v, float) else str(v)
+
+
+def write_report(root: Path, *, size_name: str, size: DemoSize, timer: Timer, results: list[SourceResult],
+                 training: dict | None, evaluation: dict | None, pictures: dict | None, prediction: dict | None,
+                 total_s: float) -> Path:
+    from hope_model.evaluate import markdown_report
+
+    rel = lambda p: os.path.relpath(p, root)  # noqa: E731
+    L = ["# HOPE demo report", "",
+         f"Generated {datetime.now(timezone.utc).isoformat(timespec='seconds')} on {platform.node() or 'this machine'} "
+         f"({os.cpu_count()} CPU cores, Python {platform.python_version()}); size `{size_name}`; "
+         f"total {total_s:.0f} s.", "",
+         "Everything here is synthetic: a procedurally generated **stand-in hand** in MANO's array layout "
+         "(`mano/`, not MANO), a synthetic world of hand-object grasps with exact contact and pressure, written in each "
+         "source's real raw file layout and converted by that source's real converter. Numbers say that the pipeline "
+         "works end to end, not how well HOPE works on real data.", ""]
+    L += ["## Data", "", "| source | status | sequences | tracks (train / test) | frames | pressure unit | contact rule | shards |",
+          "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        if r.ok:
+            sp = r.info["splits"]
+            L.append(f"| {r.source} | converted | {r.sequences} | {sp.get('train', [0])[0]} / {sp.get('test', [0])[0]} | "
+                     f"{r.info['frames']} | {r.info['pressure_unit']} | `{json.dumps(r.info['contact_rule'])}` | {r.info['shards']} |")
+        else:
+            L.append(f"| {r.source} | **FAILED**: {r.error} | {r.sequences} | | | | | |")
+    L += ["", "Commands run (paths relative to this folder):", "", "```"]
+    L += [r.command for r in results if r.command] + ["```", ""]
+    if any(r.ok and r.source == "opentouch" for r in results):
+        L += [f"OpenTouch ships relative pressure; the demo converts it with `--kpa-scale {OPENTOUCH_KPA_SCALE:g}` (the "
+              "synthetic glove's full scale, recorded in the store) so that it trains together with PVDB's kPa.", ""]
+    if pictures and pictures.get("coverage"):
+        L += ["### Which vertices each source supervises", "", f"![label coverage]({rel(pictures['coverage'])})", ""]
+
+    L += ["## Training", ""]
+    if training:
+        L += [f"VertexFormer (d = {size.dim}, 1 layer, 2 heads, T = {size.clip_len}, `model.use_rgb=false`), "
+              f"{training['step']} steps of batch {size.batch_size} on the mixture `mixture.json` of "
+              f"{', '.join(r.source for r in results if r.ok)} (equal weights); config `run/config.yaml`, "
+              f"checkpoint `{rel(training['checkpoint'])}`.", ""]
+        if pictures and pictures.get("loss"):
+            L += [f"![training loss]({rel(pictures['loss'])})", ""]
+    else:
+        L += ["**Training failed** (see the stage table).", ""]
+
+    L += ["## Held-out split: model against the trivial baselines", ""]
+    if evaluation:
+        pooled = evaluation["pooled"]
+        L += [f"Every frame of every `test` track of every store, pooled ({evaluation['pooled_clips']} clips). "
+              "`baseline_zero`: no contact and zero pressure everywhere; `baseline_prior`: each vertex's training-set "
+              "contact rate (as a probability) and mean pressure. Contact at probability >= 0.5; pressure in kPa.", "",
+              "| predictor | " + " | ".join(COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
+        for name, m in pooled.items():
+            L.append(f"| {name} | " + " | ".join(_f(m.get(c)) for c in COLUMNS) + " |")
+        L += ["", "| check | model | baseline | result |", "|---|---|---|---|"]
+        for c in baseline_checks(pooled):
+            L.append(f"| {c['metric']} ({c['better']} is better) vs {c['baseline']} | {c['model']:.4f} | {c['value']:.4f} | "
+                     f"{'beats it' if c['ok'] else '**does not beat it**'} |")
+        L += ["", "### Every metric hope-eval produces, per store", "",
+              "The same as `hope-eval run/checkpoint_last.pt stores/<source> --split test` (also in `eval/metrics.md` "
+              "and `eval/metrics.json`). Pad IoUs are absent: hope-eval computes them only when given a pad projector.", ""]
+        body = markdown_report(evaluation["per_store"]).splitlines()
+        L += ["#" + line if line.startswith("## ") else line for line in body[1:]]
+    else:
+        L += ["**Evaluation failed** (see the stage table).", ""]
+
+    if pictures and pictures.get("sources"):
+        L += ["## Pictures of held-out tracks", "",
+              "Hand-mesh views are on the flat template (palmar: palm side; dorsal: back); grey vertices have no label "
+              "in that source. Overlays project the posed mesh into the stored frame with the stored intrinsics.", ""]
+        for source, e in pictures["sources"].items():
+            L += [f"### {source}: track {e['track']} (`{e['track_id']}`)", ""]
+            for key in ("labels", "overlay", "force"):
+                if e.get(key):
+                    L += [f"![{source} {key}]({rel(e[key])})", ""]
+    if prediction:
+        L += ["## hope-predict on a held-out video", "", "```", prediction["command"], "```", "",
+              f"Sequence `{prediction['sequence']}` ({prediction['frames']} frames). Peak predicted normal force "
+              f"{prediction['peak_force_pred']:.3g} N; ground truth (all vertices) {prediction['peak_force_gt']:.3g} N. "
+              f"Outputs in `{rel(prediction['out'])}`: `predictions.npz`, `force.csv`, `overlay.mp4`.", "",
+              f"![predicted force]({rel(Path(prediction['out']) / 'force.png')})", ""]
+    L += ["## Backbone", "",
+          "The paper's model cross-attends to frozen DINOv3 ViT-B/16 patch tokens. No DINOv3 weights can be "
+          "downloaded here, so the demo trains with `model.use_rgb=false`: VertexFormer reads only the MANO inputs "
+          "(posed vertices, orientation, translation) and its temporal attention. A randomly initialised DINOv3 "
+          "through the same `hope_model.backbone` path would cost most of the CPU budget (a ViT-B forward per frame) "
+          "for features that carry no learned image content, so it would demonstrate nothing the MANO-only run does "
+          "not. With your own weights: `hope-features extract STORE --weights DINOV3_DIR`, then train with "
+          "`model.use_rgb=true` (`configs/paper.yaml`).", ""]
+    L += ["## Stages", "", "| stage | seconds | status |", "|---|---|---|"]
+    for s in timer.stages:
+        L.append(f"| {s.name} | {s.seconds:.1f} | {'ok' if s.ok else 'FAILED: ' + s.note} |")
+    L += ["", f"Demo size: `{json.dumps(asdict(size))}`", ""]
+    path = root / "report.md"
+    path.write_text("\n".join(L) + "\n")
+    return path
+
+
+# ------------------------------------------------------------------------------------------------
+
+
+def run_demo(out: str | Path, size_name: str = "full", seed: int = 0) -> dict:
+    """The whole demo; returns what the report shows. Raises when training or evaluation fails."""
+    import torch
+
+    from hope_data.standin import write_standin_mano
+
+    size = SIZES[size_name]
+    root = Path(out).resolve()
+    root.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    timer = Timer()
+    mano_dir = root / "mano"
+    timer.run("stand-in hand", write_standin_mano, mano_dir, critical=True)
+    results, test_seqs = [], {}
+    for k, source in enumerate(SOURCES):
+        result, test = build_source(source, root, size, mano_dir, seed * 100 + k, timer)
+        results.append(result)
+        if test:
+            test_seqs[source] = test
+    stores = [r.store for r in results if r.ok]
+    training = evaluation = pictures = prediction = None
+    error = None
+    try:
+        if not stores:
+            raise HopeError("no source converted; nothing to train on")
+        training = timer.run("train", train_model, root, stores, size, mano_dir, critical=True)
+        evaluation = timer.run("evaluate", evaluate_model, training["checkpoint"], stores, size, mano_dir, root,
+                               critical=True)
+        if size.pictures:
+            pictures = timer.run("pictures", make_pictures, root, results, training["checkpoint"], mano_dir,
+                                 training["history"])
+        if size.predict_video and "pvdb" in test_seqs:
+            prediction = timer.run("hope-predict on a video", predict_on_video, root, test_seqs["pvdb"],
+                                   training["checkpoint"], mano_dir)
+    except (Exception, SystemExit) as e:  # noqa: BLE001 - reported, then re-raised below
+        error = e
+        if not isinstance(e, HopeError):
+            traceback.print_exc()
+    report = write_report(root, size_name=size_name, size=size, timer=timer, results=results, training=training,
+                          evaluation=evaluation, pictures=pictures, prediction=prediction,
+                          total_s=time.perf_counter() - t_start)
+    if error is not None:
+        raise HopeError(f"demo failed at stage '{timer.stages[-1].name}': {_one_line(error)} (report: {report})")
+    return {"report": report, "results": results, "training": training, "evaluation": evaluation,
+            "pictures": pictures, "prediction": prediction, "stages": timer.stages}
+
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+
+
+@app.command()
+def cli(
+    out: Annotated[Path, typer.Option("--out", help="Output folder (raw data, stores, run, report.md).")] = Path("demo_out"),
+    size: Annotated[str, typer.Option("--size", help="full (the make demo run) | tiny (the test suite's).")] = "full",
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the synthetic world.")] = 0,
+) -> None:
+    """Synthesise four source layouts, convert, pack, train VertexFormer, evaluate, and write OUT/report.md."""
+    if size not in SIZES:
+        raise HopeError(f"--size: expected one of {', '.join(SIZES)}, got {size!r}")
+    t0 = time.perf_counter()
+    result = run_demo(out, size, seed)
+    failed = [r.source for r in result["results"] if not r.ok]
+    if failed:
+        typer.echo(f"sources that failed (reported): {', '.join(failed)}", err=True)
+    if result["evaluation"]:
+        for c in baseline_checks(result["evaluation"]["pooled"]):
+            typer.echo(f"{c['metric']}: model {c['model']:.4f} vs {c['baseline']} {c['value']:.4f} "
+                       f"-> {'beats it' if c['ok'] else 'DOES NOT beat it'}")
+    typer.echo(f"wrote {result['report']} in {time.perf_counter() - t0:.0f} s")
+
+
+def main(argv: list[str] | None = None) -> None:
+    from hope_data.cli import run_app
+
+    run_app(app, argv)
+
+
+if __name__ == "__main__":
+    main()
