@@ -37,7 +37,9 @@ PLANS = {
     "pvdb": [("pad", "palm_press"), ("pad", "fingertip_press")],
     "opentouch": [("box", "wrap"), ("cylinder", "palm_press"), ("sphere", "pinch"), ("box", "fingertip_press")],
     "dexycb": [("box", "wrap"), ("cylinder", "pinch"), ("sphere", "wrap"), ("cylinder", "wrap")],
-    "arctic": [("articulated_box", "palm_press"), ("articulated_box", "fingertip_press")],
+    # palm presses on the articulated box convert about 10x slower (many vertices near both parts and
+    # the other hand), so the demo keeps ARCTIC to fingertip presses
+    "arctic": [("articulated_box", "fingertip_press")],
 }
 CAMERA_STYLE = {"pvdb": "orbit", "opentouch": "ego", "dexycb": "orbit", "arctic": "ego+orbit"}
 OPENTOUCH_KPA_SCALE = 30.0  # the synthetic glove's full scale (writer p_max_kpa): relative x 30 = kPa
@@ -53,7 +55,7 @@ class DemoSize:
     height: int = 120
     clip_len: int = 10
     stride: int = 5
-    steps: int = 300
+    steps: int = 200
     batch_size: int = 8
     dim: int = 32
     robustness: bool = True
@@ -223,12 +225,13 @@ def build_source(source: str, root: Path, size: DemoSize, mano_dir: Path, seed: 
     result = SourceResult(source)
     raw, store = root / "raw" / source, root / "stores" / source
     shutil.rmtree(raw, ignore_errors=True)
-    seqs = timer.run(f"{source}: synthesise", make_world, source, size.train_sequences + size.test_sequences, size,
-                     seed, mano_dir)
+    # DexYCB's s0 rule holds out sequence index 4 of every 5: four training sequences per held-out one
+    n_train = max(size.train_sequences, 4 * size.test_sequences) if source == "dexycb" else size.train_sequences
+    seqs = timer.run(f"{source}: synthesise", make_world, source, n_train + size.test_sequences, size, seed, mano_dir)
     if seqs is None:
         result.error = timer.stages[-1].note
         return result, None
-    train, test = seqs[:size.train_sequences], seqs[size.train_sequences:]
+    train, test = seqs[:n_train], seqs[n_train:]
     result.sequences = len(seqs)
     argv = timer.run(f"{source}: write raw layout", WRITERS[source], raw, train, test, mano_dir)
     if argv is None:
@@ -302,6 +305,9 @@ def evaluate_model(checkpoint: str, stores: list[str], size: DemoSize, mano_dir:
                                      write_report, zero_predictor)
     from hope_model.train import load_checkpoint, model_from_checkpoint
 
+    from hope_data.store import open_store
+
+    stores = [s for s in stores if any(t.split == "test" for t in open_store(s).tracks)]
     per_store = evaluate_checkpoint(checkpoint, stores, split="test", mano_dir=mano_dir, robustness=size.robustness)
     write_report(per_store, root / "eval")
     ckpt = load_checkpoint(checkpoint)

@@ -105,7 +105,7 @@ def write_sequence(data: Path, sid: str, seq_name: str, obj_name: str, seq: Synt
     obj, verts, faces, parts = object_arrays(seq)
     np.save(raw / f"{seq_name}.object.npy", obj)
     mano_path = raw / f"{seq_name}.mano.npy"
-    np.save(mano_path, mano_dict(seq, mano_dir, shape_per_frame), allow_pickle=True)
+    np.save(mano_path, mano_dict(seq, mano_dir, shape_per_frame))  # ARCTIC saves dicts: a pickled 0-d holder
     if truncate_mano:
         mano_path.write_bytes(mano_path.read_bytes()[: mano_path.stat().st_size // 2])
     ego = seq.cameras[0]
@@ -113,7 +113,7 @@ def write_sequence(data: Path, sid: str, seq_name: str, obj_name: str, seq: Synt
     egocam = {"R_k_cam_np": np.tile(w2e[:3, :3], (n, 1, 1)), "T_k_cam_np": np.tile(w2e[:3, 3:4], (n, 1, 1)),
               "intrinsics": np.asarray(ego.K, np.float64), "dist8": np.zeros(8), "R0": np.eye(3), "T0": np.zeros(3),
               "ego_markers.ref": np.zeros((4, 3)), "ego_markers.label": np.zeros(4)}
-    np.save(raw / f"{seq_name}.egocam.dist.npy", egocam, allow_pickle=True)
+    np.save(raw / f"{seq_name}.egocam.dist.npy", egocam)
     if write_template:
         tdir = data / "meta" / "object_vtemplates" / obj_name
         tdir.mkdir(parents=True, exist_ok=True)
