@@ -159,6 +159,8 @@ def read_label(path: Path, num_objects: int) -> tuple[np.ndarray, np.ndarray]:
     return arrays["pose_m"][0].astype(np.float64), arrays["pose_y"].astype(np.float64)
 
 
+_WARNED_SUBJECTS: set[str] = set()
+
 class DexYCBConverter(Converter):
     name = "dexycb"
 
@@ -240,7 +242,8 @@ class DexYCBConverter(Converter):
         if subject_index is None:
             raise HopeError(f"{seq_dir.parent}: subject folder name is not one of the 10 DexYCB subjects")
         split_reliable = len(sequences) == SEQUENCES_PER_SUBJECT
-        if not split_reliable:
+        if not split_reliable and subject not in _WARNED_SUBJECTS:
+            _WARNED_SUBJECTS.add(subject)  # once per subject and process, not once per sequence
             print(f"warning: {seq_dir.parent}: {len(sequences)} sequences, expected {SEQUENCES_PER_SUBJECT}; "
                   "s0/s3 split indices assume the folder is complete", file=sys.stderr)
         seq_index = sequences.index(sequence)

@@ -220,8 +220,10 @@ class DistanceLabeller:
             if len(surface.faces) == 0:
                 continue
             for f in range(n_frames):
+                # A new mesh every frame: a plain exact query, since query_within's pre-filter grid
+                # costs more to build than it saves on one frame.
                 engine = _point_mesh(surface.vertices[f], surface.faces)
-                np.minimum(other[f], _exact(engine, points[f], clamp), out=other[f])
+                np.minimum(other[f], np.minimum(engine.query(points[f])[0], clamp), out=other[f])
         other = other.reshape(-1)
         lower, upper = np.minimum(lower, other), np.minimum(upper, other)
         value = np.minimum(est, other)

@@ -550,7 +550,7 @@ class OpenTouchConverter(Converter):
         if est.num_frames < n:
             raise HopeError(f"{candidates[0]}: estimates cover {est.num_frames} frames, clip {clip} has {n}")
         if est.camera_K is not None:
-            est = est.in_camera(K, rest_wrist_joint(get_layer(self.mano_dir, side), np.zeros(10)))
+            est = est.in_camera(K, rest_wrist_joint(get_layer(self.mano_dir, side), est.betas))  # as pvdb and attach-mano
         for name, value in (("mano_global_orient", est.global_orient), ("mano_hand_pose", est.hand_pose),
                             ("mano_betas", est.betas), ("mano_transl", est.transl)):
             frames[name] = np.asarray(value[:n], np.float32)

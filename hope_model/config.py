@@ -57,6 +57,7 @@ class TrainConfig:
     weight_decay: float = 0.01
     lambda_c: float = 1.0
     lambda_p: float = 1.0
+    contact_pos_weight: float = 1.0  # BCE weight of contact vertices (1 = the paper's plain BCE)
     grad_clip: float | None = 1.0
     seed: int = 0
     device: str = "auto"  # "auto" | "cpu" | "cuda"

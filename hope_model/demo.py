@@ -42,6 +42,9 @@ PLANS = {
     "arctic": [("articulated_box", "fingertip_press")],
 }
 CAMERA_STYLE = {"pvdb": "orbit", "opentouch": "ego", "dexycb": "orbit", "arctic": "ego+orbit"}
+# Contact covers 1-6 % of the labelled vertex-frames here; with plain BCE a short CPU training
+# predicts no contact at all (vertex F1 0). Weighting the contact vertices is the usual cure.
+CONTACT_POS_WEIGHT = 5.0
 OPENTOUCH_KPA_SCALE = 30.0  # the synthetic glove's full scale (writer p_max_kpa): relative x 30 = kPa
 
 
@@ -289,7 +292,8 @@ def train_model(root: Path, stores: list[str], size: DemoSize, mano_dir: Path) -
     raw.setdefault("data", {}).update(stores=[], mixture=str(mixture), mano_dir=str(mano_dir), clip_len=size.clip_len,
                                       stride=size.stride, num_workers=0)
     raw.setdefault("train", {}).update(out=str(root / "run"), max_steps=size.steps, epochs=10_000, progress=False,
-                                       batch_size=size.batch_size, device="cpu", log_every=10)
+                                       batch_size=size.batch_size, device="cpu", log_every=10,
+                                       contact_pos_weight=CONTACT_POS_WEIGHT)
     cfg = config_from_dict(raw, where="demo config")
     (root / "run").mkdir(parents=True, exist_ok=True)
     (root / "run" / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))

@@ -112,7 +112,8 @@ def compute_loss(model, batch: dict, cfg: Config, world: int) -> dict[str, torch
         counts = counts / world  # DDP divides the summed gradients by world again
         normaliser = {"contact": counts[0], "pressure": counts[1]}
     outputs = model(batch)
-    return hope_loss(outputs, batch, cfg.train.lambda_c, cfg.train.lambda_p, normaliser=normaliser)
+    return hope_loss(outputs, batch, cfg.train.lambda_c, cfg.train.lambda_p, normaliser=normaliser,
+                     contact_pos_weight=cfg.train.contact_pos_weight)
 
 
 class VertexPrior:

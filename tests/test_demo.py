@@ -29,12 +29,18 @@ def test_every_source_converts_and_the_report_has_its_tables(tiny_run):
     assert (out / "eval" / "metrics.json").is_file()
 
 
-@pytest.mark.xfail(strict=False, reason="open: at demo sizes the MANO-only model has not yet learned to beat the "
-                   "baselines on vertex F1 (see the issue 8 report); the check stays here so it passes once it does")
-def test_model_beats_the_trivial_baselines(tiny_run):
+def test_model_beats_the_trivial_baselines_on_vertex_f1(tiny_run):
     _, result = tiny_run
-    checks = demo.baseline_checks(result["evaluation"]["pooled"])
-    assert len(checks) == 4 and all(c["ok"] for c in checks), checks
+    checks = [c for c in demo.baseline_checks(result["evaluation"]["pooled"]) if c["metric"] == "vertex_f1"]
+    assert len(checks) == 2 and all(c["ok"] for c in checks), checks
+
+
+@pytest.mark.xfail(strict=False, reason="open (issue 8): without image features the MANO-only demo model ties the "
+                   "all-zero baseline on pressure MAE (L1 predicts the median, zero, where contact is uncertain)")
+def test_model_beats_the_all_zero_baseline_on_pressure_mae(tiny_run):
+    _, result = tiny_run
+    checks = [c for c in demo.baseline_checks(result["evaluation"]["pooled"]) if c["metric"] == "mae_all"]
+    assert len(checks) == 2 and all(c["ok"] for c in checks), checks
 
 
 def test_zero_baseline_matches_the_stores(tiny_run):
