@@ -16,7 +16,6 @@ from pathlib import Path
 from tqdm import tqdm
 
 from hope_data.errors import HopeError
-from hope_data.schema import check_frames
 from hope_data.store import StoreWriter, Track
 
 TOOLKIT_VERSION = "0.1.0"
@@ -136,8 +135,10 @@ def run_conversion(converter: Converter, out: str | Path, *, workers: int = 1, l
     def consume(unit: str, tracks: list[Track] | None, error: str | None) -> None:
         if error is None:
             try:  # validate the whole unit before writing any of it, so a unit lands whole or not at all
+                taken: set[str] = set()
                 for t in tracks:
-                    check_frames(t.frames, writer.attrs, f"{unit}: track {t.track_id}")
+                    writer.check_track(t, f"{unit}: track {t.track_id}", taken)
+                    taken.add(t.track_id)
             except HopeError as e:
                 error = str(e)
         if error is not None:
@@ -145,7 +146,7 @@ def run_conversion(converter: Converter, out: str | Path, *, workers: int = 1, l
             tqdm.write(f"skipped {unit}: {error}", file=sys.stderr)
             return
         for t in tracks:
-            writer.add_track(t)
+            writer.add_track(t, checked=True)
             report.frames += t.frames["pressure"].shape[0]
         report.tracks += len(tracks)
         report.units_converted += 1

@@ -222,6 +222,7 @@ class StoreWriter:
         t.attrs["tracks"] = []
         self.group = g
         self.track_meta: list[dict] = []
+        self._track_ids: set[str] = set()
         self.units_done: dict[str, int] = {}
         self.stats = _Stats()
         self.num_frames = 0
@@ -239,6 +240,7 @@ class StoreWriter:
         self.num_bytes = int(progress["num_bytes"])
         ntracks = int(progress["num_tracks"])
         self.track_meta = list(self.group["tracks"].attrs["tracks"])[:ntracks]
+        self._track_ids = {m["track_id"] for m in self.track_meta}
         # Cut whatever a crash left after the last completed unit.
         for name, spec in FRAME_FIELDS.items():
             self.group[name].resize((self.num_frames, *spec.tail_shape))
@@ -255,8 +257,12 @@ class StoreWriter:
             "num_bytes": self.num_bytes, "num_tracks": len(self.track_meta), "stats": self.stats.state()})
 
     # -- writing ---------------------------------------------------------------------------
-    def add_track(self, track: Track) -> None:
-        where = f"track {track.track_id}"
+    def check_track(self, track: Track, where: str | None = None, taken: set[str] = frozenset()) -> int:
+        """Everything add_track would refuse, without writing; returns the number of frames.
+
+        `taken`: track ids of the same unit checked before this one (they are not written yet).
+        """
+        where = where or f"track {track.track_id}"
         n = check_frames(track.frames, self.attrs, where)
         if n < 1:
             raise HopeError(f"{where}: has no frames")
@@ -264,8 +270,13 @@ class StoreWriter:
             raise HopeError(f"{where}: field 'images' has {len(track.images)} entries for {n} frames")
         if track.side not in ("right", "left"):
             raise HopeError(f"{where}: field 'side' is {track.side!r}, expected right or left")
-        if any(m["track_id"] == track.track_id for m in self.track_meta):
+        if track.track_id in self._track_ids or track.track_id in taken:
             raise HopeError(f"{where}: field 'track_id' is not unique in the store")
+        return n
+
+    def add_track(self, track: Track, *, checked: bool = False) -> None:
+        """Append one track; `checked=True` when check_track has just accepted it."""
+        n = track.frames["pressure"].shape[0] if checked else self.check_track(track)
         index = len(self.track_meta)
         for name in FRAME_FIELDS:
             self.group[name].append(track.frames[name], axis=0)
@@ -279,6 +290,7 @@ class StoreWriter:
         self.track_meta.append({"track_id": track.track_id, "sequence": track.sequence, "split": track.split,
                                 "side": track.side, "camera": track.camera,
                                 "meta": json.loads(json.dumps(track.meta, default=_json_default))})
+        self._track_ids.add(track.track_id)
         self.num_frames += n
         self.num_bytes += int(sizes.sum())
         self.stats.add(track)

@@ -167,3 +167,23 @@ def test_cli_error_is_one_line(tmp_path):
     assert res.returncode == 1
     assert res.stderr.strip().count("\n") == 0 and res.stderr.startswith("error: ")
     assert str(tmp_path / "missing") in res.stderr
+
+
+class DuplicateIdConverter(ToyConverter):
+    """seq01's second track reuses the first one's id: a defect only the writer's checks see."""
+
+    def convert_unit(self, unit: str):
+        tracks = list(super().convert_unit(unit))
+        if unit == "seq01":
+            tracks[1].track_id = tracks[0].track_id
+        yield from tracks
+
+
+def test_a_unit_failing_the_writer_checks_lands_not_at_all(tmp_path):
+    raw = _raw(tmp_path, n_units=3, bad=False)
+    report = run_conversion(DuplicateIdConverter(raw), tmp_path / "out", progress=False)
+    assert set(report.failed) == {"seq01"} and "'track_id' is not unique" in report.failed["seq01"]
+    store = open_store(tmp_path / "out")
+    assert [t.track_id for t in store.tracks] == ["seq00:a", "seq00:b", "seq02:a", "seq02:b"]
+    assert store.num_frames == 2 * (4 + 6)
+    assert validate_store(tmp_path / "out") == []
