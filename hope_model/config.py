@@ -23,6 +23,10 @@ class ModelConfig:
     use_pose: bool = True
     use_temporal: bool = True
     vertex_scale: float = 10.0  # hand-local vertices are ~0.1 m; scaled to ~unit before W_v
+    # pressure = sigmoid(contact_logit - pressure_gate_shift) * force. Training the contact head with
+    # BCE pos_weight w raises its logits by about ln w; a shift of ln w keeps the pressure gate the
+    # calibrated contact probability (else L1 answers the inflated gate by driving the force to zero)
+    pressure_gate_shift: float = 0.0
 
 
 @dataclass

@@ -13,6 +13,7 @@ convert is reported and skipped; the run exits non-zero only when training or ev
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import shutil
@@ -30,35 +31,39 @@ import typer
 from hope_data.errors import HopeError
 
 SOURCES = ("pvdb", "opentouch", "dexycb", "arctic")
+DEXYCB_SUBJECT = 2  # a subject whose sequences follow s0's held-out rule
 PVDB_TRAIN_PARTICIPANT, PVDB_TEST_PARTICIPANT = ("train_fold_1", "9002_gwydion_black"), ("test", "9010_cray_crane")
-# (kind, grasp) cycled per source; the sources' own object types, grasps chosen so that each
-# source also has grasps with large contact areas (a small model learns them in minutes).
+# (kind, grasp, options) cycled per source. The pressure sources perform scripted presses (as
+# PVDB's participants do): the same pressing fingers and firm presses, so that which vertices
+# carry pressure follows from the hand's shape and motion, the only inputs a MANO-only model has.
+FIRM = (0.003, 0.005)  # hold depth range (m) of the scripted presses
 PLANS = {
-    "pvdb": [("pad", "palm_press"), ("pad", "fingertip_press")],
-    "opentouch": [("box", "wrap"), ("cylinder", "palm_press"), ("sphere", "pinch"), ("box", "fingertip_press")],
+    "pvdb": [("pad", "palm_press", {"depth_m": FIRM}), ("pad", "fingertip_press", {"fingers": (1,), "depth_m": FIRM})],
+    "opentouch": [("box", "fingertip_press", {"fingers": (1,), "depth_m": FIRM}), ("box", "palm_press", {"depth_m": FIRM})],
     "dexycb": [("box", "wrap"), ("cylinder", "pinch"), ("sphere", "wrap"), ("cylinder", "wrap")],
     # palm presses on the articulated box convert about 10x slower (many vertices near both parts and
     # the other hand), so the demo keeps ARCTIC to fingertip presses
     "arctic": [("articulated_box", "fingertip_press")],
 }
 CAMERA_STYLE = {"pvdb": "orbit", "opentouch": "ego", "dexycb": "orbit", "arctic": "ego+orbit"}
-# Contact covers 1-6 % of the labelled vertex-frames here; with plain BCE a short CPU training
-# predicts no contact at all (vertex F1 0). Weighting the contact vertices is the usual cure.
+# Contact covers 1-3 % of the labelled vertex-frames here; with plain BCE a short CPU training often
+# ends predicting no contact at all. Weighting the contact vertices is the usual cure, and the
+# pressure gate is shifted back by ln(weight) so that it stays the calibrated contact probability.
 CONTACT_POS_WEIGHT = 5.0
 OPENTOUCH_KPA_SCALE = 30.0  # the synthetic glove's full scale (writer p_max_kpa): relative x 30 = kPa
 
 
 @dataclass
 class DemoSize:
-    train_sequences: int = 6  # per source
-    test_sequences: int = 2  # per source
+    train_sequences: int = 20  # per source (ARCTIC: as many as it has object names)
+    test_sequences: int = 4  # per source
     frames: int = 30
     cameras: int = 2  # per sequence (OpenTouch: always 1, the head camera)
     width: int = 160
     height: int = 120
     clip_len: int = 10
     stride: int = 5
-    steps: int = 200
+    steps: int = 400
     batch_size: int = 8
     dim: int = 32
     robustness: bool = True
@@ -68,7 +73,10 @@ class DemoSize:
 
 SIZES = {
     "full": DemoSize(),
-    # the test suite's reduced run: tiny data, a short training, no robustness sweep
+    # the test suite's run: the same data and training as "full", without the pictures, the video
+    # and the robustness sweep, so its held-out numbers are those of `make demo`
+    "check": DemoSize(robustness=False, predict_video=False, pictures=False),
+    # a quick look at the plumbing: tiny data, a short training (too short to beat the baselines)
     "tiny": DemoSize(train_sequences=3, test_sequences=1, frames=20, cameras=1, width=64, height=48, clip_len=5,
                      stride=3, steps=60, batch_size=8, dim=16, robustness=False, predict_video=False, pictures=False),
 }
@@ -149,12 +157,12 @@ def make_world(source: str, n: int, size: DemoSize, seed: int, mano_dir: Path) -
     rng = np.random.default_rng([seed, 17])
     out = []
     for i in range(n):
-        kind, grasp = plan[i % len(plan)]
+        kind, grasp, *options = plan[i % len(plan)]
         side = "left" if source in ("pvdb", "dexycb") and rng.uniform() < 0.25 else "right"
         out.append(make_sequence(kind, grasp, size.frames, int(rng.integers(2**31)), mano_dir, side=side,
                                  num_cameras=cameras, width=size.width, height=size.height,
                                  two_hands=(source == "arctic" and i % 2 == 1), camera_style=CAMERA_STYLE[source],
-                                 sequence_id=f"{source}_{seed}_{i:03d}_{kind}_{grasp}"))
+                                 sequence_id=f"{source}_{seed}_{i:03d}_{kind}_{grasp}", **(options[0] if options else {})))
     return out
 
 
@@ -198,7 +206,7 @@ def write_dexycb(raw: Path, train, test, mano_dir: Path) -> list:
     from hope_data.synth.writers import dexycb as writer
 
     # DexYCB's official s0 split: sequence index i of a subject (>= 2) is test when i % 5 == 4.
-    subject = 2
+    subject = DEXYCB_SUBJECT
     order, train_left, test_left = [], list(train), list(test)
     for i in range(len(train) + len(test)):
         want_test = dexycb_split("s0", subject, 0, i) == "test"
@@ -224,13 +232,29 @@ def write_arctic(raw: Path, train, test, mano_dir: Path) -> list:
 WRITERS = {"pvdb": write_pvdb, "opentouch": write_opentouch, "dexycb": write_dexycb, "arctic": write_arctic}
 
 
+def source_split_sizes(source: str, size: DemoSize) -> tuple[int, int]:
+    """(train, test) sequence counts within what each layout's writer can hold."""
+    from converters.dexycb import dexycb_split
+    from hope_data.synth.writers import arctic as arctic_writer
+    from hope_data.synth.writers import dexycb as dexycb_writer
+
+    n_train, n_test = size.train_sequences, size.test_sequences
+    if source == "dexycb":
+        # one sequence folder per grasped YCB class; DexYCB's s0 rule holds out index 4 of every 5
+        total = min(max(n_train + n_test, 5 * n_test), dexycb_writer.MAX_SEQUENCES)
+        n_test = sum(dexycb_split("s0", DEXYCB_SUBJECT, 0, i) == "test" for i in range(total))
+        return total - n_test, n_test
+    if source == "arctic":  # one sequence per ARCTIC object name
+        n_train = min(n_train, len(arctic_writer.OBJECTS) - n_test)
+    return n_train, n_test
+
+
 def build_source(source: str, root: Path, size: DemoSize, mano_dir: Path, seed: int, timer: Timer) -> tuple:
     result = SourceResult(source)
     raw, store = root / "raw" / source, root / "stores" / source
     shutil.rmtree(raw, ignore_errors=True)
-    # DexYCB's s0 rule holds out sequence index 4 of every 5: four training sequences per held-out one
-    n_train = max(size.train_sequences, 4 * size.test_sequences) if source == "dexycb" else size.train_sequences
-    seqs = timer.run(f"{source}: synthesise", make_world, source, n_train + size.test_sequences, size, seed, mano_dir)
+    n_train, n_test = source_split_sizes(source, size)
+    seqs = timer.run(f"{source}: synthesise", make_world, source, n_train + n_test, size, seed, mano_dir)
     if seqs is None:
         result.error = timer.stages[-1].note
         return result, None
@@ -288,7 +312,7 @@ def train_model(root: Path, stores: list[str], size: DemoSize, mano_dir: Path) -
     cli_run(["mix", mixture] + sum((["--store", s] for s in stores), []))
     raw = yaml.safe_load((Path(__file__).resolve().parent.parent / "configs" / "cpu_small.yaml").read_text()) \
         if (Path(__file__).resolve().parent.parent / "configs" / "cpu_small.yaml").is_file() else {}
-    raw.setdefault("model", {}).update(dim=size.dim, use_rgb=False)
+    raw.setdefault("model", {}).update(dim=size.dim, use_rgb=False, pressure_gate_shift=math.log(CONTACT_POS_WEIGHT))
     raw.setdefault("data", {}).update(stores=[], mixture=str(mixture), mano_dir=str(mano_dir), clip_len=size.clip_len,
                                       stride=size.stride, num_workers=0)
     raw.setdefault("train", {}).update(out=str(root / "run"), max_steps=size.steps, epochs=10_000, progress=False,
@@ -506,7 +530,11 @@ def write_report(root: Path, *, size_name: str, size: DemoSize, timer: Timer, re
          "Everything here is synthetic: a procedurally generated **stand-in hand** in MANO's array layout "
          "(`mano/`, not MANO), a synthetic world of hand-object grasps with exact contact and pressure, written in each "
          "source's real raw file layout and converted by that source's real converter. Numbers say that the pipeline "
-         "works end to end, not how well HOPE works on real data.", ""]
+         "works end to end, not how well HOPE works on real data.", "",
+         "The pressure sources (PVDB, OpenTouch) perform scripted presses, as PVDB's participants do: a flat-hand press "
+         "or an index-fingertip press, 3-5 mm deep, the pressing fingers arriving a little straighter and settling "
+         "into the press shape as the load comes on. Which vertices carry pressure then follows from the hand's shape "
+         "and motion, which is all that this MANO-only model sees (see \"Backbone\").", ""]
     L += ["## Data", "", "| source | status | sequences | tracks (train / test) | frames | pressure unit | contact rule | shards |",
           "|---|---|---|---|---|---|---|---|"]
     for r in results:
@@ -528,8 +556,9 @@ def write_report(root: Path, *, size_name: str, size: DemoSize, timer: Timer, re
     if training:
         L += [f"VertexFormer (d = {size.dim}, 1 layer, 2 heads, T = {size.clip_len}, `model.use_rgb=false`), "
               f"{training['step']} steps of batch {size.batch_size} on the mixture `mixture.json` of "
-              f"{', '.join(r.source for r in results if r.ok)} (equal weights); config `run/config.yaml`, "
-              f"checkpoint `{rel(training['checkpoint'])}`.", ""]
+              f"{', '.join(r.source for r in results if r.ok)} (equal weights); contact BCE with "
+              f"`train.contact_pos_weight={CONTACT_POS_WEIGHT:g}` and the pressure gate shifted back by its log "
+              f"(`model.pressure_gate_shift`); config `run/config.yaml`, checkpoint `{rel(training['checkpoint'])}`.", ""]
         if pictures and pictures.get("loss"):
             L += [f"![training loss]({rel(pictures['loss'])})", ""]
     else:
@@ -645,7 +674,7 @@ app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 @app.command()
 def cli(
     out: Annotated[Path, typer.Option("--out", help="Output folder (raw data, stores, run, report.md).")] = Path("demo_out"),
-    size: Annotated[str, typer.Option("--size", help="full (the make demo run) | tiny (the test suite's).")] = "full",
+    size: Annotated[str, typer.Option("--size", help="full (the make demo run) | check (full without pictures, video and robustness sweep; the tests') | tiny (plumbing only).")] = "full",
     seed: Annotated[int, typer.Option("--seed", help="Seed of the synthetic world.")] = 0,
 ) -> None:
     """Synthesise four source layouts, convert, pack, train VertexFormer, evaluate, and write OUT/report.md."""

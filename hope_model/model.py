@@ -2,7 +2,8 @@
 
 Each block interleaves vertex self-attention (per frame), vertex-to-patch cross-attention (per
 frame) and temporal attention (per vertex over the T frames), all pre-norm with a residual MLP.
-A contact head (logit) and a non-negative force head (softplus) give pressure = sigmoid(c) * f.
+A contact head (logit) and a non-negative force head (softplus) give pressure = sigmoid(c) * f
+(c shifted by model.pressure_gate_shift when the contact BCE is class-weighted).
 
 Orientation enters as the 6D rotation representation (first two columns of the rotation matrix,
 continuous, unlike axis-angle near pi), computed from the schema's axis-angle.
@@ -143,7 +144,7 @@ class VertexFormer(nn.Module):
         x = self.norm_out(x)
         contact_logit = self.contact_head(x).squeeze(-1).float()
         force = F.softplus(self.force_head(x).squeeze(-1).float())
-        pressure = torch.sigmoid(contact_logit) * force
+        pressure = torch.sigmoid(contact_logit - self.cfg.pressure_gate_shift) * force
         return {"contact_logit": contact_logit, "force": force, "pressure": pressure}
 
 

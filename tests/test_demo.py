@@ -1,5 +1,6 @@
-"""A reduced `make demo`: four synthetic sources through their real converters, training, evaluation
-and the report; the trained model beats the trivial baselines on the held-out split."""
+"""`make demo` without its pictures, video and robustness sweep: four synthetic sources through their
+real converters, training, evaluation and the report; the trained model beats the trivial
+baselines on the held-out split (the same data and training as `make demo`, so the same numbers)."""
 from __future__ import annotations
 
 import numpy as np
@@ -9,13 +10,13 @@ from hope_model import demo
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
+def demo_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
-    return out, demo.run_demo(out, "tiny", seed=0)
+    return out, demo.run_demo(out, "check", seed=0)
 
 
-def test_every_source_converts_and_the_report_has_its_tables(tiny_run):
-    out, result = tiny_run
+def test_every_source_converts_and_the_report_has_its_tables(demo_run):
+    out, result = demo_run
     assert [r.source for r in result["results"] if r.ok] == list(demo.SOURCES)
     for r in result["results"]:
         assert r.info["splits"].get("test", [0])[0] >= 1, r.source  # each source holds out a track
@@ -29,25 +30,23 @@ def test_every_source_converts_and_the_report_has_its_tables(tiny_run):
     assert (out / "eval" / "metrics.json").is_file()
 
 
-def test_model_beats_the_trivial_baselines_on_vertex_f1(tiny_run):
-    _, result = tiny_run
+def test_model_beats_the_trivial_baselines_on_vertex_f1(demo_run):
+    _, result = demo_run
     checks = [c for c in demo.baseline_checks(result["evaluation"]["pooled"]) if c["metric"] == "vertex_f1"]
     assert len(checks) == 2 and all(c["ok"] for c in checks), checks
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 8): without image features the MANO-only demo model ties the "
-                   "all-zero baseline on pressure MAE (L1 predicts the median, zero, where contact is uncertain)")
-def test_model_beats_the_all_zero_baseline_on_pressure_mae(tiny_run):
-    _, result = tiny_run
+def test_model_beats_the_all_zero_baseline_on_pressure_mae(demo_run):
+    _, result = demo_run
     checks = [c for c in demo.baseline_checks(result["evaluation"]["pooled"]) if c["metric"] == "mae_all"]
     assert len(checks) == 2 and all(c["ok"] for c in checks), checks
 
 
-def test_zero_baseline_matches_the_stores(tiny_run):
+def test_zero_baseline_matches_the_stores(demo_run):
     """baseline_zero's pressure MAE is the mean labelled pressure over the held-out frames with MANO."""
     from hope_data.store import open_store
 
-    _, result = tiny_run
+    _, result = demo_run
     total, count = 0.0, 0
     for r in result["results"]:
         store = open_store(r.store)

@@ -70,6 +70,19 @@ def test_pressure_is_gate_times_force_and_exactly_zero_without_contact():
     assert (out["pressure"] == 0).all()
 
 
+def test_gate_shift_of_ln_w_undoes_a_pos_weighted_logit():
+    """A logit raised by ln 5 (what BCE pos_weight 5 does to it) gates pressure as the unweighted logit would."""
+    torch.manual_seed(0)
+    plain = VertexFormer(tiny())
+    shifted = VertexFormer(tiny(pressure_gate_shift=math.log(5.0)))
+    shifted.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        shifted.contact_head.bias += math.log(5.0)
+    a, b = plain(batch()), shifted(batch())
+    torch.testing.assert_close(b["pressure"], a["pressure"], rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(b["contact_logit"], a["contact_logit"] + math.log(5.0))
+
+
 def test_without_rgb_output_ignores_patch_tokens():
     torch.manual_seed(0)
     model = VertexFormer(tiny(use_rgb=False))

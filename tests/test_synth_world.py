@@ -141,14 +141,14 @@ def test_pad_image_samples_back_vertex_pressure(sequences):
 
 
 def test_trajectories_are_samples_of_one_smooth_curve(mano_dir):
-    a = world.make_sequence("sphere", "fingertip_press", 30, 11, mano_dir, render=False)
-    b = world.make_sequence("sphere", "fingertip_press", 59, 11, mano_dir, render=False)
+    a = world.make_sequence("sphere", "fingertip_press", 60, 11, mano_dir, render=False)
+    b = world.make_sequence("sphere", "fingertip_press", 119, 11, mano_dir, render=False)
     np.testing.assert_allclose(b.hand.joints[::2], a.hand.joints, atol=1e-5)  # same curve, denser sampling
-    step_a = np.linalg.norm(np.diff(a.hand.joints, axis=0), axis=-1).max()
-    step_b = np.linalg.norm(np.diff(b.hand.joints, axis=0), axis=-1).max()
+    step_a, step_b = (np.linalg.norm(np.diff(s.hand.joints, axis=0), axis=-1).max() for s in (a, b))
     assert step_a < 0.05 and step_b < 0.6 * step_a
-    acc = np.linalg.norm(np.diff(a.hand.joints, 2, axis=0), axis=-1).max()
-    assert acc < 0.5 * step_a + 1e-9
+    # halving the time step quarters the second differences of a C2 curve; a kink would only halve them
+    acc_a, acc_b = (np.linalg.norm(np.diff(s.hand.joints, 2, axis=0), axis=-1).max() for s in (a, b))
+    assert acc_b < 0.35 * acc_a
 
 
 def test_same_seed_same_arrays_and_jpeg_bytes(mano_dir):
@@ -202,6 +202,24 @@ def test_source_plans(mano_dir, source):
     assert [len(s.other_hands) for s in seqs] == ([0, 1] if source == "arctic" else [0, 0])
 
 
+def test_scripted_press_loads_its_finger_and_its_shape_marks_the_hold(mano_dir):
+    """fingers=(2,) presses with the middle fingertip; the hand holds the grasp's shape exactly while it presses."""
+    seq = world.make_sequence("pad", "fingertip_press", 40, 7, mano_dir, render=False, fingers=(2,), depth_m=(0.003, 0.005))
+    rig = hand_rig(str(mano_dir), "right")
+    tau, ph = seq.extra["tau"], seq.extra["phases"]
+    hold = (tau >= ph["hold"]) & (tau <= ph["release"])
+    loaded = seq.pressure_kpa[hold] > 1.0
+    assert loaded.any(1).all()
+    assert loaded[:, rig.distal[2]].sum() >= 0.6 * loaded.sum()  # the middle fingertip carries the load
+    assert 0.003 <= seq.extra["target_depth_m"] <= 0.005
+    assert seq.pressure_kpa.max() >= STIFF * 2.5  # a firm press: some vertex goes 2.5 mm in
+    pose = seq.hand.hand_pose
+    np.testing.assert_allclose(pose[hold], np.broadcast_to(pose[hold][0], pose[hold].shape), atol=1e-12)
+    arriving = (tau > 0.5 * ph["touch"]) & (tau <= ph["touch"])  # the finger arrives lifted, then settles
+    assert arriving.sum() >= 3 and np.abs(pose[arriving] - pose[hold][0]).max(1).min() > 0.1
+    assert not seq.contact[tau < ph["touch"]].any()
+
+
 def test_bad_kind_or_grasp_is_a_one_line_error(mano_dir):
     from hope_data.errors import HopeError
 
@@ -209,6 +227,10 @@ def test_bad_kind_or_grasp_is_a_one_line_error(mano_dir):
         world.make_sequence("pad", "wrap", 5, 0, mano_dir)
     with pytest.raises(HopeError, match="field 'kind'"):
         world.make_sequence("teapot", "wrap", 5, 0, mano_dir)
+    with pytest.raises(HopeError, match="field 'fingers'"):
+        world.make_sequence("pad", "palm_press", 5, 0, mano_dir, fingers=(1,))
+    with pytest.raises(HopeError, match="field 'depth_m'"):
+        world.make_sequence("pad", "palm_press", 5, 0, mano_dir, depth_m=(0.004, 0.02))
 
 
 def test_cli_writes_the_layout_and_passes_writer_flags(tmp_path, mano_dir):

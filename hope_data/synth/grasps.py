@@ -117,11 +117,14 @@ class NoGrasp(RuntimeError):
     pass
 
 
+PRESS_LIFT_CURL = 0.3  # how much straighter the pressing fingers arrive than they press
+
+
 def _random_curls(rng, lo, hi) -> np.ndarray:
     return rng.uniform(np.broadcast_to(lo, 5), np.broadcast_to(hi, 5))
 
 
-def press_grasp(rig, betas, rng, grasp, parts_in_body, q_body, m_body, depth) -> Grasp:
+def press_grasp(rig, betas, rng, grasp, parts_in_body, q_body, m_body, depth, pressing=None) -> Grasp:
     for _ in range(12):
         if grasp == "palm_press":
             curls = _random_curls(rng, [0.0, -0.06, -0.06, -0.06, -0.06], [0.2, 0.05, 0.05, 0.05, 0.05])
@@ -130,7 +133,8 @@ def press_grasp(rig, betas, rng, grasp, parts_in_body, q_body, m_body, depth) ->
             region = rig.palmar  # a flat hand: palm and finger pads meet the surface together
             u = unit(rig.palm_normal + rng.normal(0, 0.08, 3))
         else:
-            pressing = [[1], [1, 2], [1, 2, 3], [0], [2], [1]][rng.integers(0, 6)]
+            drawn = [[1], [1, 2], [1, 2, 3], [0], [2], [1]][rng.integers(0, 6)]
+            pressing = list(pressing) if pressing is not None else drawn
             curls = _random_curls(rng, [0.3, 0.6, 0.6, 0.6, 0.6], [0.6, 0.95, 0.95, 0.95, 0.95])
             curls[pressing] = rng.uniform(0.2, 0.45, len(pressing))
             spread = rng.uniform(0.0, 0.5)
@@ -146,8 +150,16 @@ def press_grasp(rig, betas, rng, grasp, parts_in_body, q_body, m_body, depth) ->
         sdf = union_sdf(verts, [(p, T @ Tp) for p, Tp in parts_in_body])
         touching = sdf < 0
         if touching.any() and region[touching].mean() >= 0.6:
-            open_curls = np.clip(curls * rng.uniform(0.1, 0.5), -0.05, None)
-            return Grasp(curls, spread, open_curls, curls, False, u, T, depth, True)
+            # arrive with the pressing fingers a little straighter (lifted off the surface) and let
+            # them settle into the press shape as the load comes on: the shape says when it presses
+            pre = curls.copy()
+            lifted = [1, 2, 3, 4] if grasp == "palm_press" else pressing
+            pre[lifted] -= PRESS_LIFT_CURL
+            if grasp == "palm_press":  # a relaxed, slightly curled hand far from the surface
+                open_curls = rng.uniform(0.25, 0.45, 5)
+            else:
+                open_curls = np.clip(curls * rng.uniform(0.1, 0.5), -0.05, None)
+            return Grasp(curls, spread, open_curls, pre, False, u, T, depth, True)
     raise NoGrasp("no press grasp found")
 
 

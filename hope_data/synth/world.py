@@ -47,6 +47,8 @@ SOURCE_PLANS = {
     "arctic": {"kinds": ("articulated_box",), "grasps": PRESS_GRASPS, "cameras": 2, "style": "ego+orbit", "left": 0.0},
     "mow": {"kinds": ("box", "sphere", "cylinder"), "grasps": GRASPS, "cameras": 1, "style": "orbit", "left": 0.0, "frames": 1},
 }
+# how deep the deepest hand vertex sits inside the object during the hold, drawn per sequence
+CONTACT_DEPTH_M = (0.0008, 0.003)
 MAX_PENETRATION_M = 0.006  # a retried grasp never pushes any vertex deeper than this
 DEFAULT_STIFFNESS_KPA_PER_MM = 8.0
 
@@ -150,14 +152,11 @@ def _hand_trajectory(rig, betas, grasp: Grasp, tau, timing: _Timing, rng, body_t
     wobble = _keyed(tau, [(0, wob0), (settle, 0 * wob0), (resume, 0 * wob0), (1, wob1)])
     if grasp.press:  # press a little deeper or lighter during the hold
         x = np.clip((tau - tm.hold) / (tm.release - tm.hold), 0, 1)
-        extra = rng.uniform(-0.5, 1.0) * min(grasp.depth, 0.0035 - grasp.depth + 0.0005)
+        extra = rng.uniform(-0.5, 1.0) * min(grasp.depth, max(0.0, MAX_PENETRATION_M - 0.0005 - grasp.depth))
         back = back - extra * np.sin(np.pi * x) ** 2
-    if grasp.close_mode:
-        curl_keys = [(0, grasp.open_curls), (tm.touch, grasp.pre_curls), (tm.hold, grasp.curls),
-                     (tm.release, grasp.curls), (tm.leave, grasp.pre_curls), (1, grasp.open_curls)]
-    else:
-        curl_keys = [(0, grasp.open_curls), (tm.touch, grasp.curls), (tm.release, grasp.curls), (1, grasp.open_curls)]
-    curls = _keyed(tau, curl_keys)
+    # pre-shaped at first touch, the grasp's own shape exactly while it holds
+    curls = _keyed(tau, [(0, grasp.open_curls), (tm.touch, grasp.pre_curls), (tm.hold, grasp.curls),
+                         (tm.release, grasp.curls), (tm.leave, grasp.pre_curls), (1, grasp.open_curls)])
     hand_pose = rig.pose_from_curls(curls, grasp.spread)
 
     pivot = hold_vertices(rig, betas, grasp.curls, grasp.spread)[0][rig.palm_region].mean(axis=0)
@@ -372,10 +371,13 @@ def make_sequence(kind: str, grasp: str, frames: int, seed: int, mano_dir=None, 
                   num_cameras: int = 1, width: int = 640, height: int = 480, fps: float = 30,
                   contact_threshold_m: float = 0.01, stiffness_kpa_per_mm: float = DEFAULT_STIFFNESS_KPA_PER_MM,
                   render: bool = True, two_hands: bool = False, camera_style: str = "orbit",
-                  sequence_id: str | None = None) -> SynthSequence:
+                  sequence_id: str | None = None, fingers: tuple[int, ...] | None = None,
+                  depth_m: tuple[float, float] = CONTACT_DEPTH_M) -> SynthSequence:
     """One hand-object sequence: the hand approaches, touches or grasps, holds and releases.
 
-    Deterministic for (arguments, seed). ``two_hands`` (articulated box only) adds the other hand
+    Deterministic for (arguments, seed). ``fingers`` (fingertip press only; 0 thumb .. 4 little)
+    fixes the pressing fingers, as a scripted action does; None draws them. ``depth_m`` is the
+    range of the hold's deepest penetration. ``two_hands`` (articulated box only) adds the other hand
     pressing the box body, stored in ``other_hands`` with its own labels. ``camera_style`` is
     "orbit" (look-at cameras around the scene), "ego" (a head-mounted view) or "ego+orbit".
     """
@@ -387,6 +389,10 @@ def make_sequence(kind: str, grasp: str, frames: int, seed: int, mano_dir=None, 
         raise HopeError(f"make_sequence: field 'side' is {side!r}, expected 'right' or 'left'")
     if frames < 1:
         raise HopeError(f"make_sequence: field 'frames' is {frames}, expected >= 1")
+    if fingers is not None and (grasp != "fingertip_press" or not fingers or not set(fingers) <= set(range(5))):
+        raise HopeError(f"make_sequence: field 'fingers' is {fingers!r}, expected finger indices 0-4 of a fingertip_press")
+    if not 0 < depth_m[0] <= depth_m[1] <= MAX_PENETRATION_M:
+        raise HopeError(f"make_sequence: field 'depth_m' is {depth_m!r}, expected 0 < low <= high <= {MAX_PENETRATION_M}")
     mano_dir = str(Path(mano_dir) if mano_dir is not None else standin_dir())
     last_error = None
     for attempt in range(8):  # a grasp that pushes too deep anywhere along the trajectory is redrawn
@@ -394,7 +400,7 @@ def make_sequence(kind: str, grasp: str, frames: int, seed: int, mano_dir=None, 
         try:
             return _build(kind, grasp, frames, rng, mano_dir, side, num_cameras, width, height, fps,
                           contact_threshold_m, stiffness_kpa_per_mm, render, two_hands, camera_style,
-                          sequence_id or f"{kind}_{grasp}_{seed}")
+                          sequence_id or f"{kind}_{grasp}_{seed}", fingers, depth_m)
         except (_TooDeep, NoGrasp) as exc:
             last_error = exc
     raise RuntimeError(f"could not build a {kind}/{grasp} sequence for seed {seed}: {last_error}")
@@ -405,10 +411,11 @@ class _TooDeep(Exception):
 
 
 def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, height, fps,
-           contact_threshold_m, stiffness, render, two_hands, camera_style, sequence_id) -> SynthSequence:
+           contact_threshold_m, stiffness, render, two_hands, camera_style, sequence_id, fingers=None,
+           depth_m=CONTACT_DEPTH_M) -> SynthSequence:
     rig = hand_rig(mano_dir, side)
     betas = rng.normal(0.0, 0.5, 10)
-    depth = rng.uniform(0.0008, 0.003)
+    depth = rng.uniform(*depth_m)
     parts, contact_face = _object_parts(kind, rng, grasp_name)
     if grasp_name in PRESS_GRASPS:
         body = contact_face["body"]
@@ -418,7 +425,7 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
         if kind == "articulated_box":
             rel = [tf(obj.rotation_z(angle0)), np.eye(4)]  # bottom in the lid's frame; the lid itself
         grasp = press_grasp(rig, betas, rng, grasp_name, [(p.prim, T) for p, T in zip(parts, rel)],
-                             contact_face["q"], contact_face["m"], depth)
+                             contact_face["q"], contact_face["m"], depth, pressing=fingers)
     else:
         body, angle0 = 0, 0.0
         fn = pinch_grasp if grasp_name == "pinch" else wrap_grasp

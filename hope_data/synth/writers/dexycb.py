@@ -19,6 +19,7 @@ import yaml
 from hope_data.synth.sequence import SynthSequence
 from hope_data.synth.writers.estimates import hand_in_camera
 
+MAX_SEQUENCES = 19  # one grasped YCB class per sequence folder
 SUBJECTS = ["20200709-subject-01", "20200813-subject-02", "20200820-subject-03"]
 SERIALS = ["836212060125", "839512060362", "840412060917", "841412060263",
            "932122060857", "932122060861", "932122061900", "932122062010"]
@@ -165,8 +166,8 @@ def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None, subject: in
                        (truncated_npz, "truncated_npz"), (fewer_images, "fewer_images")):
         if flag:
             cases.append((case, 0))
-    if len(cases) > 19:
-        raise ValueError(f"{len(cases)} sequence folders; at most 19 distinct grasped YCB classes are available")
+    if len(cases) > MAX_SEQUENCES:
+        raise ValueError(f"{len(cases)} sequence folders; at most {MAX_SEQUENCES} distinct grasped YCB classes are available")
     import trimesh
 
     brick = trimesh.creation.box(extents=(0.05, 0.075, 0.05))
