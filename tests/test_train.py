@@ -221,6 +221,10 @@ def _ddp_worker(rank, world, init_file, batch, out):
     compute_loss(model, half, cfg, world)["loss"].backward()
     if rank == 0:
         torch.save({n: p.grad for n, p in model.module.named_parameters()}, out)
+    # tear down together, with no DDP reducer left holding gloo work: a rank that destroys the group
+    # while its peer still talks to it can abort (SIGABRT) at exit
+    dist.barrier()
+    del model
     dist.destroy_process_group()
 
 

@@ -124,7 +124,7 @@ def _random_curls(rng, lo, hi) -> np.ndarray:
     return rng.uniform(np.broadcast_to(lo, 5), np.broadcast_to(hi, 5))
 
 
-def press_grasp(rig, betas, rng, grasp, parts_in_body, q_body, m_body, depth, pressing=None) -> Grasp:
+def press_grasp(rig, betas, rng, grasp, parts_in_body, q_body, m_body, depth, fingers=None) -> Grasp:
     for _ in range(12):
         if grasp == "palm_press":
             curls = _random_curls(rng, [0.0, -0.06, -0.06, -0.06, -0.06], [0.2, 0.05, 0.05, 0.05, 0.05])
@@ -133,8 +133,8 @@ def press_grasp(rig, betas, rng, grasp, parts_in_body, q_body, m_body, depth, pr
             region = rig.palmar  # a flat hand: palm and finger pads meet the surface together
             u = unit(rig.palm_normal + rng.normal(0, 0.08, 3))
         else:
-            drawn = [[1], [1, 2], [1, 2, 3], [0], [2], [1]][rng.integers(0, 6)]
-            pressing = list(pressing) if pressing is not None else drawn
+            drawn = [[1], [1, 2], [1, 2, 3], [0], [2], [1]][rng.integers(0, 6)]  # drawn either way: same rng stream
+            pressing = list(fingers) if fingers is not None else drawn
             curls = _random_curls(rng, [0.3, 0.6, 0.6, 0.6, 0.6], [0.6, 0.95, 0.95, 0.95, 0.95])
             curls[pressing] = rng.uniform(0.2, 0.45, len(pressing))
             spread = rng.uniform(0.0, 0.5)

@@ -425,7 +425,7 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
         if kind == "articulated_box":
             rel = [tf(obj.rotation_z(angle0)), np.eye(4)]  # bottom in the lid's frame; the lid itself
         grasp = press_grasp(rig, betas, rng, grasp_name, [(p.prim, T) for p, T in zip(parts, rel)],
-                             contact_face["q"], contact_face["m"], depth, pressing=fingers)
+                             contact_face["q"], contact_face["m"], depth, fingers=fingers)
     else:
         body, angle0 = 0, 0.0
         fn = pinch_grasp if grasp_name == "pinch" else wrap_grasp
