@@ -152,13 +152,12 @@ def press_grasp(rig, betas, rng, grasp, parts_in_body, q_body, m_body, depth, fi
         if touching.any() and region[touching].mean() >= 0.6:
             # arrive with the pressing fingers a little straighter (lifted off the surface) and let
             # them settle into the press shape as the load comes on: the shape says when it presses
-            pre = curls.copy()
-            lifted = [1, 2, 3, 4] if grasp == "palm_press" else pressing
-            pre[lifted] -= PRESS_LIFT_CURL
-            if grasp == "palm_press":  # a relaxed, slightly curled hand far from the surface
-                open_curls = rng.uniform(0.25, 0.45, 5)
+            if grasp == "palm_press":  # the fingers lift; far away the hand is relaxed, slightly curled
+                lifted, open_curls = [1, 2, 3, 4], rng.uniform(0.25, 0.45, 5)
             else:
-                open_curls = np.clip(curls * rng.uniform(0.1, 0.5), -0.05, None)
+                lifted, open_curls = pressing, np.clip(curls * rng.uniform(0.1, 0.5), -0.05, None)
+            pre = curls.copy()
+            pre[lifted] -= PRESS_LIFT_CURL
             return Grasp(curls, spread, open_curls, pre, False, u, T, depth, True)
     raise NoGrasp("no press grasp found")
 
