@@ -720,7 +720,8 @@ class StoreWriter:
                 raise HopeError(f"{self.out}: a complete store exists (manifest.json); pass --overwrite to replace it")
             # Drop the manifest first: from here on the old store no longer looks complete.
             (self.out / MANIFEST).unlink()
-            for name in (FRAMES, "README.md", "wds"):
+            # the old store's derived files go too: its shards and an interrupted feature extraction
+            for name in (FRAMES, "README.md", "wds", ".features-staging"):
                 p = self.out / name
                 if p.is_dir():
                     shutil.rmtree(p)

@@ -35,17 +35,20 @@ from hope_data.errors import HopeError
 
 SOURCES = ("pvdb", "opentouch", "dexycb", "arctic")
 # (kind, grasp, options) cycled per source. The pressure sources perform scripted presses (as
-# PVDB's participants do): the same pressing fingers and firm presses, so that which vertices
-# carry pressure follows from the hand's shape and motion, the only inputs a MANO-only model has.
-FIRM = (0.003, 0.005)  # hold depth range (m) of the scripted presses
+# PVDB's participants do): the same pressing fingers, firm presses, and the press direction set by
+# the hand's shape (flat on the palm normal, the fingertip on its pulp: press_direction="scripted"),
+# so that which vertices carry pressure follows from the hand's shape and motion, which the model
+# is given. A drawn direction tilts a palm press by ~5 degrees, 8 mm across the palm and more than
+# the press depth, so that the tilt, which the pose does not show, decides which part touches.
+SCRIPTED_PRESS = {"depth_m": (0.003, 0.005), "press_direction": "scripted"}  # firm: hold depth range (m)
 PLANS = {
-    "pvdb": [("pad", "palm_press", {"depth_m": FIRM}), ("pad", "fingertip_press", {"fingers": (1,), "depth_m": FIRM})],
-    "opentouch": [("box", "fingertip_press", {"fingers": (1,), "depth_m": FIRM}), ("box", "palm_press", {"depth_m": FIRM})],
+    "pvdb": [("pad", "palm_press", SCRIPTED_PRESS), ("pad", "fingertip_press", {"fingers": (1,), **SCRIPTED_PRESS})],
+    "opentouch": [("box", "fingertip_press", {"fingers": (1,), **SCRIPTED_PRESS}), ("box", "palm_press", SCRIPTED_PRESS)],
     # whole-hand wraps: contact on the palm and the fingers' inner sides, shaped by the object's size
     "dexycb": [("box", "wrap"), ("sphere", "wrap"), ("cylinder", "wrap")],
     # palm presses on the articulated box convert about 10x slower (many vertices near both parts and
     # the other hand), so the demo keeps ARCTIC to scripted index-fingertip presses
-    "arctic": [("articulated_box", "fingertip_press", {"fingers": (1,), "depth_m": FIRM})],
+    "arctic": [("articulated_box", "fingertip_press", {"fingers": (1,), **SCRIPTED_PRESS})],
 }
 CAMERA_STYLE = {"pvdb": "orbit", "opentouch": "ego", "dexycb": "orbit", "arctic": "ego+orbit"}
 # Contact covers 1-3 % of the labelled vertex-frames here; with plain BCE a short CPU training often
@@ -71,7 +74,7 @@ def _device() -> str:
 
 @dataclass
 class DemoSize:
-    train_sequences: int = 20  # per source (ARCTIC: as many as it has object names)
+    train_sequences: int = 20  # per source (DexYCB: 19 sequence folders at most, test included)
     test_sequences: int = 4  # per source
     frames: int = 30
     cameras: int = 2  # per sequence (OpenTouch: always 1, the head camera)
@@ -169,6 +172,8 @@ def shell_line(prog: str, argv: list, root: Path) -> str:
 
 def make_world(source: str, n: int, size: DemoSize, seed: int, mano_dir: Path) -> list:
     from hope_data.synth.world import make_sequence
+    from hope_data.synth.writers.arctic import object_index, subject_index
+    from hope_data.synth.writers.dexycb import CAMERA_FOVS_DEG
 
     plan = PLANS[source]
     cameras = 1 if source == "opentouch" else size.cameras
@@ -180,7 +185,12 @@ def make_world(source: str, n: int, size: DemoSize, seed: int, mano_dir: Path) -
         out.append(make_sequence(kind, grasp, size.frames, int(rng.integers(2**31)), mano_dir, side=side,
                                  num_cameras=cameras, width=size.width, height=size.height,
                                  two_hands=(source == "arctic" and i % 2 == 1), camera_style=CAMERA_STYLE[source],
-                                 sequence_id=f"{source}_{seed}_{i:03d}_{kind}_{grasp}", **(options[0] if options else {})))
+                                 sequence_id=f"{source}_{seed}_{i:03d}_{kind}_{grasp}",
+                                 # ARCTIC: one allocentric rig per subject and one shape per object
+                                 rig_seed=subject_index(i) if source == "arctic" else None,
+                                 object_seed=object_index(i) if source == "arctic" else None,
+                                 camera_fovs=CAMERA_FOVS_DEG if source == "dexycb" else None,  # intrinsics per serial
+                                 **(options[0] if options else {})))
     return out
 
 
@@ -197,8 +207,8 @@ def source_split_sizes(source: str, size: DemoSize) -> tuple[int, int]:
         total = min(max(n_train + n_test, 5 * n_test), dexycb_writer.MAX_SEQUENCES)
         n_test = sum(dexycb_split("s0", DEXYCB_SUBJECT, 0, i) == "test" for i in range(total))
         return total - n_test, n_test
-    if source == "arctic":  # one sequence per ARCTIC object name
-        n_train = min(n_train, len(arctic_writer.OBJECTS) - n_test)
+    if source == "arctic":  # one sequence per (subject, object) pair
+        n_train = min(n_train, len(arctic_writer.SUBJECTS) * len(arctic_writer.OBJECTS) - n_test)
     return n_train, n_test
 
 
@@ -626,9 +636,11 @@ def write_report(root: Path, *, size_name: str, size: DemoSize, timer: Timer, re
          "source's real raw file layout and converted by that source's real converter. Numbers say that the pipeline "
          "works end to end, not how well HOPE works on real data.", "",
          "The pressure sources (PVDB, OpenTouch) perform scripted presses, as PVDB's participants do: a flat-hand press "
-         "or an index-fingertip press, 3-5 mm deep, the pressing fingers arriving a little straighter and settling "
+         "or an index-fingertip press, 3-5 mm deep, pressed straight (along the palm normal, on the fingertip's pulp: "
+         "`press_direction=\"scripted\"`), the pressing fingers arriving a little straighter and settling "
          "into the press shape as the load comes on. Which vertices carry pressure then follows from the hand's shape "
-         "and motion, together with the images (see \"Backbone\").", ""]
+         "and motion, together with the images (see \"Backbone\"). ARCTIC's sequences share one allocentric camera "
+         "rig per subject and one shape per object, as the release's misc.json and object templates do.", ""]
     if summary:
         L += ["## Targets (issue 18) on the pooled held-out split", "",
               "| target | value | result |", "|---|---|---|"]

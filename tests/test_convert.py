@@ -142,8 +142,11 @@ def test_complete_store_needs_overwrite(tmp_path):
     run_conversion(ToyConverter(raw), out, progress=False)
     with pytest.raises(HopeError, match="--overwrite"):
         run_conversion(ToyConverter(raw), out, progress=False)
+    # an interrupted feature extraction of the old store is part of what --overwrite replaces
+    (out / ".features-staging" / "standin-patchstats").mkdir(parents=True)
     run_conversion(ToyConverter(raw), out, overwrite=True, progress=False)
     assert validate_store(out) == []
+    assert not (out / ".features-staging").exists()
 
 
 def test_workers_give_the_same_store_as_one_process(tmp_path):

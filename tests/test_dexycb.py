@@ -20,8 +20,9 @@ SENTINEL = 2
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory, mano_dir):
-    seqs = [make_sequence("box", "wrap", 6, 0, mano_dir, num_cameras=2, render=False),
-            make_sequence("cylinder", "pinch", 6, 1, mano_dir, side="left", num_cameras=2, render=False)]
+    seqs = [make_sequence("box", "wrap", 6, 0, mano_dir, num_cameras=2, render=False, camera_fovs=writer.CAMERA_FOVS_DEG),
+            make_sequence("cylinder", "pinch", 6, 1, mano_dir, side="left", num_cameras=2, render=False,
+                          camera_fovs=writer.CAMERA_FOVS_DEG)]
     root = tmp_path_factory.mktemp("dexycb")
     records = writer.write(root, seqs, mano_dir=mano_dir, sentinel_frames=(SENTINEL,), missing_object_model=True,
                            no_mano_sides=True, truncated_npz=True, fewer_images=True)

@@ -1,6 +1,8 @@
 """Estimate importers: each format round-trips a known camera-frame pose to 1e-5."""
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -137,6 +139,24 @@ def test_hawor_world_result_to_camera(tmp_path, mano_dir, side):
     assert np.allclose(chunks.transl[ok], h.transl[ok], atol=1e-5)
     with pytest.raises(HopeError, match="the video has 9"):
         load_estimates(folder, "hawor", side=side, num_frames=9)
+
+
+@pytest.mark.parametrize("where", ["img_focal", "est_focal.txt"])
+@pytest.mark.parametrize("value", [float("nan"), 0.0, -600.0])
+def test_hawor_bad_focal_is_refused(tmp_path, mano_dir, where, value):
+    """A NaN, zero or negative focal would turn every translation into NaN or flip it: refused, naming the source."""
+    folder = w.write_hawor(tmp_path / "v", known_hand("right"), K_REAL, (1920, 1080), mano_dir)
+    npz = next((folder / "SLAM").glob("*.npz"))
+    with np.load(npz, allow_pickle=False) as z:
+        slam = {k: z[k] for k in z.files}
+    if where == "img_focal":
+        slam["img_focal"] = np.float64(value)
+    else:
+        slam.pop("img_focal", None)
+        (folder / "est_focal.txt").write_text(f"{value}\n")
+    np.savez(npz, **slam)
+    with pytest.raises(HopeError, match=rf"{re.escape(where)}.* is {re.escape(str(value))}, expected a positive focal"):
+        load_estimates(folder, "hawor", side="right", num_frames=6, mano_dir=mano_dir)
 
 
 def test_hawor_refuses_foreign_classes(tmp_path):

@@ -47,8 +47,9 @@ def _dexycb(root, mano_dir):
     from hope_data.synth.world import make_sequence
     from hope_data.synth.writers import dexycb as writer
 
-    seqs = [make_sequence("box", "wrap", 4, 0, mano_dir, num_cameras=2, render=False),
-            make_sequence("cylinder", "pinch", 4, 1, mano_dir, side="left", num_cameras=2, render=False)]
+    seqs = [make_sequence("box", "wrap", 4, 0, mano_dir, num_cameras=2, render=False, camera_fovs=writer.CAMERA_FOVS_DEG),
+            make_sequence("cylinder", "pinch", 4, 1, mano_dir, side="left", num_cameras=2, render=False,
+                          camera_fovs=writer.CAMERA_FOVS_DEG)]
     writer.write(root, seqs, mano_dir=mano_dir)
     return DexYCBConverter(root, mano_dir)
 

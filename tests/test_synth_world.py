@@ -220,6 +220,34 @@ def test_scripted_press_loads_its_finger_and_its_shape_marks_the_hold(mano_dir):
     assert not seq.contact[tau < ph["touch"]].any()
 
 
+def _palm_tilt_deg(seq, rig) -> float:
+    """Angle between the palm normal and the pad's normal during the hold (the pad: a thin box)."""
+    from scipy.spatial.transform import Rotation
+
+    tau, ph = seq.extra["tau"], seq.extra["phases"]
+    i = int(np.flatnonzero((tau >= ph["hold"]) & (tau <= ph["release"]))[0])
+    pad = seq.parts[0]
+    thin = np.argmin(np.ptp(pad.vertices, axis=0))  # the pad's normal is its thinnest axis
+    pad_normal = pad.part_to_world[i, :3, thin]
+    palm = Rotation.from_rotvec(seq.hand.global_orient[i]).as_matrix() @ rig.palm_normal
+    return float(np.degrees(np.arccos(min(1.0, abs(palm @ pad_normal)))))
+
+
+def test_scripted_palm_press_lies_flat_drawn_one_tilts(mano_dir):
+    """press_direction="scripted" presses along the palm normal itself; "drawn" tilts it (same random stream)."""
+    rig = hand_rig(str(mano_dir), "right")
+    tilts = {}
+    for direction in ("scripted", "drawn"):
+        seqs = [world.make_sequence("pad", "palm_press", 20, seed, mano_dir, render=False, depth_m=(0.003, 0.005),
+                                    press_direction=direction) for seed in range(3)]
+        tilts[direction] = [_palm_tilt_deg(s, rig) for s in seqs]
+        assert all(s.extra["press_direction"] == direction for s in seqs)
+    assert max(tilts["scripted"]) < 0.1
+    assert min(tilts["drawn"]) > 0.5  # 0.08 rad noise: a few degrees
+    with pytest.raises(Exception, match="field 'press_direction'"):
+        world.make_sequence("pad", "palm_press", 5, 0, mano_dir, press_direction="sideways")
+
+
 def test_bad_kind_or_grasp_is_a_one_line_error(mano_dir):
     from hope_data.errors import HopeError
 

@@ -71,3 +71,43 @@ def test_meta_templates_images_and_splits(written):
     for protocol in ("p1", "p2"):
         lists = json.loads((data / "splits_json" / f"protocol_{protocol}.json").read_text())
         assert lists["train"] == [records[0]["unit"]] and lists["val"] == [] and lists["test"] == []
+
+
+def test_a_subjects_sequences_share_its_allocentric_rig(tmp_path, mano_dir, monkeypatch):
+    """misc.json holds one allocentric rig per subject: two sequences of one subject must have been made
+    with one rig_seed (then misc.json holds the cameras that took both), else the writer refuses."""
+    monkeypatch.setattr(writer, "SUBJECTS", ["s01"])  # every sequence is subject s01
+    make = lambda seed, rig: make_sequence("articulated_box", "fingertip_press", 3, seed, mano_dir,  # noqa: E731
+                                           num_cameras=2, camera_style="ego+orbit", render=False, rig_seed=rig)
+    a, b = make(1, 0), make(2, 0)
+    assert not np.allclose(a.cameras[0].world_to_cam, b.cameras[0].world_to_cam)  # the head camera is per sequence
+    np.testing.assert_array_equal(a.cameras[1].world_to_cam, b.cameras[1].world_to_cam)
+    records = writer.write(tmp_path / "ok", [a, b], mano_dir=mano_dir)
+    assert [r["unit"].split("/")[0] for r in records] == ["s01", "s01"]
+    misc = json.loads((tmp_path / "ok" / "arctic_data" / "data" / "meta" / "misc.json").read_text())["s01"]
+    np.testing.assert_allclose(misc["world2cam"][0], b.cameras[1].world_to_cam)
+    np.testing.assert_allclose(misc["intris_mat"][0], b.cameras[1].K)
+    with pytest.raises(ValueError, match="allocentric cameras differ from subject s01's"):
+        writer.write(tmp_path / "bad", [a, make(3, 1)], mano_dir=mano_dir)
+    with pytest.raises(ValueError, match="allocentric cameras differ"):  # drawn per sequence: never one rig
+        writer.write(tmp_path / "bad2", [make(4, None), make(5, None)], mano_dir=mano_dir)
+
+
+def test_an_objects_sequences_share_its_template(tmp_path, mano_dir):
+    """One template per object: with object_seed=object_index(i) the 12th sequence presses the same box as
+    the 1st (and (subject, object) pairs stay distinct); another shape under one object name is refused."""
+    n = len(writer.OBJECTS) + 1
+    seqs = [make_sequence("articulated_box", "fingertip_press", 2, seed, mano_dir, num_cameras=1, camera_style="ego",
+                          render=False, object_seed=writer.object_index(seed)) for seed in range(n)]
+    records = writer.write(tmp_path / "ok", seqs, mano_dir=mano_dir)
+    assert records[-1]["object"] == records[0]["object"] == writer.OBJECTS[0]
+    assert len({r["unit"] for r in records}) == n
+    np.testing.assert_array_equal(writer.object_arrays(seqs[-1])[1], writer.object_arrays(seqs[0])[1])
+    mesh = trimesh.load(tmp_path / "ok" / "arctic_data" / "data" / "meta" / "object_vtemplates" / writer.OBJECTS[0] / "mesh.obj",
+                        process=False)
+    np.testing.assert_allclose(mesh.vertices, writer.object_arrays(seqs[0])[1] * 1000.0, atol=1e-3)  # mm
+    assert not np.allclose(seqs[-1].hand.transl, seqs[0].hand.transl)  # a different press on the same box
+    seqs[-1] = make_sequence("articulated_box", "fingertip_press", 2, n, mano_dir, num_cameras=1, camera_style="ego",
+                             render=False, object_seed=99)
+    with pytest.raises(ValueError, match="object 'box' has another shape"):
+        writer.write(tmp_path / "bad", seqs, mano_dir=mano_dir)

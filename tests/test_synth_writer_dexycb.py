@@ -78,3 +78,21 @@ def test_pca_projection_is_exact_for_any_pose(mano_dir):
     pose = np.random.default_rng(0).normal(0, 0.4, (5, 45))
     c = writer.pca_coefficients(pose, arrays)
     np.testing.assert_allclose(arrays.hands_mean + c @ arrays.hands_components, pose, atol=1e-10)
+
+
+def test_intrinsics_are_per_serial(tmp_path, mano_dir):
+    """One intrinsics file per serial: sequences made with CAMERA_FOVS_DEG share it (and it is the K that
+    rendered each of them); a sequence whose camera has another K is refused, not written with a wrong one."""
+    make = lambda seed, fovs: make_sequence("box", "wrap", 3, seed, mano_dir, num_cameras=2, render=False,  # noqa: E731
+                                            camera_fovs=fovs)
+    a, b = make(0, writer.CAMERA_FOVS_DEG), make(1, writer.CAMERA_FOVS_DEG)
+    writer.write(tmp_path / "ok", [a, b], mano_dir=mano_dir)
+    for c, serial in enumerate(writer.SERIALS[:2]):
+        color = yaml.safe_load((tmp_path / "ok" / "calibration" / "intrinsics" / f"{serial}_640x480.yml").read_text())["color"]
+        for seq in (a, b):
+            fx = seq.cameras[c].K[0, 0] * writer.WIDTH / seq.cameras[c].width
+            assert color["fx"] == pytest.approx(fx, rel=1e-9)
+        # the field of view it was asked for: fx = (W / 2) / tan(fov / 2)
+        assert color["fx"] == pytest.approx(writer.WIDTH / 2 / np.tan(np.radians(writer.CAMERA_FOVS_DEG[c]) / 2), rel=1e-3)
+    with pytest.raises(ValueError, match="serial 836212060125's are"):
+        writer.write(tmp_path / "bad", [a, make(2, (40.0, 41.0))], mano_dir=mano_dir)

@@ -38,17 +38,22 @@ def _as_numpy(x, path: Path, field: str) -> np.ndarray:
 
 
 def _camera_K(folder: Path, slam: dict | None, notes: list[str]) -> np.ndarray | None:
-    focal = None
+    focal, where = None, None
     if slam is not None and "img_focal" in slam:
-        focal = float(np.asarray(slam["img_focal"]).reshape(-1)[0])
+        value = np.asarray(slam["img_focal"]).reshape(-1)
+        focal = float(value[0]) if value.size and value.dtype.kind in "iuf" else float("nan")
+        where = "SLAM npz field 'img_focal'"
     elif (folder / "est_focal.txt").exists():
         try:
             focal = float((folder / "est_focal.txt").read_text().split()[0])
         except (ValueError, IndexError):
             raise HopeError(f"{folder / 'est_focal.txt'}: not a number") from None
+        where = f"{folder / 'est_focal.txt'}"
     else:
         focal = DEFAULT_FOCAL
         notes.append(f"{folder}: no img_focal or est_focal.txt; HaWoR's default focal {DEFAULT_FOCAL:g} px assumed")
+    if not (np.isfinite(focal) and focal > 0):  # a NaN focal would silently turn every translation into NaN
+        raise HopeError(f"{folder}: {where} is {focal}, expected a positive focal length in pixels")
     centre = None
     if slam is not None and "img_center" in slam:
         centre = np.asarray(slam["img_center"], np.float64).reshape(-1)[:2]

@@ -124,14 +124,26 @@ def _random_curls(rng, lo, hi) -> np.ndarray:
     return rng.uniform(np.broadcast_to(lo, 5), np.broadcast_to(hi, 5))
 
 
-def press_grasp(rig, betas, rng, grasp, parts_in_body, q_body, m_body, depth, fingers=None) -> Grasp:
+PRESS_DIRECTIONS = ("drawn", "scripted")
+
+
+def press_grasp(rig, betas, rng, grasp, parts_in_body, q_body, m_body, depth, fingers=None,
+                direction: str = "drawn") -> Grasp:
+    """A press on the body's surface point q (normal m). ``direction`` "drawn": the press direction
+    in the hand's frame is drawn (a palm press tilted ~5 degrees off the palm normal, a fingertip
+    press anywhere between pad and tip); "scripted": it follows from the hand's shape (flat on the
+    palm normal; the middle of the fingertip's pulp directions), as an instructed press is. The
+    random stream is the same either way, so the two differ only in the direction."""
+    scripted = direction == "scripted"
     for _ in range(12):
         if grasp == "palm_press":
             curls = _random_curls(rng, [0.0, -0.06, -0.06, -0.06, -0.06], [0.2, 0.05, 0.05, 0.05, 0.05])
             spread = rng.uniform(0.0, 0.8)
             verts = hold_vertices(rig, betas, curls, spread)[0]
             region = rig.palmar  # a flat hand: palm and finger pads meet the surface together
-            u = unit(rig.palm_normal + rng.normal(0, 0.08, 3))
+            # 0.08 rad tilts a 10 cm palm by 8 mm, more than the press depth: which part touches is
+            # then the tilt's doing, which nothing in the hand's pose shows
+            u = unit(rig.palm_normal + rng.normal(0, 0.08, 3) * (0.0 if scripted else 1.0))
         else:
             drawn = [[1], [1, 2], [1, 2, 3], [0], [2], [1]][rng.integers(0, 6)]  # drawn either way: same rng stream
             pressing = list(fingers) if fingers is not None else drawn
@@ -141,7 +153,7 @@ def press_grasp(rig, betas, rng, grasp, parts_in_body, q_body, m_body, depth, fi
             z = np.zeros((1, 3))
             verts, joints = rig.forward(z, rig.pose_from_curls(curls, spread), betas[None], z)
             verts, joints = verts[0], joints[0]
-            u = _fingertip_direction(rig, verts, joints, pressing, rng)
+            u = _fingertip_direction(rig, verts, joints, pressing, rng, scripted)
             if u is None:
                 continue
             region = rig.distal[pressing].any(axis=0)
@@ -162,11 +174,12 @@ def press_grasp(rig, betas, rng, grasp, parts_in_body, q_body, m_body, depth, fi
     raise NoGrasp("no press grasp found")
 
 
-def _fingertip_direction(rig, verts, joints, pressing, rng):
+def _fingertip_direction(rig, verts, joints, pressing, rng, scripted: bool = False):
     """A press direction whose extreme hand vertices are the pressing fingertips' distal pulp.
 
     A fingertip's surface normals sweep from its pad normal to its distal direction; pressing
     along a direction in between puts the rounded pulp, not the palm or a knuckle, on the surface.
+    Drawn among the valid ones, or (scripted) the middle one.
     """
     pad_n = unit(rig.posed_normals(verts)[rig.tip_pads[pressing].any(axis=0)].sum(axis=0))
     distal_dir = unit(sum(unit(joints[4 + 4 * k] - joints[3 + 4 * k]) for k in pressing))
@@ -186,7 +199,10 @@ def _fingertip_direction(rig, verts, joints, pressing, rng):
         margin = h[tips].max() - h[~tips].max()  # how far the tips reach beyond everything else
         if margin > 0.004:
             valid.append(u)
-    return valid[int(rng.integers(len(valid)))] if valid else None
+    if not valid:
+        return None
+    drawn = int(rng.integers(len(valid)))
+    return valid[len(valid) // 2] if scripted else valid[drawn]
 
 
 def pinch_grasp(rig, betas, rng, kind, depth) -> tuple[Grasp, obj.Primitive]:

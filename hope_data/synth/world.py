@@ -24,8 +24,8 @@ from hope_data import geometry
 from hope_data.errors import HopeError
 from hope_data.synth import objects as obj
 from hope_data.synth import render as rnd
-from hope_data.synth.grasps import (Grasp, NoGrasp, apply_tf, hold_vertices, inv_tf, pinch_grasp, press_grasp, tf,
-                                    unit, wrap_grasp)
+from hope_data.synth.grasps import (PRESS_DIRECTIONS, Grasp, NoGrasp, apply_tf, hold_vertices, inv_tf, pinch_grasp,
+                                    press_grasp, tf, unit, wrap_grasp)
 from hope_data.synth.hand_rig import hand_rig, rigid_to_mano
 from hope_data.synth.sequence import SynthCamera, SynthHand, SynthPart, SynthSequence
 
@@ -226,9 +226,15 @@ def pad_pressure_image(verts, faces, pressure_kpa, pad_to_world, blur_sigma_sens
 # cameras and rendering
 
 
-def _cameras(rng, n, style, target, hand_dir, width, height) -> list[SynthCamera]:
+RIG_TARGET = np.array([0.0, 0.0, 0.04])  # a fixed rig looks at the table's centre, where objects rest
+
+
+def _cameras(rng, n, style, target, hand_dir, width, height, rig_rng=None, fovs=None) -> list[SynthCamera]:
+    """``rig_rng``: the orbit cameras are a fixed rig, drawn from it alone and aimed at RIG_TARGET.
+    ``fovs``: each camera's fixed horizontal field of view (degrees) instead of a drawn one."""
     cams = []
-    az0 = rng.uniform(0, 2 * np.pi)
+    orbit_rng = rng if rig_rng is None else rig_rng
+    az0 = orbit_rng.uniform(0, 2 * np.pi)
     for c in range(n):
         ego = style == "ego" or (style == "ego+orbit" and c == 0)
         if ego:  # behind and above the hand, looking down at the work (a head-mounted view)
@@ -238,12 +244,16 @@ def _cameras(rng, n, style, target, hand_dir, width, height) -> list[SynthCamera
             eye = target + back * rng.uniform(0.18, 0.3) + np.array([0, 0, rng.uniform(0.3, 0.42)])
             fov = rng.uniform(62, 78)
         else:
-            az = az0 + 2 * np.pi * c / max(n, 1) + rng.uniform(-0.3, 0.3)
-            el = rng.uniform(np.radians(25), np.radians(65))
-            dist = rng.uniform(0.32, 0.5)
-            eye = target + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-            fov = rng.uniform(45, 60)
-        w2c = rnd.look_at(eye, target + rng.normal(0, 0.01, 3))
+            r, aim = orbit_rng, (target if rig_rng is None else RIG_TARGET)
+            az = az0 + 2 * np.pi * c / max(n, 1) + r.uniform(-0.3, 0.3)
+            el = r.uniform(np.radians(25), np.radians(65))
+            dist = r.uniform(0.32, 0.5)
+            eye = aim + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+            fov = r.uniform(45, 60)
+        r, aim = (rng, target) if ego or rig_rng is None else (rig_rng, RIG_TARGET)
+        w2c = rnd.look_at(eye, aim + r.normal(0, 0.01, 3))
+        if fovs is not None:  # drawn all the same, so that the other draws do not move
+            fov = float(fovs[c])
         cams.append(SynthCamera(f"cam{c}", rnd.intrinsics(width, height, fov), w2c, width, height))
     return cams
 
@@ -338,16 +348,18 @@ def standin_dir() -> Path:
     return root
 
 
-def _object_parts(kind, rng, grasp_name) -> tuple[list[_Part], dict]:
-    """Parts (in their own frames) and the contact face for press grasps."""
-    color = lambda: rng.uniform(0.15, 0.9, 3)  # noqa: E731
+def _object_parts(kind, rng, grasp_name, shape_rng=None) -> tuple[list[_Part], dict]:
+    """Parts (in their own frames) and the contact face for press grasps. ``shape_rng`` (else rng)
+    draws the object's size and colours; where it is pressed is always the sequence's own draw."""
+    srng = rng if shape_rng is None else shape_rng
+    color = lambda: srng.uniform(0.15, 0.9, 3)  # noqa: E731
     if kind == "pad":
         pad = obj.make_pad()
         sx, sy = obj.PAD_COLS * obj.PAD_PITCH_M, obj.PAD_ROWS * obj.PAD_PITCH_M
         q = np.array([rng.uniform(0.06, sx - 0.06), rng.uniform(0.05, sy - 0.05), 0.0])
         return [_Part("pad", pad, np.array([0.12, 0.12, 0.14]))], {"q": q, "m": np.array([0, 0, 1.0]), "body": 0}
     if kind == "articulated_box":
-        L, W, H, lt = rng.uniform(0.12, 0.18), rng.uniform(0.1, 0.16), rng.uniform(0.05, 0.09), rng.uniform(0.008, 0.015)
+        L, W, H, lt = srng.uniform(0.12, 0.18), srng.uniform(0.1, 0.16), srng.uniform(0.05, 0.09), srng.uniform(0.008, 0.015)
         bottom, top = obj.make_articulated_box(L, W, H, lt)
         q = np.array([-L + rng.uniform(0.2, 0.35) * L, lt, rng.uniform(-W / 4, W / 4)])
         dims = {"length": L, "width": W, "height": H, "lid_thickness": lt}
@@ -355,14 +367,14 @@ def _object_parts(kind, rng, grasp_name) -> tuple[list[_Part], dict]:
     if grasp_name not in PRESS_GRASPS:
         return [], {}
     if kind == "box":
-        h = np.array([rng.uniform(0.03, 0.07), rng.uniform(0.03, 0.07), rng.uniform(0.02, 0.05)])
+        h = np.array([srng.uniform(0.03, 0.07), srng.uniform(0.03, 0.07), srng.uniform(0.02, 0.05)])
         q = np.array([rng.uniform(-0.3, 0.3) * h[0], rng.uniform(-0.3, 0.3) * h[1], h[2]])
         return [_Part("body", obj.make_box(h), color())], {"q": q, "m": np.array([0, 0, 1.0]), "body": 0}
     if kind == "cylinder":
-        r, hh = rng.uniform(0.025, 0.05), rng.uniform(0.05, 0.1)
+        r, hh = srng.uniform(0.025, 0.05), srng.uniform(0.05, 0.1)
         q = np.array([r, 0.0, rng.uniform(-0.4, 0.4) * hh])
         return [_Part("body", obj.make_cylinder(r, hh), color())], {"q": q, "m": np.array([1.0, 0, 0]), "body": 0}
-    r = rng.uniform(0.04, 0.08)
+    r = srng.uniform(0.04, 0.08)
     m = unit(rng.normal(size=3))
     return [_Part("body", obj.make_sphere(r), color())], {"q": r * m, "m": m, "body": 0}
 
@@ -372,12 +384,21 @@ def make_sequence(kind: str, grasp: str, frames: int, seed: int, mano_dir=None, 
                   contact_threshold_m: float = 0.01, stiffness_kpa_per_mm: float = DEFAULT_STIFFNESS_KPA_PER_MM,
                   render: bool = True, two_hands: bool = False, camera_style: str = "orbit",
                   sequence_id: str | None = None, fingers: tuple[int, ...] | None = None,
-                  depth_m: tuple[float, float] = CONTACT_DEPTH_M) -> SynthSequence:
+                  depth_m: tuple[float, float] = CONTACT_DEPTH_M, press_direction: str = "drawn",
+                  rig_seed: int | None = None, camera_fovs: tuple[float, ...] | None = None,
+                  object_seed: int | None = None) -> SynthSequence:
     """One hand-object sequence: the hand approaches, touches or grasps, holds and releases.
 
     Deterministic for (arguments, seed). ``fingers`` (fingertip press only; 0 thumb .. 4 little)
     fixes the pressing fingers, as a scripted action does; None draws them. ``depth_m`` is the
-    range of the hold's deepest penetration. ``two_hands`` (articulated box only) adds the other hand
+    range of the hold's deepest penetration. ``press_direction`` (presses) "drawn" or "scripted":
+    see grasps.press_grasp. ``rig_seed``: the orbit cameras are a fixed rig drawn from this seed alone
+    and aimed at the table's centre, so sequences with one rig_seed share them (ARCTIC's allocentric
+    cameras are per subject); None draws them per sequence around the scene. ``camera_fovs``: each
+    camera's horizontal field of view in degrees, fixed (DexYCB's intrinsics are per camera serial);
+    None draws them. ``object_seed`` (presses): the object's size and colours are drawn from this
+    seed alone, so sequences with one object_seed press the same object (ARCTIC has 11 objects and
+    one template each). ``two_hands`` (articulated box only) adds the other hand
     pressing the box body, stored in ``other_hands`` with its own labels. ``camera_style`` is
     "orbit" (look-at cameras around the scene), "ego" (a head-mounted view) or "ego+orbit".
     """
@@ -393,6 +414,12 @@ def make_sequence(kind: str, grasp: str, frames: int, seed: int, mano_dir=None, 
         raise HopeError(f"make_sequence: field 'fingers' is {fingers!r}, expected finger indices 0-4 of a fingertip_press")
     if not 0 < depth_m[0] <= depth_m[1] <= MAX_PENETRATION_M:
         raise HopeError(f"make_sequence: field 'depth_m' is {depth_m!r}, expected 0 < low <= high <= {MAX_PENETRATION_M}")
+    if camera_fovs is not None and (len(camera_fovs) < num_cameras or not all(0 < f < 180 for f in camera_fovs)):
+        raise HopeError(f"make_sequence: field 'camera_fovs' is {camera_fovs!r}, "
+                        f"expected {num_cameras} angles in (0, 180) degrees")
+    if press_direction not in PRESS_DIRECTIONS:
+        raise HopeError(f"make_sequence: field 'press_direction' is {press_direction!r}, "
+                        f"expected one of {', '.join(PRESS_DIRECTIONS)}")
     mano_dir = str(Path(mano_dir) if mano_dir is not None else standin_dir())
     last_error = None
     for attempt in range(8):  # a grasp that pushes too deep anywhere along the trajectory is redrawn
@@ -400,7 +427,8 @@ def make_sequence(kind: str, grasp: str, frames: int, seed: int, mano_dir=None, 
         try:
             return _build(kind, grasp, frames, rng, mano_dir, side, num_cameras, width, height, fps,
                           contact_threshold_m, stiffness_kpa_per_mm, render, two_hands, camera_style,
-                          sequence_id or f"{kind}_{grasp}_{seed}", fingers, depth_m)
+                          sequence_id or f"{kind}_{grasp}_{seed}", fingers, depth_m, press_direction, rig_seed,
+                          camera_fovs, object_seed)
         except (_TooDeep, NoGrasp) as exc:
             last_error = exc
     raise RuntimeError(f"could not build a {kind}/{grasp} sequence for seed {seed}: {last_error}")
@@ -412,11 +440,13 @@ class _TooDeep(Exception):
 
 def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, height, fps,
            contact_threshold_m, stiffness, render, two_hands, camera_style, sequence_id, fingers=None,
-           depth_m=CONTACT_DEPTH_M) -> SynthSequence:
+           depth_m=CONTACT_DEPTH_M, press_direction="drawn", rig_seed=None, camera_fovs=None,
+           object_seed=None) -> SynthSequence:
     rig = hand_rig(mano_dir, side)
     betas = rng.normal(0.0, 0.5, 10)
     depth = rng.uniform(*depth_m)
-    parts, contact_face = _object_parts(kind, rng, grasp_name)
+    shape_rng = None if object_seed is None else np.random.default_rng([int(object_seed), 5151])
+    parts, contact_face = _object_parts(kind, rng, grasp_name, shape_rng)
     if grasp_name in PRESS_GRASPS:
         body = contact_face["body"]
         angle0 = rng.uniform(0.3, 0.8) if kind == "articulated_box" else 0.0
@@ -425,7 +455,7 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
         if kind == "articulated_box":
             rel = [tf(obj.rotation_z(angle0)), np.eye(4)]  # bottom in the lid's frame; the lid itself
         grasp = press_grasp(rig, betas, rng, grasp_name, [(p.prim, T) for p, T in zip(parts, rel)],
-                             contact_face["q"], contact_face["m"], depth, fingers=fingers)
+                             contact_face["q"], contact_face["m"], depth, fingers=fingers, direction=press_direction)
     else:
         body, angle0 = 0, 0.0
         fn = pinch_grasp if grasp_name == "pinch" else wrap_grasp
@@ -480,7 +510,7 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
         dims = contact_face["dims"]
         q2 = np.array([-dims["length"] * rng.uniform(0.35, 0.65), -dims["height"] * rng.uniform(0.4, 0.6), dims["width"] / 2])
         g2 = press_grasp(rig2, betas2, rng, "palm_press", [(parts[0].prim, np.eye(4))], q2, np.array([0, 0, 1.0]),
-                          rng.uniform(0.0008, 0.003))
+                          rng.uniform(0.0008, 0.003), direction=press_direction)
         t2 = _timing(rng)
         go2, hp2, tr2 = _hand_trajectory(rig2, betas2, g2, tau, t2, rng, part_poses[0])
         v2, j2 = rig2.forward(go2, hp2, np.broadcast_to(betas2, (n_frames, 10)), tr2)
@@ -498,7 +528,9 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
     obj_centre = np.mean([apply_tf(pose[hold_frame], p.prim.vertices).mean(0) for p, pose in zip(parts, part_poses)], axis=0)
     hand_centre = verts[hold_frame].mean(axis=0)
     target = 0.6 * obj_centre + 0.4 * hand_centre
-    cameras = _cameras(rng, num_cameras, camera_style, target, hand_centre - obj_centre, width, height)
+    rig_rng = None if rig_seed is None else np.random.default_rng([int(rig_seed), 4242])
+    cameras = _cameras(rng, num_cameras, camera_style, target, hand_centre - obj_centre, width, height, rig_rng,
+                       camera_fovs)
     if render:
         light = unit(np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.8, 2.0)]))
         all_hands = [(hand, rig)] + other_hands
@@ -514,6 +546,7 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
         "contact_threshold_m": contact_threshold_m,
         "stiffness_kpa_per_mm": stiffness,
         "target_depth_m": grasp.depth,
+        "press_direction": press_direction,
         "phases": {"touch": timing.touch, "hold": timing.hold, "release": timing.release, "leave": timing.leave},
         "tau": tau,
         "signed_distance_m": signed.astype(np.float32),
@@ -544,6 +577,14 @@ def make_sequences(source: str, n: int, frames: int, seed: int, mano_dir=None, *
     mano_dir = Path(mano_dir) if mano_dir is not None else standin_dir()
     out = []
     for i in range(n):
+        if source == "arctic":  # one allocentric rig per subject, one shape per object, as the writer assigns them
+            from hope_data.synth.writers.arctic import object_index, subject_index
+
+            kwargs.update(rig_seed=subject_index(i), object_seed=object_index(i))
+        if source == "dexycb":  # intrinsics per camera serial
+            from hope_data.synth.writers.dexycb import CAMERA_FOVS_DEG
+
+            kwargs["camera_fovs"] = CAMERA_FOVS_DEG
         rng = np.random.default_rng([seed, 7919, i])
         kind = plan["kinds"][i % len(plan["kinds"])]
         grasp = plan["grasps"][(i // len(plan["kinds"]) + i % len(plan["kinds"])) % len(plan["grasps"])]

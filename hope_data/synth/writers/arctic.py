@@ -137,15 +137,40 @@ def write_sequence(data: Path, sid: str, seq_name: str, obj_name: str, seq: Synt
             (folder / f"{number:05d}.jpg").write_bytes(_jpeg(cam, max(row, 0)))
         if image_beyond and view == 0:
             (folder / f"{n + ioi_offset:05d}.jpg").write_bytes(_jpeg(cam, n - 1))
+    return allocentric_cameras(seq)
+
+
+def allocentric_cameras(seq: SynthSequence) -> dict:
+    """The views after the egocentric one (misc.json's per-subject rig) and every view's image size."""
     return {"world2cam": [np.asarray(c.world_to_cam, np.float64) for c in seq.cameras[1:]],
             "K": [np.asarray(c.K, np.float64) for c in seq.cameras[1:]],
             "size": [[c.width, c.height] for c in seq.cameras]}
 
 
+def subject_index(index: int) -> int:
+    """SUBJECTS[subject_index(i)] is the subject sequence i is written as; sequences of one subject
+    share its allocentric cameras, so the world makes them with make_sequence(rig_seed=this)."""
+    return index % len(SUBJECTS)
+
+
+def object_index(index: int) -> int:
+    """OBJECTS[object_index(i)] is the object sequence i handles; sequences of one object share its
+    template, so the world makes them with make_sequence(object_seed=this). (subject, object) pairs
+    stay distinct for len(SUBJECTS) x len(OBJECTS) sequences."""
+    return index % len(OBJECTS)
+
+
+def _same_rig(cams: dict, subject: dict, views: int) -> bool:
+    return all(np.allclose(cams["world2cam"][v], subject["world2cam"][v], atol=1e-9)
+               and np.allclose(cams["K"][v], subject["intris_mat"][v], atol=1e-9)
+               and list(cams["size"][v + 1]) == list(subject["image_size"][v + 1]) for v in range(views))
+
+
 def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None, ioi_offset: int = 3, images_before: int = 2,
           shape_per_frame: bool = False, missing_object_model: bool = False, truncated_mano: bool = False,
           image_beyond_annotations: bool = False) -> list[dict]:
-    """Write sequence i as subject SUBJECTS[i] with object OBJECTS[i]; returns one record per sequence."""
+    """Write sequence i as subject SUBJECTS[subject_index(i)] with object OBJECTS[object_index(i)];
+    returns one record per sequence."""
     from hope_data.synth.world import standin_dir
 
     mano_dir = Path(mano_dir) if mano_dir is not None else standin_dir()
@@ -155,15 +180,30 @@ def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None, ioi_offset:
                        (image_beyond_annotations, "image_beyond_annotations")):
         if flag:
             cases.append((case, 0))
-    if len(cases) > len(OBJECTS):
-        raise ValueError(f"{len(cases)} sequences; at most {len(OBJECTS)} distinct ARCTIC object names")
-    misc, records = {}, []
+    if len(cases) > len(SUBJECTS) * len(OBJECTS):
+        raise ValueError(f"{len(cases)} sequences; at most {len(SUBJECTS) * len(OBJECTS)} distinct (subject, object) pairs")
+    if any(case and k >= len(OBJECTS) for k, (case, _) in enumerate(cases)):  # its object would have a template
+        raise ValueError(f"{len(sequences)} sequences leave no object name of its own for a defect case; "
+                         f"write at most {len(OBJECTS) - len(cases) + len(sequences)}")
+    misc, records, templates = {}, [], {}
     for k, (case, index) in enumerate(cases):
         seq = sequences[index]
         if len(seq.cameras) > 9:
             raise ValueError(f"{seq.sequence_id}: {len(seq.cameras)} cameras, ARCTIC has 9 views")
-        sid = SUBJECTS[index % len(SUBJECTS)]
-        obj_name = OBJECTS[k]
+        sid = SUBJECTS[subject_index(index)]
+        obj_name = OBJECTS[object_index(k)]
+        verts = object_arrays(seq)[1]
+        known = templates.get(obj_name)
+        if known is not None and not (known.shape == verts.shape and np.allclose(known, verts)):
+            # meta/object_vtemplates holds one template per object: another shape would not be this object
+            raise ValueError(f"{seq.sequence_id}: object {obj_name!r} has another shape than in an earlier sequence "
+                             f"(one template per object); make an object's sequences with one object_seed (object_index)")
+        templates.setdefault(obj_name, verts)
+        if sid in misc and not _same_rig(allocentric_cameras(seq), misc[sid], len(seq.cameras) - 1):
+            # the converter reads a subject's allocentric cameras from misc.json: another rig would
+            # leave these images without the cameras that took them
+            raise ValueError(f"{seq.sequence_id}: its allocentric cameras differ from subject {sid}'s (misc.json holds "
+                             f"one rig per subject); make a subject's sequences with one rig_seed (subject_index)")
         seq_name = f"{obj_name}_{'grab' if seq.grasp in ('pinch', 'wrap') else 'use'}_0{1 + k % 9}"
         cams = write_sequence(data, sid, seq_name, obj_name, seq, mano_dir, ioi_offset=ioi_offset,
                               images_before=images_before, shape_per_frame=shape_per_frame,

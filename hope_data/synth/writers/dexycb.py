@@ -23,6 +23,9 @@ MAX_SEQUENCES = 19  # one grasped YCB class per sequence folder
 SUBJECTS = ["20200709-subject-01", "20200813-subject-02", "20200820-subject-03"]
 SERIALS = ["836212060125", "839512060362", "840412060917", "841412060263",
            "932122060857", "932122060861", "932122061900", "932122062010"]
+# DexYCB's intrinsics are per camera serial (calibration/intrinsics/<serial>_640x480.yml), so the
+# world renders camera c of every sequence with this field of view (make_sequence(camera_fovs=...))
+CAMERA_FOVS_DEG = (52.0, 54.0, 56.0, 58.0, 50.0, 48.0, 46.0, 60.0)
 CLASS_NAMES = {
     1: "002_master_chef_can", 2: "003_cracker_box", 3: "004_sugar_box", 4: "005_tomato_soup_can",
     5: "006_mustard_bottle", 6: "007_tuna_fish_can", 7: "008_pudding_box", 8: "009_gelatin_box",
@@ -120,6 +123,12 @@ def write_sequence(root: Path, subject: str, name: str, seq: SynthSequence, clas
         cam_dir = seq_dir / serial
         cam_dir.mkdir(exist_ok=True)
         K = intrinsics.setdefault(serial, _intrinsics_for(cam))
+        if not np.allclose(K, _intrinsics_for(cam), atol=1e-6):
+            # one intrinsics file per serial: other intrinsics would leave these images without theirs
+            fx_fy_cx = lambda k: k[[0, 1, 0], [0, 1, 2]].round(3).tolist()  # noqa: E731
+            raise ValueError(f"{seq.sequence_id}: camera {c} has intrinsics {fx_fy_cx(_intrinsics_for(cam))}, serial "
+                             f"{serial}'s are {fx_fy_cx(K)} (one file per serial); make every sequence with "
+                             f"camera_fovs=CAMERA_FOVS_DEG")
         ch = hand_in_camera(hand, w2c[c], mano_dir)
         pose_m = np.concatenate([ch.global_orient, pca_coefficients(ch.hand_pose, arrays), ch.transl], axis=1)
         joints = hand.joints @ w2c[c][:3, :3].T + w2c[c][:3, 3]
