@@ -171,9 +171,7 @@ def shell_line(prog: str, argv: list, root: Path) -> str:
 
 
 def make_world(source: str, n: int, size: DemoSize, seed: int, mano_dir: Path) -> list:
-    from hope_data.synth.world import make_sequence
-    from hope_data.synth.writers.arctic import object_index, subject_index
-    from hope_data.synth.writers.dexycb import CAMERA_FOVS_DEG
+    from hope_data.synth.world import make_sequence, release_constraints
 
     plan = PLANS[source]
     cameras = 1 if source == "opentouch" else size.cameras
@@ -186,11 +184,7 @@ def make_world(source: str, n: int, size: DemoSize, seed: int, mano_dir: Path) -
                                  num_cameras=cameras, width=size.width, height=size.height,
                                  two_hands=(source == "arctic" and i % 2 == 1), camera_style=CAMERA_STYLE[source],
                                  sequence_id=f"{source}_{seed}_{i:03d}_{kind}_{grasp}",
-                                 # ARCTIC: one allocentric rig per subject and one shape per object
-                                 rig_seed=subject_index(i) if source == "arctic" else None,
-                                 object_seed=object_index(i) if source == "arctic" else None,
-                                 camera_fovs=CAMERA_FOVS_DEG if source == "dexycb" else None,  # intrinsics per serial
-                                 **(options[0] if options else {})))
+                                 **release_constraints(source, i), **(options[0] if options else {})))
     return out
 
 

@@ -566,6 +566,21 @@ def _label_checked(verts, parts_world, threshold, stiffness):
     return physics_labels(verts, parts_world, threshold, stiffness)
 
 
+def release_constraints(source: str, index: int) -> dict:
+    """make_sequence options for a source's sequence ``index`` that keep what its release holds fixed,
+    as the source's writer assigns them: ARCTIC one allocentric rig per subject and one shape per
+    object, DexYCB one set of intrinsics per camera serial."""
+    if source == "arctic":
+        from hope_data.synth.writers.arctic import object_index, subject_index
+
+        return {"rig_seed": subject_index(index), "object_seed": object_index(index)}
+    if source == "dexycb":
+        from hope_data.synth.writers.dexycb import CAMERA_FOVS_DEG
+
+        return {"camera_fovs": CAMERA_FOVS_DEG}
+    return {}
+
+
 def make_sequences(source: str, n: int, frames: int, seed: int, mano_dir=None, *, width: int = 640,
                    height: int = 480, num_cameras: int | None = None, render: bool = True,
                    fps: float = 30, progress=None, **kwargs) -> list[SynthSequence]:
@@ -577,14 +592,7 @@ def make_sequences(source: str, n: int, frames: int, seed: int, mano_dir=None, *
     mano_dir = Path(mano_dir) if mano_dir is not None else standin_dir()
     out = []
     for i in range(n):
-        if source == "arctic":  # one allocentric rig per subject, one shape per object, as the writer assigns them
-            from hope_data.synth.writers.arctic import object_index, subject_index
-
-            kwargs.update(rig_seed=subject_index(i), object_seed=object_index(i))
-        if source == "dexycb":  # intrinsics per camera serial
-            from hope_data.synth.writers.dexycb import CAMERA_FOVS_DEG
-
-            kwargs["camera_fovs"] = CAMERA_FOVS_DEG
+        kwargs.update(release_constraints(source, i))
         rng = np.random.default_rng([seed, 7919, i])
         kind = plan["kinds"][i % len(plan["kinds"])]
         grasp = plan["grasps"][(i // len(plan["kinds"]) + i % len(plan["kinds"])) % len(plan["grasps"])]
