@@ -102,7 +102,7 @@ def _jpeg(cam, f: int) -> bytes:
 
 def write_sequence(data: Path, sid: str, seq_name: str, obj_name: str, seq: SynthSequence, mano_dir, *,
                    ioi_offset: int, images_before: int, shape_per_frame: bool, write_template: bool = True,
-                   truncate_mano: bool = False, image_beyond: bool = False) -> dict:
+                   truncate_mano: bool = False, image_beyond: bool = False) -> None:
     raw = data / "raw_seqs" / sid
     raw.mkdir(parents=True, exist_ok=True)
     n = seq.num_frames
@@ -137,7 +137,6 @@ def write_sequence(data: Path, sid: str, seq_name: str, obj_name: str, seq: Synt
             (folder / f"{number:05d}.jpg").write_bytes(_jpeg(cam, max(row, 0)))
         if image_beyond and view == 0:
             (folder / f"{n + ioi_offset:05d}.jpg").write_bytes(_jpeg(cam, n - 1))
-    return allocentric_cameras(seq)
 
 
 def allocentric_cameras(seq: SynthSequence) -> dict:
@@ -199,16 +198,17 @@ def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None, ioi_offset:
             raise ValueError(f"{seq.sequence_id}: object {obj_name!r} has another shape than in an earlier sequence "
                              f"(one template per object); make an object's sequences with one object_seed (object_index)")
         templates.setdefault(obj_name, verts)
-        if sid in misc and not _same_rig(allocentric_cameras(seq), misc[sid], len(seq.cameras) - 1):
+        cams = allocentric_cameras(seq)
+        if sid in misc and not _same_rig(cams, misc[sid], len(seq.cameras) - 1):
             # the converter reads a subject's allocentric cameras from misc.json: another rig would
             # leave these images without the cameras that took them
             raise ValueError(f"{seq.sequence_id}: its allocentric cameras differ from subject {sid}'s (misc.json holds "
                              f"one rig per subject); make a subject's sequences with one rig_seed (subject_index)")
         seq_name = f"{obj_name}_{'grab' if seq.grasp in ('pinch', 'wrap') else 'use'}_0{1 + k % 9}"
-        cams = write_sequence(data, sid, seq_name, obj_name, seq, mano_dir, ioi_offset=ioi_offset,
-                              images_before=images_before, shape_per_frame=shape_per_frame,
-                              write_template=case != "missing_object_model", truncate_mano=case == "truncated_mano",
-                              image_beyond=case == "image_beyond_annotations")
+        write_sequence(data, sid, seq_name, obj_name, seq, mano_dir, ioi_offset=ioi_offset,
+                       images_before=images_before, shape_per_frame=shape_per_frame,
+                       write_template=case != "missing_object_model", truncate_mano=case == "truncated_mano",
+                       image_beyond=case == "image_beyond_annotations")
         if sid not in misc:  # allocentric cameras are per subject; unused views get copies of view 1's
             w2c = (cams["world2cam"] or [np.eye(4)])
             K = (cams["K"] or [np.asarray(seq.cameras[0].K, np.float64)])
