@@ -30,6 +30,7 @@ def run(quick: bool) -> list[dict]:
     import torch
 
     from hope_data.standin import write_standin_mano
+    from hope_data import raster
     from hope_data.synth import render as rnd
     from hope_data.synth import world
 
@@ -49,18 +50,18 @@ def run(quick: bool) -> list[dict]:
 
         seq = world.make_sequence("articulated_box", "palm_press", frames, 2, mano_dir, render=False, two_hands=True)
         rig = world.hand_rig(str(mano_dir), "right")
-        K = rnd.intrinsics(640, 480, 55.0)
-        w2c = rnd.look_at(seq.hand.vertices[0].mean(0) + [0.25, -0.25, 0.3], seq.hand.vertices[0].mean(0))
+        K = raster.intrinsics(640, 480, 55.0)
+        w2c = raster.look_at(seq.hand.vertices[0].mean(0) + [0.25, -0.25, 0.3], seq.hand.vertices[0].mean(0))
         bg = rnd.procedural_background(0, 640, 480)
-        colors = rnd.shade(np.tile(rnd.SKIN_TONES_RGB[1], (778, 1)), rig.posed_normals(seq.hand.vertices[0]), np.ones(3))
+        colors = raster.shade(np.tile(rnd.SKIN_TONES_RGB[1], (778, 1)), rig.posed_normals(seq.hand.vertices[0]), np.ones(3))
         reps = 10 if quick else 40
         t0 = time.perf_counter()
         for i in range(reps):
-            img = rnd.render_mesh(seq.hand.vertices[i % frames], rig.outward_faces, colors, K, w2c, 640, 480, bg, True)
+            img = raster.render_mesh(seq.hand.vertices[i % frames], rig.outward_faces, colors, K, w2c, 640, 480, bg, True)
         t_render = (time.perf_counter() - t0) / reps
         t0 = time.perf_counter()
         for _ in range(reps):
-            rnd.encode_jpeg(img)
+            raster.encode_jpeg(img)
         t_jpeg = (time.perf_counter() - t0) / reps
         rows.append({"name": "render_mesh, hand only, 640x480", "value": t_render * 1000, "unit": "ms/image", "target": 40.0})
         rows.append({"name": "JPEG encode 640x480 q90", "value": t_jpeg * 1000, "unit": "ms/image"})

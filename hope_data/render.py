@@ -5,7 +5,7 @@ mesh, the mesh coloured by its labels, the force curve with a cursor); plus
 `hope-convert render STORE --track N [--video]`.
 
 Rendering is headless: meshes go through the project's numpy z-buffer rasteriser
-(hope_data.synth.render), figures through matplotlib's Agg canvas (no display, no pyplot state).
+(hope_data.raster), figures through matplotlib's Agg canvas (no display, no pyplot state).
 Label pictures are drawn on the flat, zero-shape right template, where every vertex is visible
 from one of the two views; vertex v is the same anatomical point on either hand side.
 """
@@ -21,7 +21,7 @@ import typer
 
 from hope_data import geometry
 from hope_data.errors import HopeError
-from hope_data.synth import render as rnd
+from hope_data import raster
 
 CONTACT_RGB = np.array([0.86, 0.08, 0.10])  # contact vertices
 NO_CONTACT_RGB = np.array([0.80, 0.84, 0.90])  # labelled, not in contact
@@ -98,8 +98,8 @@ def template_views(verts: np.ndarray, faces: np.ndarray, joints: np.ndarray | No
     views = []
     for name, sign in (("palmar", 1.0), ("dorsal", -1.0)):
         eye = centre + sign * normal * distance
-        w2c = rnd.look_at(eye, centre, up)
-        pc = rnd.to_camera(verts, w2c)
+        w2c = raster.look_at(eye, centre, up)
+        pc = raster.to_camera(verts, w2c)
         extent = np.abs(pc[:, :2] / pc[:, 2:]).max()
         f = 0.46 * size / extent
         K = np.array([[f, 0.0, (size - 1) / 2], [0.0, f, (size - 1) / 2], [0.0, 0.0, 1.0]])
@@ -113,8 +113,8 @@ def _long_axis(verts: np.ndarray) -> np.ndarray:
 
 
 def _shaded(verts, faces, colors, light_dir) -> np.ndarray:
-    op = rnd.vertex_normal_operator(faces, len(verts))
-    return rnd.shade(np.asarray(colors, np.float64), rnd.vertex_normals(verts, faces, op), light_dir, ambient=0.55)
+    op = raster.vertex_normal_operator(faces, len(verts))
+    return raster.shade(np.asarray(colors, np.float64), raster.vertex_normals(verts, faces, op), light_dir, ambient=0.55)
 
 
 def render_colored_mesh(verts: np.ndarray, faces: np.ndarray, colors: np.ndarray, view: View, *,
@@ -125,7 +125,7 @@ def render_colored_mesh(verts: np.ndarray, faces: np.ndarray, colors: np.ndarray
         eye = -view.world_to_cam[:3, :3].T @ view.world_to_cam[:3, 3]
         colors = _shaded(verts, faces, colors, eye - verts.mean(0))
     bg = np.full((view.height, view.width, 3), background, np.uint8)
-    return rnd.render_mesh(verts, faces, colors, view.K, view.world_to_cam, view.width, view.height, bg)
+    return raster.render_mesh(verts, faces, colors, view.K, view.world_to_cam, view.width, view.height, bg)
 
 
 def overlay_mesh(image_rgb: np.ndarray, verts_cam: np.ndarray, faces: np.ndarray, colors: np.ndarray,
@@ -142,14 +142,14 @@ def overlay_mesh(image_rgb: np.ndarray, verts_cam: np.ndarray, faces: np.ndarray
     if shade:
         colors = _shaded(verts_cam, faces, colors, -verts_cam.mean(0))
     z = verts_cam[:, 2]
-    front = np.all(z[faces] > rnd.NEAR_M, axis=1)
-    zs = np.where(z > rnd.NEAR_M, z, 1.0)
+    front = np.all(z[faces] > raster.NEAR_M, axis=1)
+    zs = np.where(z > raster.NEAR_M, z, 1.0)
     xy = np.stack([K[0, 0] * verts_cam[:, 0] / zs + K[0, 1] * verts_cam[:, 1] / zs + K[0, 2],
                    K[1, 1] * verts_cam[:, 1] / zs + K[1, 2]], -1)
-    pix, face, l1, l2 = rnd.rasterize(xy, 1.0 / zs, faces, w, h, keep=front)
+    pix, face, l1, l2 = raster.rasterize(xy, 1.0 / zs, faces, w, h, keep=front)
     out = image.reshape(-1, 3).astype(np.float64)
     if pix.size:
-        rgb = np.clip(rnd.interpolate(colors, faces, face, l1, l2), 0.0, 1.0) * 255.0
+        rgb = np.clip(raster.interpolate(colors, faces, face, l1, l2), 0.0, 1.0) * 255.0
         out[pix] = alpha * rgb + (1.0 - alpha) * out[pix]
         if outline is not None:
             mask = np.zeros(h * w, np.uint8)
@@ -165,9 +165,9 @@ def hand_box(verts_cam: np.ndarray, K: np.ndarray, width: int, height: int, *, m
     """Square (x0, y0, x1, y1) around the projected hand, grown by ``margin``, inside the image; None when
     the hand is behind the camera or outside the image."""
     z = verts_cam[:, 2]
-    if not np.any(z > rnd.NEAR_M):
+    if not np.any(z > raster.NEAR_M):
         return None
-    v = verts_cam[z > rnd.NEAR_M]
+    v = verts_cam[z > raster.NEAR_M]
     u = K[0, 0] * v[:, 0] / v[:, 2] + K[0, 1] * v[:, 1] / v[:, 2] + K[0, 2]
     w = K[1, 1] * v[:, 1] / v[:, 2] + K[1, 2]
     lo, hi = np.array([u.min(), w.min()]), np.array([u.max(), w.max()])

@@ -38,6 +38,13 @@ class ModelConfig:
     # needs thousands of steps to reach tens of kPa). null: set by hope-train from the training
     # labels (median pressure over contact vertices), recorded in the checkpoint's config.
     force_scale: float | None = None
+    # A learned vector per training source added to every vertex token (a deviation from eq. 1, which
+    # has none): the sources label contact by different rules (glove taxels smoothed over the mesh,
+    # a pad's pressure projected onto it, a 10 mm distance) and the vector says which one to predict.
+    # The names are set by hope-train from the stores; hope-eval scores each store with its own
+    # source's vector and hope-predict takes --source.
+    source_embedding: bool = False
+    sources: list[str] | None = None
 
 
 @dataclass

@@ -628,9 +628,16 @@ class HandPoser(nn.Module):
         return verts.reshape(b, t, 778, 3)
 
 
-def prepare_batch(batch: dict, *, poser: HandPoser | None, backbone=None, device="cpu", use_pose=True) -> dict:
-    """Collated numpy/tensor batch -> model inputs and labels on `device`."""
+def prepare_batch(batch: dict, *, poser: HandPoser | None, backbone=None, device="cpu", use_pose=True,
+                  source_tokens: torch.Tensor | None = None) -> dict:
+    """Collated numpy/tensor batch -> model inputs and labels on `device`.
+
+    `source_tokens` (model.source_embedding): the model's source index of each dataset position
+    (`batch["source"]`); one entry for a batch without a source (hope-predict)."""
     out = {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+    if source_tokens is not None:
+        tokens = source_tokens.to(device)
+        out["source_token"] = tokens[out["source"]] if "source" in out else tokens[:1].expand(len(out["transl"]))
     if "verts_local" not in out and use_pose:
         if poser is None:
             raise HopeError("data.mano_dir: a MANO directory is needed to pose the hand vertices")

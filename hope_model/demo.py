@@ -64,6 +64,12 @@ FORCE_GRADIENT = "conditional"
 # from many tracks (the block order exists for I/O on big stores; these fit in memory).
 DEMO_TRAIN = {"lr": 1e-2, "warmup_steps": 30, "lr_schedule": "cosine", "force_gradient": FORCE_GRADIENT}
 DEMO_SHUFFLE_BLOCKS = 100_000
+# model.source_embedding (a named deviation from eq. 1): the four sources label contact by different
+# rules (smoothed glove taxels, a pad's pressure, a 10 mm distance) on the same kind of input; told
+# the source, the model stops predicting one source's labels from another's habits (two training
+# seeds: vertex F1 0.375 and 0.386 against 0.358 and 0.349 without; MAE over all vertices 12 % and
+# 11 % under all-zero against 5 %, docs/training.md)
+SOURCE_EMBEDDING = True
 
 
 def _device() -> str:
@@ -296,7 +302,8 @@ def train_model(root: Path, stores: list[str], size: DemoSize, mano_dir: Path, *
     cli_run(["mix", mixture] + sum((["--store", s] for s in stores), []))
     raw = yaml.safe_load((Path(__file__).resolve().parent.parent / "configs" / "cpu_small.yaml").read_text()) \
         if (Path(__file__).resolve().parent.parent / "configs" / "cpu_small.yaml").is_file() else {}
-    raw.setdefault("model", {}).update(dim=size.dim, use_rgb=use_rgb, use_pose=use_pose, pressure_gate_shift=math.log(CONTACT_POS_WEIGHT))
+    raw.setdefault("model", {}).update(dim=size.dim, use_rgb=use_rgb, use_pose=use_pose, pressure_gate_shift=math.log(CONTACT_POS_WEIGHT),
+                                       source_embedding=SOURCE_EMBEDDING)
     raw.setdefault("data", {}).update(stores=[], mixture=str(mixture), mano_dir=str(mano_dir), clip_len=size.clip_len,
                                       stride=size.stride, num_workers=0, shuffle_blocks=DEMO_SHUFFLE_BLOCKS)
     if use_rgb:
@@ -329,6 +336,7 @@ def evaluate_pooled(checkpoint: str, stores: list[str], mano_dir: Path) -> dict:
     from hope_data.store import open_store
     from hope_model.data import HandPoser, StoreClips
     from hope_model.evaluate import evaluate_dataset, model_predictor, prior_predictor, zero_predictor
+    from hope_model.model import source_token_ids
     from hope_model.train import load_checkpoint, model_from_checkpoint
 
     stores = [s for s in stores if any(t.split == "test" for t in open_store(s).tracks)]
@@ -336,10 +344,15 @@ def evaluate_pooled(checkpoint: str, stores: list[str], mano_dir: Path) -> dict:
     model, cfg = model_from_checkpoint(ckpt)
     parts = [StoreClips(s, clip_len=cfg.data.clip_len, split="test", use_rgb=cfg.model.use_rgb,
                          backbone_id=cfg.data.backbone_id, cover_all=True) for s in stores]
-    pooled = ConcatDataset([p for p in parts if len(p)])
+    parts = [p for p in parts if len(p)]
+    for i, part in enumerate(parts):
+        part.source_index = i
+    pooled = ConcatDataset(parts)
+    tokens = source_token_ids(cfg.model, [p.info.name for p in parts], "demo held-out split")
     predictors = {"vertexformer": model_predictor(model), "baseline_zero": zero_predictor,
                   "baseline_prior": prior_predictor(ckpt["vertex_prior"])}
-    pooled_metrics = evaluate_dataset(pooled, predictors, poser=HandPoser(mano_dir), use_pose=cfg.model.use_pose)
+    pooled_metrics = evaluate_dataset(pooled, predictors, poser=HandPoser(mano_dir), use_pose=cfg.model.use_pose,
+                                      source_tokens=tokens)
     return {"pooled": pooled_metrics, "pooled_clips": len(pooled)}
 
 
@@ -449,6 +462,7 @@ def track_predictions(model, cfg, store, track_index: int, mano_dir) -> dict:
     from types import SimpleNamespace
 
     from hope_model.data import HandPoser
+    from hope_model.model import source_token_ids
     from hope_model.predict import run_model
 
     info = store.tracks[track_index]
@@ -465,7 +479,8 @@ def track_predictions(model, cfg, store, track_index: int, mano_dir) -> dict:
     est = SimpleNamespace(hand_pose=frames["mano_hand_pose"], betas=frames["mano_betas"],
                           global_orient=frames["mano_global_orient"], transl=frames["mano_transl"], side=info.side,
                           num_frames=info.length)
-    prob, pressure = run_model(model, cfg, est, HandPoser(mano_dir), backbone, images)
+    tokens = source_token_ids(cfg.model, [str(store.attrs.get("source"))], str(store.path))
+    prob, pressure = run_model(model, cfg, est, HandPoser(mano_dir), backbone, images, tokens=tokens)
     return {"frames": frames, "prob": prob, "pressure": pressure, "info": info}
 
 
@@ -572,6 +587,7 @@ def predict_on_video(root: Path, test_seqs: list, checkpoint: str, mano_dir: Pat
 
     from hope_data.synth.writers.estimates import hand_in_camera, write_hope
     from hope_model import predict
+    from hope_model.train import load_checkpoint
 
     seq = max(test_seqs, key=lambda s: float(s.pressure_kpa.sum()))
     cam = seq.cameras[0]
@@ -587,6 +603,8 @@ def predict_on_video(root: Path, test_seqs: list, checkpoint: str, mano_dir: Pat
     K = cam.K
     argv = [video, "--estimates", estimates, "--estimates-format", "hope", "--checkpoint", checkpoint,
             "--mano-dir", mano_dir, "--out", folder / "out", "--intrinsics", f"{K[0, 0]:.3f},{K[1, 1]:.3f},{K[0, 2]:.3f},{K[1, 2]:.3f}"]
+    if load_checkpoint(checkpoint)["config"]["model"].get("source_embedding"):
+        argv += ["--source", "pvdb"]  # the video is a PVDB camera's: predict PVDB's labels
     predict.main([str(a) for a in argv])
     with np.load(folder / "out" / "predictions.npz", allow_pickle=False) as z:
         force = z["force"]
@@ -674,6 +692,11 @@ def write_report(root: Path, *, size_name: str, size: DemoSize, timer: Timer, re
               f"(`model.pressure_gate_shift`); learning rate {DEMO_TRAIN['lr']:g} with {DEMO_TRAIN['warmup_steps']} "
               f"warm-up steps and cosine decay (`train.lr_schedule`); config `run/config.yaml`, checkpoint "
               f"`{rel(training['checkpoint'])}`.", "",
+              *([f"`model.source_embedding=true` (a deviation from the paper's eq. 1, named in the config): a learned "
+                 "vector per source is added to every vertex token, because the sources label contact by different "
+                 "rules on the same kind of input (OpenTouch's smoothed glove taxels, PVDB's pad pressure, DexYCB's "
+                 "and ARCTIC's 10 mm distance). hope-eval scores each store with its own source's vector and the "
+                 "video below is predicted with `--source pvdb`.", ""] if SOURCE_EMBEDDING else []),
               "### Force head", "",
               f"`train.force_gradient={FORCE_GRADIENT}` (an option named in the config, docs/training.md): the loss "
               "value is the paper's (BCE + L1 on sigmoid(c) x force, per-frame normalisation), but the force head's "
@@ -808,7 +831,8 @@ def run_demo(out: str | Path, size_name: str = "full", seed: int = 0, ablation: 
     if evaluation is not None:
         summary = make_summary(evaluation, peak or {}, prediction, time.perf_counter() - t_start, size_name)
         summary.update(backbone=STANDIN_ID if size.use_rgb else None, device=_device(),
-                       force_gradient=FORCE_GRADIENT, contact_pos_weight=CONTACT_POS_WEIGHT)
+                       force_gradient=FORCE_GRADIENT, contact_pos_weight=CONTACT_POS_WEIGHT,
+                       source_embedding=SOURCE_EMBEDDING)
         (root / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     report = write_report(root, size_name=size_name, size=size, timer=timer, results=results, training=training,
                           evaluation=evaluation, pictures=pictures, prediction=prediction, ablation=ablation_rows,

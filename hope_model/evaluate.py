@@ -21,6 +21,7 @@ from torch.utils.data import DataLoader
 
 from hope_data.errors import HopeError
 from hope_model.data import HandPoser, StoreClips, length_grouped_batches, prepare_batch
+from hope_model.model import source_token_ids
 from hope_model.metrics import ContactPressureMetrics, PadMapIoU
 from hope_model.train import load_checkpoint, model_from_checkpoint
 
@@ -177,6 +178,7 @@ def evaluate_dataset(
     pad_truth: PadTruth | None = None,
     seed: int = 0,
     progress_desc: str | None = None,
+    source_tokens=None,
 ) -> dict[str, dict]:
     """One pass over `dataset`, scoring every predictor on the same (optionally noised) batches.
 
@@ -192,7 +194,8 @@ def evaluate_dataset(
                           disable=progress_desc is None):
         if noise is not None:
             batch = perturb(batch, noise[0], noise[1], rng)
-        batch = prepare_batch(batch, poser=poser, backbone=backbone, device=device, use_pose=use_pose)
+        batch = prepare_batch(batch, poser=poser, backbone=backbone, device=device, use_pose=use_pose,
+                              source_tokens=source_tokens)
         for name, predict in predictors.items():
             scorers[name].update(predict(batch), batch)
     return {name: s.compute() for name, s in scorers.items()}
@@ -311,7 +314,8 @@ def evaluate_checkpoint(
             else:
                 notes.append(f"no measured pad maps ('{PAD_ARRAY}'): pad IoUs not scored; convert the store again")
         common = dict(poser=poser, backbone=backbone, device=device, use_pose=cfg.model.use_pose,
-                      batch_size=batch_size, pad_projector=projector, pad_truth=truth)
+                      batch_size=batch_size, pad_projector=projector, pad_truth=truth,
+                      source_tokens=source_token_ids(cfg.model, [info.name], str(store_path)))
         where = f"eval {info.name}"
         scores = evaluate_dataset(dataset, predictors, progress_desc=where if progress else None, **common)
         if not info.has_pressure:  # a contact-only source has no pressure to score: n/a, not 0

@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hope_data.errors import HopeError
 from hope_data.mano import axis_angle_to_matrix
 from hope_model.config import ModelConfig
 
@@ -26,6 +27,18 @@ def rotation_6d(axis_angle: torch.Tensor) -> torch.Tensor:
     """(..., 3) axis-angle -> (..., 6): the first two columns of the rotation matrix."""
     rot = axis_angle_to_matrix(axis_angle)
     return rot[..., :, :2].transpose(-1, -2).reshape(*axis_angle.shape[:-1], 6)
+
+
+def source_token_ids(cfg: ModelConfig, names: list[str], where: str) -> torch.Tensor | None:
+    """Indices into model.sources of each source name (None when the model has no source embedding)."""
+    if not cfg.source_embedding:
+        return None
+    known = list(cfg.sources or [])
+    for name in names:
+        if name not in known:
+            raise HopeError(f"{where}: source {name!r} has no source embedding in this model "
+                            f"(model.sources: {', '.join(known) or 'none'})")
+    return torch.tensor([known.index(n) for n in names], dtype=torch.long)
 
 
 class SelfAttention(nn.Module):
@@ -105,6 +118,10 @@ class VertexFormer(nn.Module):
         self.orient_proj = nn.Linear(6, d)  # W_phi
         self.transl_proj = nn.Linear(3, d)  # W_tau
         self.register_buffer("canonical_vertices", torch.zeros(NUM_VERTICES, 3))
+        if cfg.source_embedding:
+            if not cfg.sources:
+                raise ValueError("model.source_embedding needs model.sources (set by hope-train)")
+            self.source_embed = nn.Parameter(torch.zeros(len(cfg.sources), d))
         if cfg.use_temporal:
             self.time_embed = nn.Parameter(torch.randn(cfg.max_frames, d) * 0.02)
         if cfg.use_rgb:
@@ -127,6 +144,10 @@ class VertexFormer(nn.Module):
             verts = self.canonical_vertices.expand(b, t, NUM_VERTICES, 3)
         z = self.vertex_embed + self.vertex_proj(verts * self.cfg.vertex_scale)
         z = z + (self.orient_proj(rotation_6d(orient)) + self.transl_proj(transl)).unsqueeze(2)
+        if self.cfg.source_embedding:
+            if "source_token" not in batch:
+                raise HopeError("model.source_embedding: the batch names no source (source_token)")
+            z = z + self.source_embed[batch["source_token"]][:, None, None, :]
         if self.cfg.use_temporal:
             if t > self.cfg.max_frames:
                 raise ValueError(f"clip of {t} frames exceeds model.max_frames={self.cfg.max_frames}")

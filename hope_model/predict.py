@@ -111,7 +111,7 @@ def clip_windows(num_frames: int, clip_len: int) -> list[tuple[int, int, int]]:
 
 @torch.no_grad()
 def run_model(model, cfg, est, poser, backbone, images: np.ndarray | None, *, batch_size: int = 4,
-              device="cpu") -> tuple[np.ndarray, np.ndarray]:
+              device="cpu", tokens=None) -> tuple[np.ndarray, np.ndarray]:
     """(contact_prob (F, 778), pressure (F, 778)) for every frame."""
     from hope_model.data import length_grouped_batches, prepare_batch
 
@@ -128,7 +128,8 @@ def run_model(model, cfg, est, poser, backbone, images: np.ndarray | None, *, ba
         batch["is_left"] = torch.full((len(rows),), est.side == "left")
         if cfg.model.use_rgb:
             batch["images"] = torch.stack([torch.from_numpy(np.ascontiguousarray(images[r])) for r in rows])
-        out = model(prepare_batch(batch, poser=poser, backbone=backbone, device=device, use_pose=cfg.model.use_pose))
+        out = model(prepare_batch(batch, poser=poser, backbone=backbone, device=device, use_pose=cfg.model.use_pose,
+                                  source_tokens=tokens))
         probs, pressures = torch.sigmoid(out["contact_logit"]).cpu().numpy(), out["pressure"].cpu().numpy()
         for (start, length, first), p, f in zip(group, probs, pressures):
             prob[start + first:start + length] = p[first:]
@@ -168,18 +169,25 @@ def write_overlay_video(video: VideoInfo, out_path: Path, verts_cam: np.ndarray,
 
 def predict_video(video_path, estimates_path, estimates_format: str, checkpoint, *, mano_dir=None,
                   backbone_weights=None, out="predict_out", side: str | None = None, intrinsics: np.ndarray | None = None,
-                  device: str = "cpu", batch_size: int = 4, write_video: bool = True) -> dict:
-    """Run the model over a video; returns {paths..., 'force', 'force_unit', 'notes'}."""
+                  device: str = "cpu", batch_size: int = 4, write_video: bool = True, source: str | None = None) -> dict:
+    """Run the model over a video; returns {paths..., 'force', 'force_unit', 'notes'}.
+
+    `source`: whose labelling protocol to predict, for a model trained with model.source_embedding."""
     from converters.estimates import load_estimates
     from hope_data.mano import resolve_mano_dir
     from hope_data.render import faces_for, force_figure, force_label, frame_forces, posed_vertices
     from hope_model.data import HandPoser
+    from hope_model.model import source_token_ids
     from hope_model.train import load_checkpoint, model_from_checkpoint
 
     checkpoint, out = Path(checkpoint), Path(out)
     ckpt = load_checkpoint(checkpoint)
     check_checkpoint_schema(ckpt, checkpoint)
     model, cfg = model_from_checkpoint(ckpt, device=device)
+    if cfg.model.source_embedding and source is None:
+        raise HopeError(f"{checkpoint}: the model predicts per source (model.source_embedding); pass --source, one of "
+                        f"{', '.join(cfg.model.sources or [])}")
+    tokens = source_token_ids(cfg.model, [source], "--source") if source is not None else None
     backbone = None
     if backbone_weights is not None and not Path(backbone_weights).exists():
         raise HopeError(f"{backbone_weights}: backbone weights not found (option --backbone-weights)")
@@ -196,7 +204,8 @@ def predict_video(video_path, estimates_path, estimates_format: str, checkpoint,
     est, K, k_note = camera_for(est, video, intrinsics, mano_dir)
     poser = HandPoser(mano_dir, device=device)
 
-    prob, pressure = run_model(model, cfg, est, poser, backbone, images, batch_size=batch_size, device=device)
+    prob, pressure = run_model(model, cfg, est, poser, backbone, images, batch_size=batch_size, device=device,
+                               tokens=tokens)
     valid = np.asarray(est.valid, bool)
     prob[~valid], pressure[~valid] = 0.0, 0.0
     contact = prob >= CONTACT_THRESHOLD
@@ -250,12 +259,14 @@ def cli(
                           "pixels (for the overlay; default: the estimator's camera).")] = None,
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
     no_video: Annotated[bool, typer.Option("--no-video", help="Skip the overlay video.")] = False,
+    source: Annotated[Optional[str], typer.Option("--source", help="Whose labels to predict (opentouch, pvdb, ...): "
+                      "needed when the checkpoint was trained with model.source_embedding.")] = None,
 ) -> None:
     """Per-frame per-vertex contact and pressure, the normal force per frame, an overlay video and a force plot."""
     result = predict_video(video, estimates, estimates_format, checkpoint, mano_dir=mano_dir,
                            backbone_weights=backbone_weights, out=out, side=side,
                            intrinsics=parse_intrinsics(intrinsics) if intrinsics else None, device=device,
-                           write_video=not no_video)
+                           write_video=not no_video, source=source)
     for note in result["notes"]:
         typer.echo(f"note: {note}", err=True)
     typer.echo(f"camera for the overlay: {result['camera']}")

@@ -39,7 +39,7 @@ from hope_model.data import (
     prepare_batch,
 )
 from hope_model.losses import FORCE_GRADIENTS, UnitScales, hope_loss, loss_denominators
-from hope_model.model import NUM_VERTICES, VertexFormer
+from hope_model.model import NUM_VERTICES, VertexFormer, source_token_ids
 
 CHECKPOINT_FORMAT = 1
 
@@ -469,7 +469,8 @@ def validate(model, val_sets, *, cfg: Config, poser, backbone, device, scale_of:
         scale = scale_of.get(dataset.info.name, 1.0) if dataset.info.has_pressure else 1.0
         predict = rescaled_pressure(predict, 1.0 / scale)  # model units -> the store's
         results[name] = evaluate_dataset(dataset, {"model": predict}, poser=poser, backbone=backbone, device=device,
-                                         use_pose=cfg.model.use_pose, batch_size=cfg.train.val_batch_size)["model"]
+                                         use_pose=cfg.model.use_pose, batch_size=cfg.train.val_batch_size,
+                                         source_tokens=source_token_ids(cfg.model, [dataset.info.name], name))["model"]
     model.train(was_training)
     return results
 
@@ -566,6 +567,14 @@ def train(cfg: Config, *, datasets: list | None = None, resume: str | Path | Non
         force_scale, learned_init = initial_scales(plan, label_statistics(sources))
         if cfg.model.force_scale is None:
             cfg.model.force_scale = force_scale
+    if cfg.model.source_embedding:
+        if ckpt is not None:
+            cfg.model.sources = ckpt["config"]["model"].get("sources")
+        elif not cfg.model.sources:
+            cfg.model.sources = sorted({i.name for i in infos})
+    tokens = source_token_ids(cfg.model, [i.name for i in infos], "data.stores")
+    for name, dataset in val_sets:  # a validation store of a source the model has no vector for: refused now
+        source_token_ids(cfg.model, [dataset.info.name], f"data.val_stores ({name})")
     model = VertexFormer(cfg.model)
     if poser is not None:
         model.set_canonical_vertices(poser.canonical_vertices())
@@ -669,7 +678,8 @@ def train(cfg: Config, *, datasets: list | None = None, resume: str | Path | Non
         batch_start = time.perf_counter()
         for batch in loader:
             consumed += 1
-            batch = prepare_batch(batch, poser=poser, backbone=backbone, device=device, use_pose=cfg.model.use_pose)
+            batch = prepare_batch(batch, poser=poser, backbone=backbone, device=device, use_pose=cfg.model.use_pose,
+                                  source_tokens=tokens)
             prior.update(batch, unit_scales(batch["source"]))
             with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_autocast):
                 losses = compute_loss(ddp_model, batch, cfg, world, unit_scales)

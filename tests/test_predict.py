@@ -169,3 +169,41 @@ def test_missing_video(setup, tmp_path, capsys, mano_dir):
     code, err = run_cli([tmp_path / "nope.mp4", "--estimates", s["est"], "--checkpoint", s["ckpt"],
                          "--mano-dir", mano_dir, "--out", tmp_path / "o"], capsys)
     assert code == 1 and "nope.mp4" in err
+
+
+def test_source_embedding_checkpoint_predicts_the_named_source(setup, tmp_path, capsys, mano_dir):
+    """A model with model.source_embedding predicts the labels of the source --source names: its
+    output equals a one-frame run with that source's vector, and differs between the two sources;
+    without --source, or with a source it has no vector for, a one-line error lists its sources."""
+    s = setup
+    cfg = Config(model=ModelConfig(dim=16, layers=1, heads=2, use_rgb=False, use_temporal=False,
+                                   source_embedding=True, sources=["arctic", "pvdb"]))
+    cfg.data.clip_len, cfg.data.mano_dir = 5, str(mano_dir)
+    torch.manual_seed(1)
+    model = VertexFormer(cfg.model)
+    with torch.no_grad():
+        model.source_embed.copy_(torch.randn(2, 16))
+    ckpt = tmp_path / "per_source.pt"
+    save_checkpoint(ckpt, model=model, optimizer=torch.optim.AdamW(model.parameters()), cfg=cfg, step=0, epoch=0,
+                    batch_in_epoch=0, sources=[], prior={}, unit="kPa")
+    base = [s["video"], "--estimates", s["est"], "--checkpoint", ckpt, "--mano-dir", mano_dir, "--no-video"]
+    code, err = run_cli(base + ["--out", tmp_path / "o"], capsys)
+    assert code == 1 and len(err.splitlines()) == 1 and "--source" in err and "arctic, pvdb" in err
+    code, err = run_cli(base + ["--out", tmp_path / "o", "--source", "dexycb"], capsys)
+    assert code == 1 and len(err.splitlines()) == 1 and "'dexycb'" in err and "arctic, pvdb" in err
+
+    poser = HandPoser(mano_dir)
+    f = lambda a: torch.as_tensor(a, dtype=torch.float32)[:, None]  # noqa: E731  (N,1,k)
+    ok = s["valid"]
+    probs = {}
+    for k, name in enumerate(("arctic", "pvdb")):
+        main([str(a) for a in base + ["--out", tmp_path / name, "--source", name]])
+        with np.load(tmp_path / name / "predictions.npz", allow_pickle=False) as z:
+            probs[name] = z["contact_prob"]
+        batch = {"verts_local": poser(f(s["pose"]), f(s["betas"]), torch.zeros(N_FRAMES, dtype=torch.bool)),
+                 "global_orient": f(s["go"]), "transl": f(s["transl"]),
+                 "source_token": torch.full((N_FRAMES,), k)}
+        with torch.no_grad():
+            ref = torch.sigmoid(model.eval()(batch)["contact_logit"][:, 0]).numpy()
+        np.testing.assert_allclose(probs[name][ok], ref[ok], rtol=1e-4, atol=1e-5)
+    assert np.abs(probs["arctic"][ok] - probs["pvdb"][ok]).max() > 0.01

@@ -3,12 +3,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from hope_data import raster
 from hope_data.synth import render as rnd
 
 
 def _camera(width=160, height=120):
-    K = rnd.intrinsics(width, height, 60.0)
-    w2c = rnd.look_at([0.0, -0.5, 0.0], [0.0, 0.0, 0.0])  # looking along +y, world z up
+    K = raster.intrinsics(width, height, 60.0)
+    w2c = raster.look_at([0.0, -0.5, 0.0], [0.0, 0.0, 0.0])  # looking along +y, world z up
     return K, w2c
 
 
@@ -20,7 +21,7 @@ def test_project_points_matches_pinhole_formula():
     p = np.array([[0.03, 0.04, 0.1], [-0.05, 0.02, 0.2]])
     pc = p @ R.T + T[:3, 3]
     expect = np.stack([500 * pc[:, 0] / pc[:, 2] + 320, 480 * pc[:, 1] / pc[:, 2] + 240], 1)
-    np.testing.assert_allclose(rnd.project_points(p, K, T), expect, rtol=1e-12)
+    np.testing.assert_allclose(raster.project_points(p, K, T), expect, rtol=1e-12)
 
 
 def test_red_vertex_renders_red_at_its_pixel_and_background_elsewhere():
@@ -34,11 +35,11 @@ def test_red_vertex_renders_red_at_its_pixel_and_background_elsewhere():
     colors[0] = [1.0, 0.0, 0.0]
     bg = np.zeros((120, 160, 3), np.uint8)
     bg[..., 2] = 200  # blue background
-    img = rnd.render_mesh(verts, faces, colors, K, w2c, 160, 120, bg)
-    u, v = np.round(rnd.project_points(centre[None], K, w2c)[0]).astype(int)
+    img = raster.render_mesh(verts, faces, colors, K, w2c, 160, 120, bg)
+    u, v = np.round(raster.project_points(centre[None], K, w2c)[0]).astype(int)
     assert img[v, u, 0] > 230 and img[v, u, 1] < 30 and img[v, u, 2] < 30
     # every pixel whose centre lies outside all projected triangles is exactly the background
-    xy = rnd.project_points(verts, K, w2c)
+    xy = raster.project_points(verts, K, w2c)
     yy, xx = np.mgrid[0:120, 0:160]
     pts = np.stack([xx.ravel(), yy.ravel()], 1).astype(float)
     inside = np.zeros(len(pts), bool)
@@ -62,8 +63,8 @@ def test_nearer_triangle_wins_regardless_of_order():
     verts = np.vstack([far, near])
     colors = np.vstack([np.tile([0.0, 1.0, 0.0], (3, 1)), np.tile([1.0, 0.0, 0.0], (3, 1))])
     for faces in (np.array([[0, 1, 2], [3, 4, 5]]), np.array([[3, 4, 5], [0, 1, 2]])):
-        img = rnd.render_mesh(verts, faces, colors, K, w2c, 160, 120)
-        u, v = np.round(rnd.project_points(near.mean(0)[None], K, w2c)[0]).astype(int)
+        img = raster.render_mesh(verts, faces, colors, K, w2c, 160, 120)
+        u, v = np.round(raster.project_points(near.mean(0)[None], K, w2c)[0]).astype(int)
         assert tuple(img[v, u]) == (255, 0, 0)
 
 

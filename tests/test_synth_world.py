@@ -6,6 +6,7 @@ import pytest
 
 from hope_data.geometry import point_triangle_distance
 from hope_data.synth import objects as obj
+from hope_data import raster
 from hope_data.synth import render as rnd
 from hope_data.synth import world
 from hope_data.synth.hand_rig import hand_rig
@@ -169,21 +170,21 @@ def test_blanching_lightens_loaded_fingertips_in_the_render(mano_dir):
     rig, verts = _rest_hand(mano_dir)
     tips = rig.tip_pads.any(0)
     n = rig.palm_normal
-    K = rnd.intrinsics(160, 120, 50.0)
+    K = raster.intrinsics(160, 120, 50.0)
     eye = verts.mean(0) + 0.35 * n  # looking at the palm side
-    w2c = rnd.look_at(eye, verts.mean(0), up=np.cross(n, [1.0, 0, 0]) if abs(n[0]) < 0.9 else [0, 0, 1.0])
+    w2c = raster.look_at(eye, verts.mean(0), up=np.cross(n, [1.0, 0, 0]) if abs(n[0]) < 0.9 else [0, 0, 1.0])
     skin = np.tile(rnd.SKIN_TONES_RGB[2], (778, 1))
     normals = rig.posed_normals(verts)
     light = n.copy()
     pressure = np.where(tips, 25.0, 0.0)
-    imgs = [rnd.render_mesh(verts, rig.outward_faces, rnd.shade(rnd.blanch(skin, p), normals, light), K, w2c, 160, 120,
+    imgs = [raster.render_mesh(verts, rig.outward_faces, raster.shade(rnd.blanch(skin, p), normals, light), K, w2c, 160, 120,
                             cull_backfaces=True) for p in (np.zeros(778), pressure)]
-    uv = np.round(rnd.project_points(verts[tips], K, w2c)).astype(int)
+    uv = np.round(raster.project_points(verts[tips], K, w2c)).astype(int)
     ok = (uv[:, 0] >= 0) & (uv[:, 0] < 160) & (uv[:, 1] >= 0) & (uv[:, 1] < 120)
     lum = [img[uv[ok, 1], uv[ok, 0]].astype(float) @ [0.299, 0.587, 0.114] for img in imgs]
     assert ok.sum() > 10 and np.median(lum[1] - lum[0]) > 20
     # pixels of unloaded skin (the palm centre) are unchanged
-    palm_uv = np.round(rnd.project_points(verts[rig.palm_region], K, w2c)).astype(int)
+    palm_uv = np.round(raster.project_points(verts[rig.palm_region], K, w2c)).astype(int)
     far_from_tips = np.array([np.abs(uv - p).sum(1).min() > 6 for p in palm_uv])
     pu = palm_uv[far_from_tips]
     assert np.array_equal(imgs[0][pu[:, 1], pu[:, 0]], imgs[1][pu[:, 1], pu[:, 0]])
@@ -278,3 +279,31 @@ def test_cli_writes_the_layout_and_passes_writer_flags(tmp_path, mano_dir):
     bad = runner.invoke(app, ["pvdb", str(tmp_path / "x"), "--frames", "2", "--mano-dir", str(mano_dir), "--no-such"])
     assert bad.exit_code == 1 and "error: hope-synth: option '--no-such'" in bad.output
     assert len([line for line in bad.output.splitlines() if line.startswith("error")]) == 1
+
+
+def test_scripted_fingertip_direction_follows_the_finger_alone(mano_dir):
+    """press_direction="scripted" for a fingertip press: the middle of the pulp directions, set by the
+    hand's shape alone (the same whatever the random state). The pulp directions are those between
+    the pad normal and the finger's distal direction along which the pressing tip reaches > 4 mm
+    beyond every other vertex; "drawn" picks among them with the random state."""
+    from hope_data.synth.grasps import _fingertip_direction, unit
+
+    rig = hand_rig(str(mano_dir), "right")
+    curls = np.array([0.3, 0.2, 0.8, 0.8, 0.8])  # index straight enough to press, the others curled away
+    z = np.zeros((1, 3))
+    verts, joints = rig.forward(z, rig.pose_from_curls(curls, 0.2), np.zeros((1, 10)), z)
+    verts, joints = verts[0], joints[0]
+    scripted = [_fingertip_direction(rig, verts, joints, [1], np.random.default_rng(s), scripted=True) for s in range(6)]
+    drawn = [_fingertip_direction(rig, verts, joints, [1], np.random.default_rng(s)) for s in range(6)]
+    for u in scripted[1:]:
+        np.testing.assert_allclose(u, scripted[0], atol=1e-12)
+    pad_n = unit(rig.posed_normals(verts)[rig.tip_pads[1]].sum(axis=0))
+    distal = unit(joints[8] - joints[7])
+    tip = rig.distal[1]
+    reach = lambda u: (verts @ u)[tip].max() - (verts @ u)[~tip].max()  # noqa: E731
+    pulp = [w for w in np.linspace(0.0, 1.0, 11) if reach(unit((1 - w) * pad_n + w * distal)) > 0.004]
+    assert len(pulp) >= 3  # a choice to make
+    middle = pulp[len(pulp) // 2]
+    np.testing.assert_allclose(scripted[0], unit((1 - middle) * pad_n + middle * distal), atol=1e-9)
+    assert reach(scripted[0]) > 0.004
+    assert len({tuple(np.round(u, 6)) for u in drawn}) >= 2  # drawn: the random state chooses

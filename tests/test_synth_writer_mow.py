@@ -93,3 +93,21 @@ def test_flags_parse_for_hope_synth(written):
 
     flags = parse_writer_flags(["--malformed-rotation", "--no-split-file", "--seed", "3"], writer.write)
     assert flags == {"malformed_rotation": True, "split_file": False, "seed": 3}
+
+
+def test_images_are_rendered_with_mows_intrinsics(tmp_path, mano_dir):
+    """MOW's renderer has one rule (focal = principal point x 2 = the longer side, on the image padded
+    bottom/right to a square): a 160x120 image has fx = fy = 160 and (cx, cy) = (80, 80), not the
+    image centre. The world renders MOW sequences with it, and the writer refuses any other camera."""
+    seqs = make_sequences("mow", 2, 1, 3, mano_dir, render=False, width=160, height=120)
+    for seq in seqs:
+        np.testing.assert_allclose(seq.cameras[0].K, [[160, 0, 80], [0, 160, 80], [0, 0, 1]], atol=1e-9)
+    from hope_data.synth.world import make_sequence
+
+    centred = make_sequence("box", "wrap", 1, 3, mano_dir, render=False, width=160, height=120)
+    assert centred.cameras[0].K[1, 2] == pytest.approx(60.0, abs=1.0)
+    with pytest.raises(ValueError, match=r"camera intrinsics .* MOW's renderer has .*160x120"):
+        writer.write(tmp_path / "bad", [centred], mano_dir=mano_dir)
+    assert not (tmp_path / "bad" / "poses.json").exists()
+    with pytest.raises(Exception, match="field 'camera_K'"):
+        make_sequence("box", "wrap", 1, 3, mano_dir, render=False, camera_K=np.eye(2))

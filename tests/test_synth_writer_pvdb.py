@@ -10,7 +10,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from hope_data.synth.render import intrinsics, look_at
+from hope_data.raster import intrinsics, look_at
 from hope_data.synth.sequence import SynthCamera, SynthHand, SynthSequence
 from hope_data.synth.writers import pvdb as writer
 

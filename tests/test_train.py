@@ -72,9 +72,9 @@ def plane_track(mano_dir, track_id, side, n, rng, *, unit="kPa", pressure_labell
     return Track(track_id, split, side, "cam0", track_id, f, [b""] * n), verts
 
 
-def write_store(path, tracks, unit="kPa"):
+def write_store(path, tracks, unit="kPa", source=None):
     threshold = 1.0 if unit == "kPa" else 0.025
-    attrs = {"source": f"plane_{unit}", "source_release": "test", "pressure_unit": unit,
+    attrs = {"source": source or f"plane_{unit}", "source_release": "test", "pressure_unit": unit,
              "contact_rule": {"kind": "force", "threshold": threshold, "unit": unit}, "mano_origin": "ground_truth",
              "image_mode": "none", "licence": {"name": "test", "redistribution": "allowed"},
              "converter": {"name": "test", "version": "0"}}
@@ -550,3 +550,61 @@ def test_unknown_lr_schedule_is_refused_before_training(plane_store, tmp_path):
     cfg.train.lr_schedule = "step"
     with pytest.raises(HopeError, match="train.lr_schedule: 'step', expected one of constant, cosine"):
         train(cfg)
+
+
+def test_source_embedding_predicts_each_sources_labels_on_the_same_input(mano, tmp_path):
+    """Two stores hold the same hand frames: "pressed" labels contact (10 kPa) on vertices 0-99 of
+    every frame, "quiet" labels none. One input cannot give both answers unless the model is told
+    the source (model.source_embedding): then each source gets its own labels, and hope-eval scores
+    each store with its own source's vector (F1 1.0 on "pressed")."""
+    import copy
+
+    from hope_model.model import source_token_ids
+
+    track, _ = plane_track(mano, "r0", "right", 23, np.random.default_rng(3))
+    for name, value in (("contact", True), ("pressure", 10.0)):
+        track.frames[name][:] = 0
+        track.frames[name][:, :100] = value
+    quiet = copy.deepcopy(track)
+    quiet.frames["contact"][:], quiet.frames["pressure"][:] = False, 0.0
+    pressed_path = write_store(tmp_path / "pressed", [track], source="pressed")
+    quiet_path = write_store(tmp_path / "quiet", [quiet], source="quiet")
+    clips = StoreClips(str(pressed_path), clip_len=10, split="train", use_rgb=False, cover_all=True)
+    batch = torch.utils.data.default_collate([clips[i] for i in range(len(clips))])
+
+    def run(embedding: bool, out: str):
+        cfg = tiny_config(pressed_path, tmp_path / out, max_steps=150, lr=1e-2)
+        cfg.data.stores.append(StoreSource(path=str(quiet_path), weight=1.0, split="train"))
+        cfg.model.source_embedding = embedding
+        checkpoint = train(cfg)["checkpoint"]
+        scores = evaluate_checkpoint(checkpoint, [pressed_path, quiet_path], split="train", mano_dir=mano, baselines=False)
+        model, cfg = model_from_checkpoint(load_checkpoint(checkpoint))
+        probs = {}
+        for name in ("pressed", "quiet"):
+            b = prepare_batch(batch, poser=HandPoser(mano), source_tokens=source_token_ids(cfg.model, [name], "test"))
+            with torch.no_grad():
+                probs[name] = torch.sigmoid(model(b)["contact_logit"])
+        return cfg, {e["source"]: e["results"]["vertexformer"]["vertex_f1"] for e in scores["stores"]}, probs
+
+    cfg, f1, probs = run(True, "embedding")
+    assert cfg.model.sources == ["pressed", "quiet"]  # the stores' source names, sorted, in the checkpoint
+    assert probs["pressed"][..., :100].min() > 0.6 and probs["pressed"][..., 100:].max() < 0.05
+    assert probs["quiet"].max() < 0.05
+    assert f1["pressed"] == 1.0
+    _, blend_f1, blend = run(False, "blend")
+    torch.testing.assert_close(blend["pressed"], blend["quiet"])  # no source: one answer for both stores
+    assert blend_f1["pressed"] < 0.5
+
+
+@pytest.mark.attack("a store of a source the model has no source vector for, and hope-predict without --source",
+                    "HopeError naming the source and the model's sources (never scored with another source's vector)")
+def test_source_embedding_refuses_an_unknown_source(tmp_path):
+    from hope_model.model import VertexFormer, source_token_ids
+
+    cfg = ModelConfig(dim=16, layers=1, heads=2, use_rgb=False, source_embedding=True, sources=["arctic", "pvdb"])
+    assert source_token_ids(cfg, ["pvdb", "arctic", "pvdb"], "x").tolist() == [1, 0, 1]
+    with pytest.raises(HopeError, match=r"stores/dexycb: source 'dexycb' has no source embedding.*arctic, pvdb"):
+        source_token_ids(cfg, ["dexycb"], "stores/dexycb")
+    assert source_token_ids(ModelConfig(), ["anything"], "x") is None  # the paper's model: no source vector
+    with pytest.raises(ValueError, match="model.sources"):
+        VertexFormer(ModelConfig(dim=16, heads=2, use_rgb=False, source_embedding=True))

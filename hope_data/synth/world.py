@@ -23,6 +23,7 @@ from scipy.spatial.transform import Rotation
 from hope_data import geometry
 from hope_data.errors import HopeError
 from hope_data.synth import objects as obj
+from hope_data import raster
 from hope_data.synth import render as rnd
 from hope_data.synth.grasps import (PRESS_DIRECTIONS, Grasp, NoGrasp, apply_tf, hold_vertices, inv_tf, pinch_grasp,
                                     press_grasp, tf, unit, wrap_grasp)
@@ -214,8 +215,8 @@ def pad_pressure_image(verts, faces, pressure_kpa, pad_to_world, blur_sigma_sens
     if loaded.any():
         local = apply_tf(inv_tf(pad_to_world), verts)
         xy = local[:, :2] / obj.PAD_PITCH_M
-        pix, face, l1, l2 = rnd.rasterize(xy, -local[:, 2], faces, obj.PAD_COLS, obj.PAD_ROWS, keep=loaded)
-        img[pix] = rnd.interpolate(pressure_kpa[:, None].astype(np.float64), faces, face, l1, l2)[:, 0]
+        pix, face, l1, l2 = raster.rasterize(xy, -local[:, 2], faces, obj.PAD_COLS, obj.PAD_ROWS, keep=loaded)
+        img[pix] = raster.interpolate(pressure_kpa[:, None].astype(np.float64), faces, face, l1, l2)[:, 0]
     img = img.reshape(obj.PAD_ROWS, obj.PAD_COLS)
     if blur_sigma_sensels > 0 and loaded.any():
         img = cv2.GaussianBlur(img, (0, 0), blur_sigma_sensels, borderType=cv2.BORDER_CONSTANT)
@@ -229,9 +230,10 @@ def pad_pressure_image(verts, faces, pressure_kpa, pad_to_world, blur_sigma_sens
 RIG_TARGET = np.array([0.0, 0.0, 0.04])  # a fixed rig looks at the table's centre, where objects rest
 
 
-def _cameras(rng, n, style, target, hand_dir, width, height, rig_rng=None, fovs=None) -> list[SynthCamera]:
+def _cameras(rng, n, style, target, hand_dir, width, height, rig_rng=None, fovs=None, K=None) -> list[SynthCamera]:
     """``rig_rng``: the orbit cameras are a fixed rig, drawn from it alone and aimed at RIG_TARGET.
-    ``fovs``: each camera's fixed horizontal field of view (degrees) instead of a drawn one."""
+    ``fovs``: each camera's fixed horizontal field of view (degrees) instead of a drawn one.
+    ``K``: every camera's fixed intrinsics (3x3 pixels) instead of a centred one of that field of view."""
     cams = []
     orbit_rng = rng if rig_rng is None else rig_rng
     az0 = orbit_rng.uniform(0, 2 * np.pi)
@@ -251,10 +253,11 @@ def _cameras(rng, n, style, target, hand_dir, width, height, rig_rng=None, fovs=
             eye = aim + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
             fov = r.uniform(45, 60)
         r, aim = (rng, target) if ego or rig_rng is None else (rig_rng, RIG_TARGET)
-        w2c = rnd.look_at(eye, aim + r.normal(0, 0.01, 3))
+        w2c = raster.look_at(eye, aim + r.normal(0, 0.01, 3))
         if fovs is not None:  # drawn all the same, so that the other draws do not move
             fov = float(fovs[c])
-        cams.append(SynthCamera(f"cam{c}", rnd.intrinsics(width, height, fov), w2c, width, height))
+        intrinsics = raster.intrinsics(width, height, fov) if K is None else np.array(K, np.float64)
+        cams.append(SynthCamera(f"cam{c}", intrinsics, w2c, width, height))
     return cams
 
 
@@ -285,7 +288,7 @@ def _render_frames(seq_rng, rig_by_hand, hands, part_list, part_poses, cameras, 
         for i in indices:
             v, f, n, c = meshes[i]
             pose = part_poses[i][t]
-            vs.append(apply_tf(pose, v)), fs.append(f + off), cs.append(rnd.shade(c, n @ pose[:3, :3].T, light))
+            vs.append(apply_tf(pose, v)), fs.append(f + off), cs.append(raster.shade(c, n @ pose[:3, :3].T, light))
             off += len(v)
         return np.concatenate(vs), np.concatenate(fs), np.concatenate(cs)
 
@@ -299,8 +302,8 @@ def _render_frames(seq_rng, rig_by_hand, hands, part_list, part_poses, cameras, 
         near = np.full(cam.width * cam.height, -np.inf, np.float32)
         if ids:
             sv, sf, sc = part_mesh(ids, 0)
-            layer = rnd.rasterize_layer(sv, sf, sc, cam.K, cam.world_to_cam, cam.width, cam.height, True)
-            bg = rnd.composite([layer], cam.width, cam.height, bg, near)
+            layer = raster.rasterize_layer(sv, sf, sc, cam.K, cam.world_to_cam, cam.width, cam.height, True)
+            bg = raster.composite([layer], cam.width, cam.height, bg, near)
         return bg, near
 
     bases = [base(cam, bg, never_moving) for cam, bg in zip(cameras, backgrounds)]
@@ -315,16 +318,16 @@ def _render_frames(seq_rng, rig_by_hand, hands, part_list, part_poses, cameras, 
                 spread = rig.smooth_op @ spread
             load = pressure[t] + 3.0 * spread
             verts.append(hv), faces.append(rig.outward_faces + offset)
-            colors.append(rnd.shade(rnd.blanch(skin, load), rig.posed_normals(hv), light))
+            colors.append(raster.shade(rnd.blanch(skin, load), rig.posed_normals(hv), light))
             offset += len(hv)
         if moving and not at_rest[t]:
             mv, mf, mc = part_mesh(moving, t)
             verts.append(mv), faces.append(mf + offset), colors.append(mc)
         V, Fc, C = np.concatenate(verts), np.concatenate(faces), np.concatenate(colors)
         for cam, (bg, near) in zip(cameras, rest_bases if at_rest[t] else bases):
-            layer = rnd.rasterize_layer(V, Fc, C, cam.K, cam.world_to_cam, cam.width, cam.height, True)
-            img = rnd.composite([layer], cam.width, cam.height, bg, near.copy())
-            cam.images.append(rnd.encode_jpeg(img))
+            layer = raster.rasterize_layer(V, Fc, C, cam.K, cam.world_to_cam, cam.width, cam.height, True)
+            img = raster.composite([layer], cam.width, cam.height, bg, near.copy())
+            cam.images.append(raster.encode_jpeg(img))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -386,7 +389,7 @@ def make_sequence(kind: str, grasp: str, frames: int, seed: int, mano_dir=None, 
                   sequence_id: str | None = None, fingers: tuple[int, ...] | None = None,
                   depth_m: tuple[float, float] = CONTACT_DEPTH_M, press_direction: str = "drawn",
                   rig_seed: int | None = None, camera_fovs: tuple[float, ...] | None = None,
-                  object_seed: int | None = None) -> SynthSequence:
+                  object_seed: int | None = None, camera_K: np.ndarray | None = None) -> SynthSequence:
     """One hand-object sequence: the hand approaches, touches or grasps, holds and releases.
 
     Deterministic for (arguments, seed). ``fingers`` (fingertip press only; 0 thumb .. 4 little)
@@ -398,7 +401,8 @@ def make_sequence(kind: str, grasp: str, frames: int, seed: int, mano_dir=None, 
     camera's horizontal field of view in degrees, fixed (DexYCB's intrinsics are per camera serial);
     None draws them. ``object_seed`` (presses): the object's size and colours are drawn from this
     seed alone, so sequences with one object_seed press the same object (ARCTIC has 11 objects and
-    one template each). ``two_hands`` (articulated box only) adds the other hand
+    one template each). ``camera_K``: every camera renders with these intrinsics (3x3, pixels; MOW's
+    renderer has one fixed rule); None: a centred principal point. ``two_hands`` (articulated box only) adds the other hand
     pressing the box body, stored in ``other_hands`` with its own labels. ``camera_style`` is
     "orbit" (look-at cameras around the scene), "ego" (a head-mounted view) or "ego+orbit".
     """
@@ -417,6 +421,10 @@ def make_sequence(kind: str, grasp: str, frames: int, seed: int, mano_dir=None, 
     if camera_fovs is not None and (len(camera_fovs) < num_cameras or not all(0 < f < 180 for f in camera_fovs)):
         raise HopeError(f"make_sequence: field 'camera_fovs' is {camera_fovs!r}, "
                         f"expected {num_cameras} angles in (0, 180) degrees")
+    if camera_K is not None and (np.shape(camera_K) != (3, 3) or not np.all(np.isfinite(camera_K))
+                                 or not np.asarray(camera_K)[0, 0] > 0 or not np.asarray(camera_K)[1, 1] > 0):
+        raise HopeError(f"make_sequence: field 'camera_K' is {np.asarray(camera_K).tolist()!r}, "
+                        "expected a finite 3x3 intrinsics matrix with positive focal lengths")
     if press_direction not in PRESS_DIRECTIONS:
         raise HopeError(f"make_sequence: field 'press_direction' is {press_direction!r}, "
                         f"expected one of {', '.join(PRESS_DIRECTIONS)}")
@@ -428,7 +436,7 @@ def make_sequence(kind: str, grasp: str, frames: int, seed: int, mano_dir=None, 
             return _build(kind, grasp, frames, rng, mano_dir, side, num_cameras, width, height, fps,
                           contact_threshold_m, stiffness_kpa_per_mm, render, two_hands, camera_style,
                           sequence_id or f"{kind}_{grasp}_{seed}", fingers, depth_m, press_direction, rig_seed,
-                          camera_fovs, object_seed)
+                          camera_fovs, object_seed, camera_K)
         except (_TooDeep, NoGrasp) as exc:
             last_error = exc
     raise RuntimeError(f"could not build a {kind}/{grasp} sequence for seed {seed}: {last_error}")
@@ -441,7 +449,7 @@ class _TooDeep(Exception):
 def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, height, fps,
            contact_threshold_m, stiffness, render, two_hands, camera_style, sequence_id, fingers=None,
            depth_m=CONTACT_DEPTH_M, press_direction="drawn", rig_seed=None, camera_fovs=None,
-           object_seed=None) -> SynthSequence:
+           object_seed=None, camera_K=None) -> SynthSequence:
     rig = hand_rig(mano_dir, side)
     betas = rng.normal(0.0, 0.5, 10)
     depth = rng.uniform(*depth_m)
@@ -530,7 +538,7 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
     target = 0.6 * obj_centre + 0.4 * hand_centre
     rig_rng = None if rig_seed is None else np.random.default_rng([int(rig_seed), 4242])
     cameras = _cameras(rng, num_cameras, camera_style, target, hand_centre - obj_centre, width, height, rig_rng,
-                       camera_fovs)
+                       camera_fovs, camera_K)
     if render:
         light = unit(np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.8, 2.0)]))
         all_hands = [(hand, rig)] + other_hands
@@ -566,10 +574,11 @@ def _label_checked(verts, parts_world, threshold, stiffness):
     return physics_labels(verts, parts_world, threshold, stiffness)
 
 
-def release_constraints(source: str, index: int) -> dict:
+def release_constraints(source: str, index: int, width: int = 640, height: int = 480) -> dict:
     """make_sequence options for a source's sequence ``index`` that keep what its release holds fixed,
     as the source's writer assigns them: ARCTIC one allocentric rig per subject and one shape per
-    object, DexYCB one set of intrinsics per camera serial."""
+    object, DexYCB one set of intrinsics per camera serial, MOW its renderer's intrinsics for a
+    width x height image."""
     if source == "arctic":
         from hope_data.synth.writers.arctic import object_index, subject_index
 
@@ -578,6 +587,10 @@ def release_constraints(source: str, index: int) -> dict:
         from hope_data.synth.writers.dexycb import CAMERA_FOVS_DEG
 
         return {"camera_fovs": CAMERA_FOVS_DEG}
+    if source == "mow":
+        from converters.mow import mow_intrinsics
+
+        return {"camera_K": mow_intrinsics(height, width).astype(np.float64)}
     return {}
 
 
@@ -592,7 +605,7 @@ def make_sequences(source: str, n: int, frames: int, seed: int, mano_dir=None, *
     mano_dir = Path(mano_dir) if mano_dir is not None else standin_dir()
     out = []
     for i in range(n):
-        kwargs.update(release_constraints(source, i))
+        kwargs.update(release_constraints(source, i, width, height))
         rng = np.random.default_rng([seed, 7919, i])
         kind = plan["kinds"][i % len(plan["kinds"])]
         grasp = plan["grasps"][(i // len(plan["kinds"]) + i % len(plan["kinds"])) % len(plan["grasps"])]

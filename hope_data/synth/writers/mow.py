@@ -78,12 +78,19 @@ def _zero_shape_hand(seq: SynthSequence, mano_dir, world_to_cam: np.ndarray):
 
 def entry_for(seq: SynthSequence, image_id: str, scale, mano_dir, *, rotated_hand: bool, rng) -> tuple[dict, dict]:
     """(poses.json entry, expected geometry in MOW units) for the first frame of ``seq``."""
+    from converters.mow import mow_intrinsics
     from hope_data.mano import load_mano_arrays
 
     if seq.hand.side != "right":
         raise ValueError(f"{seq.sequence_id}: MOW annotates right hands only")
     if len(seq.parts) != 1:
         raise ValueError(f"{seq.sequence_id}: MOW objects are rigid; got {len(seq.parts)} parts")
+    cam0 = seq.cameras[0]
+    expected_K = mow_intrinsics(cam0.height, cam0.width).astype(np.float64)
+    if not np.allclose(cam0.K, expected_K, rtol=0, atol=1e-6):
+        raise ValueError(f"{seq.sequence_id}: camera intrinsics {np.round(cam0.K, 3).tolist()}, but MOW's renderer has "
+                         f"{expected_K.tolist()} for a {cam0.width}x{cam0.height} image (make_sequence camera_K, "
+                         "world.release_constraints)")
     k = float(scale)
     W = np.asarray(seq.cameras[0].world_to_cam, np.float64)
     hands_mean = load_mano_arrays(mano_dir, "right").hands_mean
