@@ -573,15 +573,18 @@ class StreamClips(IterableDataset):
 
 
 class StreamMixture(IterableDataset):
-    """Interleave several streams by weight; ends when the first stream ends."""
+    """Interleave several streams by weight (a new draw each epoch); ends when the first stream ends."""
 
     def __init__(self, streams, weights, seed=0):
-        self.streams, self.seed = streams, seed
+        self.streams, self.seed, self.epoch = streams, seed, 0
         w = np.asarray(weights, dtype=np.float64)
         self.p = w / w.sum()
 
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
     def __iter__(self):
-        rng = np.random.default_rng(self.seed)
+        rng = np.random.default_rng([self.seed, self.epoch])
         iterators = [iter(s) for s in self.streams]
         while True:
             k = rng.choice(len(iterators), p=self.p)

@@ -675,8 +675,15 @@ def train(cfg: Config, *, datasets: list | None = None, resume: str | Path | Non
         else:
             for source in sources:
                 source.set_epoch(epoch)
+            loader.dataset.set_epoch(epoch)  # the StreamMixture
+        batches = iter(loader)
+        if sampler is None and consumed:
+            # a stream cannot seek: replay the epoch's first batches (the same, for its seed and
+            # epoch) without training on them, so that a resume continues where the run stopped
+            for _ in itertools.islice(batches, consumed):
+                pass
         batch_start = time.perf_counter()
-        for batch in loader:
+        for batch in batches:
             consumed += 1
             batch = prepare_batch(batch, poser=poser, backbone=backbone, device=device, use_pose=cfg.model.use_pose,
                                   source_tokens=tokens)

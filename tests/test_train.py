@@ -608,3 +608,33 @@ def test_source_embedding_refuses_an_unknown_source(tmp_path):
     assert source_token_ids(ModelConfig(), ["anything"], "x") is None  # the paper's model: no source vector
     with pytest.raises(ValueError, match="model.sources"):
         VertexFormer(ModelConfig(dim=16, heads=2, use_rgb=False, source_embedding=True))
+
+
+def test_streamed_training_resumes_mid_epoch_with_the_same_next_losses(plane_store, tmp_path):
+    """Webdataset shards cannot seek: a resume replays the interrupted epoch's first batches without
+    training on them, so steps 4 and 5 after a stop at step 3 (mid-epoch: 2 batches per epoch) have
+    the losses of an uninterrupted run."""
+    import shutil
+
+    from hope_data.shards import pack_store
+
+    path, _ = plane_store
+    copy = tmp_path / "plane"
+    shutil.copytree(path, copy)
+    pack_store(copy, clip_len=10, stride=5, progress=False)
+
+    def cfg(out, steps):
+        c = tiny_config(copy, tmp_path / out, max_steps=steps)
+        c.data.stores[0].format = "wds"
+        return c
+
+    full = train(cfg("full", 5))
+    part = train(cfg("part", 3))
+    assert load_checkpoint(part["checkpoint"])["batch_in_epoch"] == 1  # stopped mid-epoch
+    resumed = train(cfg("part", 5), resume=part["checkpoint"])
+    losses = {r["step"]: r["loss"] for r in full["history"]}
+    assert [r["step"] for r in resumed["history"]] == [4, 5]
+    for r in resumed["history"]:
+        assert r["loss"] == pytest.approx(losses[r["step"]], rel=1e-6, abs=1e-7)
+    epochs = [r["epoch"] for r in full["history"]]
+    assert epochs == [0, 0, 1, 1, 2]
