@@ -20,10 +20,9 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from hope_data import geometry
+from hope_data import geometry, raster
 from hope_data.errors import HopeError
 from hope_data.synth import objects as obj
-from hope_data import raster
 from hope_data.synth import render as rnd
 from hope_data.synth.grasps import (PRESS_DIRECTIONS, Grasp, NoGrasp, apply_tf, hold_vertices, inv_tf, pinch_grasp,
                                     press_grasp, tf, unit, wrap_grasp)
@@ -402,8 +401,8 @@ def make_sequence(kind: str, grasp: str, frames: int, seed: int, mano_dir=None, 
     None draws them. ``object_seed`` (presses): the object's size and colours are drawn from this
     seed alone, so sequences with one object_seed press the same object (ARCTIC has 11 objects and
     one template each). ``camera_K``: every camera renders with these intrinsics (3x3, pixels; MOW's
-    renderer has one fixed rule); None: a centred principal point. ``two_hands`` (articulated box only) adds the other hand
-    pressing the box body, stored in ``other_hands`` with its own labels. ``camera_style`` is
+    renderer has one fixed rule); None: a centred principal point. ``two_hands`` (articulated box
+    only) adds the other hand pressing the box body, stored in ``other_hands`` with its own labels. ``camera_style`` is
     "orbit" (look-at cameras around the scene), "ego" (a head-mounted view) or "ego+orbit".
     """
     if kind not in KINDS:
