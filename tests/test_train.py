@@ -569,11 +569,12 @@ def test_source_embedding_predicts_each_sources_labels_on_the_same_input(mano, t
     quiet.frames["contact"][:], quiet.frames["pressure"][:] = False, 0.0
     pressed_path = write_store(tmp_path / "pressed", [track], source="pressed")
     quiet_path = write_store(tmp_path / "quiet", [quiet], source="quiet")
-    clips = StoreClips(str(pressed_path), clip_len=10, split="train", use_rgb=False, cover_all=True)
+    clips = StoreClips(str(pressed_path), clip_len=2, split="train", use_rgb=False, cover_all=True)
     batch = torch.utils.data.default_collate([clips[i] for i in range(len(clips))])
 
     def run(embedding: bool, out: str):
         cfg = tiny_config(pressed_path, tmp_path / out, max_steps=150, lr=1e-2)
+        cfg.data.clip_len = cfg.data.stride = 2  # the labels do not depend on time: short clips, quick steps
         cfg.data.stores.append(StoreSource(path=str(quiet_path), weight=1.0, split="train"))
         cfg.model.source_embedding = embedding
         checkpoint = train(cfg)["checkpoint"]
