@@ -45,6 +45,12 @@ class ModelConfig:
     # source's vector and hope-predict takes --source.
     source_embedding: bool = False
     sources: list[str] | None = None
+    # Each vertex token also gets the vertex's velocity in the camera frame (m/s, from the frames'
+    # timestamps; the differences to the previous and the next frame), a deviation from eq. 1, whose
+    # tokens see one frame each: temporal attention over linear embeddings of metre-scale
+    # translations hardly resolves the millimetres per frame that tell a hold from an approach.
+    motion_input: bool = False
+    motion_scale: float = 10.0  # s/m: 0.1 m/s enters as 1
 
 
 @dataclass
@@ -241,6 +247,8 @@ def config_from_dict(raw: dict, where: str = "config") -> Config:
     if unknown:
         raise HopeError(f"{where}: unknown section '{sorted(unknown, key=str)[0]}' (expected model, data, train)")
     model = _build(ModelConfig, raw.get("model"), f"{where}: model")
+    if model.motion_input and not model.use_pose:
+        raise HopeError(f"{where}: model.motion_input needs model.use_pose (the vertices' motion shows the pose)")
     data_raw = raw.get("data")
     if isinstance(data_raw, dict) and isinstance(data_raw.get("val_stores"), list):
         # a validation store scores its val split unless it says otherwise

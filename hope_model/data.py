@@ -77,6 +77,9 @@ def clip_to_sample(clip: dict, *, side: str, source_index: int = 0, where: str =
         "source": np.asarray(source_index, dtype=np.int64),
         "frame_mask": np.ones(len(mano_valid), dtype=bool),  # frames a metric counts (evaluation)
     }
+    if "timestamp_ns" in clip:  # seconds from the clip's first frame (model.motion_input's velocities)
+        ts = np.asarray(clip["timestamp_ns"], dtype=np.int64)
+        sample["time_s"] = ((ts - ts[0]) / 1e9).astype(np.float32)
     return sample
 
 
@@ -300,7 +303,8 @@ class StoreClips(Dataset):
         self.store = open_store(store_path)
         self.clip_len, self.source_index, self.use_rgb = clip_len, source_index, use_rgb
         self.hand_input = hand_input
-        self.arrays = {name: name for name in LABEL_FIELDS} | hand_input_arrays(self.store, self.path, hand_input)
+        self.arrays = ({name: name for name in LABEL_FIELDS + ("timestamp_ns",)}
+                       | hand_input_arrays(self.store, self.path, hand_input))
         self.features = feature_arrays(self.store, backbone_id, self.path) if use_rgb else None
         if use_rgb and self.features is None and not decode_if_uncached:
             raise HopeError(
@@ -619,6 +623,17 @@ class HandPoser(nn.Module):
         return self._pose(self.right, zeros, torch.zeros(1, 10))[0].cpu()
 
     @torch.no_grad()
+    def rest_wrist(self, betas, is_left) -> torch.Tensor:
+        """betas (B,T,10), is_left (B,) -> (B,T,3): the rest wrist joint J0, MANO's centre of global rotation."""
+        out = torch.empty(*betas.shape[:-1], 3, device=betas.device)
+        left = is_left.reshape(-1).bool()
+        for layer, mask in ((self.right, ~left), (self.left, left)):
+            if mask.any():  # J0 is linear in betas (hope_data.mano.rest_wrist_joint)
+                j = layer.J_template[0, :3] + betas[mask].float() @ layer.J_shapedirs[:, :3]
+                out[mask] = j.to(out.dtype)
+        return out
+
+    @torch.no_grad()
     def forward(self, hand_pose, betas, is_left) -> torch.Tensor:
         """hand_pose (B,T,45), betas (B,T,10), is_left (B,) -> (B,T,778,3)."""
         b, t = hand_pose.shape[:2]
@@ -645,6 +660,7 @@ def prepare_batch(batch: dict, *, poser: HandPoser | None, backbone=None, device
         if poser is None:
             raise HopeError("data.mano_dir: a MANO directory is needed to pose the hand vertices")
         out["verts_local"] = poser(out["hand_pose"], out["betas"], out["is_left"])
+        out["rest_wrist"] = poser.rest_wrist(out["betas"], out["is_left"])
     if SCALE in out:
         # int8 tokens travel as they are stored (half the bytes of float16) and are dequantised here,
         # on the device, by hope_data.features.dequantize's rule: q * scale per token.

@@ -70,6 +70,11 @@ DEMO_SHUFFLE_BLOCKS = 100_000
 # seeds: vertex F1 0.375 and 0.386 against 0.358 and 0.349 without; MAE over all vertices 12 % and
 # 11 % under all-zero against 5 %, docs/training.md)
 SOURCE_EMBEDDING = True
+# model.motion_input (a named deviation from eq. 1): each vertex token also gets its camera-frame
+# velocity. The hand stands still on the object while it presses and moves while it approaches, but
+# from metre-scale translations alone the model predicted contact in nearly every frame of a track
+# that touches at all (ARCTIC: 17716 false positives in frames without contact, docs/training.md)
+MOTION_INPUT = True
 
 
 def _device() -> str:
@@ -303,7 +308,7 @@ def train_model(root: Path, stores: list[str], size: DemoSize, mano_dir: Path, *
     raw = yaml.safe_load((Path(__file__).resolve().parent.parent / "configs" / "cpu_small.yaml").read_text()) \
         if (Path(__file__).resolve().parent.parent / "configs" / "cpu_small.yaml").is_file() else {}
     raw.setdefault("model", {}).update(dim=size.dim, use_rgb=use_rgb, use_pose=use_pose, pressure_gate_shift=math.log(CONTACT_POS_WEIGHT),
-                                       source_embedding=SOURCE_EMBEDDING)
+                                       source_embedding=SOURCE_EMBEDDING, motion_input=MOTION_INPUT and use_pose)
     raw.setdefault("data", {}).update(stores=[], mixture=str(mixture), mano_dir=str(mano_dir), clip_len=size.clip_len,
                                       stride=size.stride, num_workers=0, shuffle_blocks=DEMO_SHUFFLE_BLOCKS)
     if use_rgb:
@@ -478,9 +483,10 @@ def track_predictions(model, cfg, store, track_index: int, mano_dir) -> dict:
         images = decode_frames(frames["images"], where=f"{store.path} track {track_index}")
     est = SimpleNamespace(hand_pose=frames["mano_hand_pose"], betas=frames["mano_betas"],
                           global_orient=frames["mano_global_orient"], transl=frames["mano_transl"], side=info.side,
-                          num_frames=info.length)
+                          num_frames=info.length, valid=frames["mano_valid"])
     tokens = source_token_ids(cfg.model, [str(store.attrs.get("source"))], str(store.path))
-    prob, pressure = run_model(model, cfg, est, HandPoser(mano_dir), backbone, images, tokens=tokens)
+    time_s = (frames["timestamp_ns"] - frames["timestamp_ns"][0]) / 1e9
+    prob, pressure = run_model(model, cfg, est, HandPoser(mano_dir), backbone, images, tokens=tokens, time_s=time_s)
     return {"frames": frames, "prob": prob, "pressure": pressure, "info": info}
 
 
@@ -697,6 +703,11 @@ def write_report(root: Path, *, size_name: str, size: DemoSize, timer: Timer, re
                  "rules on the same kind of input (OpenTouch's smoothed glove taxels, PVDB's pad pressure, DexYCB's "
                  "and ARCTIC's 10 mm distance). hope-eval scores each store with its own source's vector and the "
                  "video below is predicted with `--source pvdb`.", ""] if SOURCE_EMBEDDING else []),
+              *(["`model.motion_input=true` (a deviation from eq. 1, named in the config): each vertex token also "
+                 "gets the vertex's camera-frame velocity to the previous and the next frame (m/s, from the frames' "
+                 "timestamps), because a hand pressing stands still and a hand approaching moves, which the "
+                 "per-frame inputs of eq. 1 leave to temporal attention over metre-scale translations.", ""]
+                if MOTION_INPUT else []),
               "### Force head", "",
               f"`train.force_gradient={FORCE_GRADIENT}` (an option named in the config, docs/training.md): the loss "
               "value is the paper's (BCE + L1 on sigmoid(c) x force, per-frame normalisation), but the force head's "
@@ -737,8 +748,9 @@ def write_report(root: Path, *, size_name: str, size: DemoSize, timer: Timer, re
         L += ["## Which input contributes (Table 4 in miniature)", "",
               f"The same data, {size.steps} steps and seed, scored on the pooled held-out split. MANO only: "
               "`model.use_rgb=false`; image only: `model.use_pose=false` (the flat template instead of the posed "
-              "vertices; global orientation and translation kept, as in the paper's image-only row); MANO + image: "
-              "the demo's model.", "", "| input | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+              "vertices; global orientation and translation kept, as in the paper's image-only row; without "
+              "`model.motion_input`, which needs the pose); MANO + image: the demo's model.", "",
+              "| input | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
         for row in ablation:
             L.append(f"| {row['input']} | " + " | ".join(_f(row.get(c)) for c in cols) + " |")
         L.append("")
@@ -832,7 +844,7 @@ def run_demo(out: str | Path, size_name: str = "full", seed: int = 0, ablation: 
         summary = make_summary(evaluation, peak or {}, prediction, time.perf_counter() - t_start, size_name)
         summary.update(backbone=STANDIN_ID if size.use_rgb else None, device=_device(),
                        force_gradient=FORCE_GRADIENT, contact_pos_weight=CONTACT_POS_WEIGHT,
-                       source_embedding=SOURCE_EMBEDDING)
+                       source_embedding=SOURCE_EMBEDDING, motion_input=MOTION_INPUT)
         (root / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     report = write_report(root, size_name=size_name, size=size, timer=timer, results=results, training=training,
                           evaluation=evaluation, pictures=pictures, prediction=prediction, ablation=ablation_rows,

@@ -7,6 +7,9 @@ pressure = sigmoid(c) * f (c shifted by model.pressure_gate_shift when the conta
 class-weighted). force_scale (kPa, set by hope-train from the training labels) puts the head's raw
 output in units of a typical contact pressure.
 
+model.motion_input (not in eq. 1) adds W_m applied to each vertex's camera-frame velocity
+(`vertex_motion`).
+
 Orientation enters as the 6D rotation representation (first two columns of the rotation matrix,
 continuous, unlike axis-angle near pi), computed from the schema's axis-angle.
 """
@@ -39,6 +42,32 @@ def source_token_ids(cfg: ModelConfig, names: list[str], where: str) -> torch.Te
             raise HopeError(f"{where}: source {name!r} has no source embedding in this model "
                             f"(model.sources: {', '.join(known) or 'none'})")
     return torch.tensor([known.index(n) for n in names], dtype=torch.long)
+
+
+MOTION_FEATURES = 8  # velocity to the previous and to the next frame (3 + 3), and whether each exists
+
+
+def vertex_motion(verts_local: torch.Tensor, rest_wrist: torch.Tensor, orient: torch.Tensor, transl: torch.Tensor,
+                  time_s: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """(B,T,778,8): each vertex's camera-frame velocity (m/s) from the previous and to the next frame,
+    and two flags saying whether that neighbour exists (a clip's edge, a frame without a hand input or
+    a non-increasing timestamp has none: its velocity is 0 with flag 0, a mask, not a measurement).
+
+    MANO rotates the finger-posed hand about its rest wrist J0: x = R (v - J0) + J0 + transl.
+    verts_local (B,T,778,3), rest_wrist (B,T,3), orient/transl (B,T,3), time_s (B,T), valid (B,T) bool.
+    """
+    rot = axis_angle_to_matrix(orient)
+    wrist = rest_wrist[:, :, None, :]
+    x = torch.einsum("btij,btvj->btvi", rot, verts_local - wrist) + wrist + transl[:, :, None, :]
+    dt = time_s[:, 1:] - time_s[:, :-1]
+    ok = valid[:, 1:] & valid[:, :-1] & (dt > 0)
+    step = torch.where(ok[..., None, None], (x[:, 1:] - x[:, :-1]) / dt.clamp_min(1e-9)[..., None, None],
+                       torch.zeros((), dtype=x.dtype, device=x.device))
+    pad = torch.zeros_like(step[:, :1])
+    flag = ok.to(x.dtype)[..., None, None].expand(*step.shape[:3], 1)
+    flag_pad = torch.zeros_like(flag[:, :1])
+    return torch.cat([torch.cat([pad, step], 1), torch.cat([step, pad], 1),
+                      torch.cat([flag_pad, flag], 1), torch.cat([flag, flag_pad], 1)], -1)
 
 
 class SelfAttention(nn.Module):
@@ -104,6 +133,9 @@ class VertexFormer(nn.Module):
     """batch: verts_local (B,T,778,3) m, global_orient (B,T,3) axis-angle, transl (B,T,3) m,
     patch_tokens (B,T,P,C) (only when use_rgb). Returns contact_logit, force, pressure (B,T,778).
 
+    motion_input also needs rest_wrist (B,T,3) m, time_s (B,T) s and mano_valid (B,T) (see
+    `vertex_motion`).
+
     use_pose=False replaces the posed vertices by the fixed `canonical_vertices` buffer (the
     flat, zero-shape template; set it with `set_canonical_vertices`) and keeps phi and tau, which
     are the global transform, not the hand pose.
@@ -122,6 +154,8 @@ class VertexFormer(nn.Module):
             if not cfg.sources:
                 raise ValueError("model.source_embedding needs model.sources (set by hope-train)")
             self.source_embed = nn.Parameter(torch.zeros(len(cfg.sources), d))
+        if cfg.motion_input:
+            self.motion_proj = nn.Linear(MOTION_FEATURES, d)  # W_m (not in eq. 1)
         if cfg.use_temporal:
             self.time_embed = nn.Parameter(torch.randn(cfg.max_frames, d) * 0.02)
         if cfg.use_rgb:
@@ -148,6 +182,14 @@ class VertexFormer(nn.Module):
             if "source_token" not in batch:
                 raise HopeError("model.source_embedding: the batch names no source (source_token)")
             z = z + self.source_embed[batch["source_token"]][:, None, None, :]
+        if self.cfg.motion_input:
+            missing = [k for k in ("rest_wrist", "time_s", "mano_valid") if k not in batch]
+            if missing:
+                raise HopeError(f"model.motion_input: the batch lacks {', '.join(missing)} (prepare_batch poses the "
+                                "hand and adds the wrist; the clip's timestamps give time_s)")
+            motion = vertex_motion(verts, batch["rest_wrist"], orient, transl, batch["time_s"], batch["mano_valid"])
+            scale = motion.new_tensor([self.cfg.motion_scale] * 6 + [1.0, 1.0])
+            z = z + self.motion_proj(motion * scale)
         if self.cfg.use_temporal:
             if t > self.cfg.max_frames:
                 raise ValueError(f"clip of {t} frames exceeds model.max_frames={self.cfg.max_frames}")
@@ -185,4 +227,6 @@ def training_flops_per_clip(cfg: ModelConfig, frames: int, patches: int = 196) -
     total = cfg.layers * per_block + 2 * t * v * 3 * d + 2 * t * v * d * 2
     if cfg.use_rgb:
         total += 2 * t * p * cfg.patch_dim * d
+    if cfg.motion_input:
+        total += 2 * t * v * MOTION_FEATURES * d
     return float(total)

@@ -111,8 +111,11 @@ def clip_windows(num_frames: int, clip_len: int) -> list[tuple[int, int, int]]:
 
 @torch.no_grad()
 def run_model(model, cfg, est, poser, backbone, images: np.ndarray | None, *, batch_size: int = 4,
-              device="cpu", tokens=None) -> tuple[np.ndarray, np.ndarray]:
-    """(contact_prob (F, 778), pressure (F, 778)) for every frame."""
+              device="cpu", tokens=None, time_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(contact_prob (F, 778), pressure (F, 778)) for every frame.
+
+    `time_s` (F,): each frame's time, needed by a model with model.motion_input; `est.valid` says
+    which frames have a hand estimate."""
     from hope_model.data import length_grouped_batches, prepare_batch
 
     n = est.num_frames
@@ -126,6 +129,9 @@ def run_model(model, cfg, est, poser, backbone, images: np.ndarray | None, *, ba
         batch = {name: torch.stack([as_t(getattr(est, name)[r]) for r in rows])
                  for name in ("hand_pose", "betas", "global_orient", "transl")}
         batch["is_left"] = torch.full((len(rows),), est.side == "left")
+        batch["mano_valid"] = torch.stack([torch.as_tensor(np.asarray(est.valid, bool)[r]) for r in rows])
+        if time_s is not None:
+            batch["time_s"] = torch.stack([as_t(np.asarray(time_s, np.float64)[r] - time_s[r[0]]) for r in rows])
         if cfg.model.use_rgb:
             batch["images"] = torch.stack([torch.from_numpy(np.ascontiguousarray(images[r])) for r in rows])
         out = model(prepare_batch(batch, poser=poser, backbone=backbone, device=device, use_pose=cfg.model.use_pose,
@@ -204,8 +210,9 @@ def predict_video(video_path, estimates_path, estimates_format: str, checkpoint,
     est, K, k_note = camera_for(est, video, intrinsics, mano_dir)
     poser = HandPoser(mano_dir, device=device)
 
+    t = np.arange(video.num_frames) / video.fps
     prob, pressure = run_model(model, cfg, est, poser, backbone, images, batch_size=batch_size, device=device,
-                               tokens=tokens)
+                               tokens=tokens, time_s=t)
     valid = np.asarray(est.valid, bool)
     prob[~valid], pressure[~valid] = 0.0, 0.0
     contact = prob >= CONTACT_THRESHOLD
@@ -215,7 +222,6 @@ def predict_video(video_path, estimates_path, estimates_format: str, checkpoint,
     faces = faces_for(mano_dir, est.side)
     force = np.where(valid, frame_forces(pressure, verts, faces, unit or "relative"), np.nan)
     force_unit = "N" if unit == "kPa" else "relative"
-    t = np.arange(video.num_frames) / video.fps
 
     out.mkdir(parents=True, exist_ok=True)
     npz = out / "predictions.npz"

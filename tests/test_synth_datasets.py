@@ -116,6 +116,10 @@ def test_each_source_converts_with_the_printed_commands(tmp_path, mano_dir, sour
         per_sequence.setdefault(t.sequence, set()).add(t.split)
     assert all(len(s) == 1 for s in per_sequence.values())  # a sequence lies in one split
     assert dict(Counter(next(iter(s)) for s in per_sequence.values())) == EXPECTED_SPLITS[source]
+    if source != "mow":  # the timestamps run at the world's rate (PVDB's converter is told it: --fps)
+        for t in store.tracks:
+            ts = store.read("timestamp_ns", t.start, t.start + t.length)
+            np.testing.assert_allclose(np.diff(ts), 1e9 / seqs[0].fps, atol=1)
 
     fields = ["mano_global_orient", "mano_hand_pose", "mano_betas", "mano_transl", "mano_valid"]
     seen = np.ones(store.num_frames, bool)

@@ -69,6 +69,7 @@ def plane_track(mano_dir, track_id, side, n, rng, *, unit="kPa", pressure_labell
     f["mano_valid"][:] = True
     f["camera_K"][:] = np.eye(3, dtype=np.float32)
     f["source_frame"] = t.astype(np.int64)
+    f["timestamp_ns"] = np.round(t * 1e9 / 30).astype(np.int64)
     return Track(track_id, split, side, "cam0", track_id, f, [b""] * n), verts
 
 
@@ -309,8 +310,9 @@ def test_shards_stream_the_same_clips_and_train(plane_store, tmp_path):
         d = direct[i]
         s = by_first_pose[d["hand_pose"][0].tobytes()]
         assert bool(s["is_left"]) == bool(d["is_left"])
-        for key in ("pressure", "contact_valid", "hand_pose", "betas"):
+        for key in ("pressure", "contact_valid", "hand_pose", "betas", "time_s"):
             np.testing.assert_array_equal(s[key], d[key])
+        np.testing.assert_allclose(d["time_s"], np.arange(10) / 30, atol=1e-6)  # model.motion_input's clock
     assert StreamClips(copy, split="train", use_rgb=False).info.pressure_unit == "kPa"
     cfg = tiny_config(copy, tmp_path / "run", max_steps=2)
     cfg.data.stores[0].format = "wds"
@@ -639,3 +641,106 @@ def test_streamed_training_resumes_mid_epoch_with_the_same_next_losses(plane_sto
         assert r["loss"] == pytest.approx(losses[r["step"]], rel=1e-6, abs=1e-7)
     epochs = [r["epoch"] for r in full["history"]]
     assert epochs == [0, 0, 1, 1, 2]
+
+
+def test_vertex_motion_is_the_posed_meshes_velocity(mano):
+    """model.motion_input's velocities equal finite differences of the full MANO mesh (global
+    rotation about the rest wrist, translation), for either side and uneven frame times; a frame
+    without a hand and a repeated timestamp give no velocity (flag 0), never a made-up one."""
+    from hope_model.model import vertex_motion
+
+    rng = np.random.default_rng(5)
+    n = 6
+    time_s = np.array([0.0, 1 / 30, 2 / 30, 2 / 30, 0.2, 0.25])  # frames 2-3 share a timestamp
+    valid = np.array([True, True, True, True, False, True])
+    for side in ("right", "left"):
+        pose = rng.normal(0, 0.3, (n, 45)).astype(np.float32)
+        betas = np.repeat(rng.normal(0, 0.5, (1, 10)), n, 0).astype(np.float32)
+        orient = rng.normal(0, 1.0, (n, 3)).astype(np.float32)
+        transl = rng.normal(0, 0.1, (n, 3)).astype(np.float32)
+        with torch.no_grad():
+            world = get_layer(mano, side)(*(torch.from_numpy(a) for a in (orient, pose, betas, transl))).vertices.double()
+        poser = HandPoser(mano)
+        as_t = lambda a: torch.as_tensor(a)[None]  # noqa: E731
+        is_left = torch.tensor([side == "left"])
+        local = poser(as_t(pose), as_t(betas), is_left)
+        motion = vertex_motion(local, poser.rest_wrist(as_t(betas), is_left), as_t(orient), as_t(transl),
+                               as_t(time_s).float(), as_t(valid))[0].double()
+        expected = (world[1:] - world[:-1]) / torch.as_tensor(np.diff(time_s)).clamp_min(1e-9)[:, None, None]
+        has = torch.tensor([True, True, False, False, False])  # 0-1, 1-2 measured; 2-3 same time; 3-4, 4-5 no hand
+        torch.testing.assert_close(motion[1:, :, 0:3][has], expected[has], atol=2e-4, rtol=1e-4)  # m/s
+        torch.testing.assert_close(motion[:-1, :, 3:6][has], expected[has], atol=2e-4, rtol=1e-4)
+        assert motion[:, 0, 6].tolist() == [0, 1, 1, 0, 0, 0] and motion[:, 0, 7].tolist() == [1, 1, 0, 0, 0, 0]
+        assert motion[..., :6][motion[..., 6:].sum(-1) == 0].abs().max() == 0
+
+
+def _held_or_moving_track(mano_dir, track_id, split, rng, n=48):
+    """A fixed hand shape that alternates between standing still and moving at 0.15 m/s (30 fps) at
+    random places; contact on every vertex exactly in the frames where it stands still."""
+    track, _ = plane_track(mano_dir, track_id, "right", n, rng, split=split)
+    f = track.frames
+    f["mano_hand_pose"][:] = f["mano_hand_pose"][:1]
+    f["mano_global_orient"][:] = f["mano_global_orient"][:1]
+    still = (np.arange(n) // 8) % 2 == 0
+    step = np.where(still[:, None], 0.0, rng.normal(0, 1, (n, 3)))
+    step = 0.15 / 30 * step / np.maximum(np.linalg.norm(step, axis=1, keepdims=True), 1e-9)
+    f["mano_transl"][:] = rng.uniform(-0.1, 0.1, 3) + np.array([0, 0, 0.5]) + np.cumsum(step, 0)
+    held = still  # the hand has not moved since the previous frame
+    f["contact"][:], f["contact"][held] = False, True
+    f["pressure"][:], f["pressure_valid"][:] = 0.0, False  # contact only (as DexYCB and ARCTIC): the BCE alone
+    return track
+
+
+def test_motion_input_learns_when_the_hand_presses(mano, tmp_path):
+    """Contact when the hand stands still, none while it moves, same hand shape throughout: with
+    model.motion_input a held-out track (other places, other directions) is scored almost
+    perfectly; from the per-frame inputs of eq. 1 alone, with the same training, no better than
+    saying contact everywhere. The
+    video path (hope-predict's windows, times from the frame rate) gives the evaluation's output."""
+    from types import SimpleNamespace
+
+    from hope_model.predict import run_model
+
+    rng = np.random.default_rng(11)
+    tracks = [_held_or_moving_track(mano, f"t{i}", "train", rng) for i in range(3)]
+    store = write_store(tmp_path / "timing", tracks + [_held_or_moving_track(mano, "held_out", "test", rng)],
+                        source="timing")
+
+    def run(motion: bool, out: str):
+        cfg = tiny_config(store, tmp_path / out, max_steps=80, lr=1e-2)
+        cfg.data.clip_len, cfg.data.stride = 8, 2
+        cfg.model.motion_input = motion
+        checkpoint = train(cfg)["checkpoint"]
+        scores = evaluate_checkpoint(checkpoint, [store], split="test", mano_dir=mano, baselines=False)
+        return checkpoint, scores["stores"][0]["results"]["vertexformer"]["vertex_f1"]
+
+    checkpoint, f1 = run(True, "motion")
+    assert f1 > 0.9
+    _, f1_paper = run(False, "paper")
+    held = (np.arange(48) // 8) % 2 == 0
+    always = 2 * held.mean() / (1 + held.mean())  # the F1 of "contact on every vertex of every frame"
+    assert f1_paper < always + 0.05
+
+    model, cfg = model_from_checkpoint(load_checkpoint(checkpoint))
+    clips = StoreClips(str(store), clip_len=8, split="test", use_rgb=False, cover_all=True)
+    batch = prepare_batch(torch.utils.data.default_collate([clips[i] for i in range(len(clips))]), poser=HandPoser(mano))
+    with torch.no_grad():
+        prob = torch.sigmoid(model(batch)["contact_logit"]).numpy()
+    expected = np.concatenate([p[first:] for p, (_, _, _, first) in zip(prob, clips.windows)])
+    held = clips.store.track_frames(clips.tracks[0].index)
+    est = SimpleNamespace(hand_pose=held["mano_hand_pose"], betas=held["mano_betas"], global_orient=held["mano_global_orient"],
+                          transl=held["mano_transl"], side="right", num_frames=len(held["mano_valid"]), valid=held["mano_valid"])
+    got, _ = run_model(model, cfg, est, HandPoser(mano), None, None, time_s=np.arange(est.num_frames) / 30.0)
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+
+
+def test_motion_input_needs_the_pose_and_the_frame_times():
+    from hope_model.model import VertexFormer
+
+    with pytest.raises(HopeError, match="model.motion_input needs model.use_pose"):
+        config_from_dict({"model": {"motion_input": True, "use_pose": False}})
+    model = VertexFormer(ModelConfig(dim=16, layers=1, heads=2, use_rgb=False, motion_input=True))
+    batch = {"verts_local": torch.zeros(1, 2, 778, 3), "global_orient": torch.zeros(1, 2, 3), "transl": torch.zeros(1, 2, 3),
+             "rest_wrist": torch.zeros(1, 2, 3), "mano_valid": torch.ones(1, 2, dtype=torch.bool)}
+    with pytest.raises(HopeError, match="the batch lacks time_s"):
+        model(batch)

@@ -165,6 +165,11 @@ def _pvdb(raw, seqs, splits, mano_dir, flags):
                                     writer.camera_intrinsics_out(cam), writer.IMAGE_SIZE))
         records += recs
     args = ["pvdb", raw, "STORE", "--mano-dir", mano_dir]
+    # the converter cannot read the rate from the files (their timesteps have no unit): it is told
+    rates = sorted({float(s.fps) for s in seqs})
+    if len(rates) != 1:
+        raise HopeError(f"{raw}: PVDB's converter takes one frame rate (--fps); the sequences have {rates}")
+    args += ["--fps", f"{rates[0]:g}"]
     return SynthDataset("pvdb", raw, mano_dir, counts, args, records=records), videos
 
 
