@@ -695,16 +695,16 @@ def test_motion_input_learns_when_the_hand_presses(mano, tmp_path):
     """Contact when the hand stands still, none while it moves, same hand shape throughout: with
     model.motion_input a held-out track (other places, other directions) is scored almost
     perfectly; from the per-frame inputs of eq. 1 alone, with the same training, no better than
-    saying contact everywhere. The
-    video path (hope-predict's windows, times from the frame rate) gives the evaluation's output."""
+    saying contact everywhere. The video path (hope-predict's windows, times from the frame rate)
+    gives the evaluation's output."""
     from types import SimpleNamespace
 
     from hope_model.predict import run_model
 
     rng = np.random.default_rng(11)
     tracks = [_held_or_moving_track(mano, f"t{i}", "train", rng) for i in range(3)]
-    store = write_store(tmp_path / "timing", tracks + [_held_or_moving_track(mano, "held_out", "test", rng)],
-                        source="timing")
+    held_out = _held_or_moving_track(mano, "held_out", "test", rng)
+    store = write_store(tmp_path / "timing", tracks + [held_out], source="timing")
 
     def run(motion: bool, out: str):
         cfg = tiny_config(store, tmp_path / out, max_steps=80, lr=1e-2)
@@ -717,8 +717,8 @@ def test_motion_input_learns_when_the_hand_presses(mano, tmp_path):
     checkpoint, f1 = run(True, "motion")
     assert f1 > 0.9
     _, f1_paper = run(False, "paper")
-    held = (np.arange(48) // 8) % 2 == 0
-    always = 2 * held.mean() / (1 + held.mean())  # the F1 of "contact on every vertex of every frame"
+    rate = held_out.frames["contact"].mean()  # every vertex of a held frame is in contact
+    always = 2 * rate / (1 + rate)  # the F1 of "contact on every vertex of every frame"
     assert f1_paper < always + 0.05
 
     model, cfg = model_from_checkpoint(load_checkpoint(checkpoint))
