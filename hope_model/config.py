@@ -51,6 +51,12 @@ class ModelConfig:
     # translations hardly resolves the millimetres per frame that tell a hold from an approach.
     motion_input: bool = False
     motion_scale: float = 10.0  # s/m: 0.1 m/s enters as 1
+    # A learned bias per (source, vertex) added to the contact logit (a deviation from eq. 1's one
+    # head bias), which hope-train starts at the training labels' contact log-odds of each vertex
+    # (shrunk towards the source's rate by one track's worth of frames; `contact_prior_logits`):
+    # the model starts as the per-vertex prior and learns what the inputs change about it. One row
+    # for all sources without model.source_embedding.
+    contact_prior: bool = False
 
 
 @dataclass

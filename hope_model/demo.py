@@ -75,6 +75,12 @@ SOURCE_EMBEDDING = True
 # from metre-scale translations alone the model predicted contact in nearly every frame of a track
 # that touches at all (ARCTIC: 17716 false positives in frames without contact, docs/training.md)
 MOTION_INPUT = True
+# model.contact_prior (a named deviation from eq. 1): a learned (source, vertex) bias on the contact
+# logit, started at the training labels' per-vertex log-odds. Which vertices a source's contact covers
+# varies little (that per-vertex rate alone, told how many vertices touch, ranks DexYCB's 51 % right),
+# but 400 steps from a zero bias left the model below it (33 %); with it, vertex F1 0.502 and 0.505
+# (two seeds) against 0.443 and 0.422 (docs/training.md)
+CONTACT_PRIOR = True
 
 
 def _device() -> str:
@@ -308,7 +314,8 @@ def train_model(root: Path, stores: list[str], size: DemoSize, mano_dir: Path, *
     raw = yaml.safe_load((Path(__file__).resolve().parent.parent / "configs" / "cpu_small.yaml").read_text()) \
         if (Path(__file__).resolve().parent.parent / "configs" / "cpu_small.yaml").is_file() else {}
     raw.setdefault("model", {}).update(dim=size.dim, use_rgb=use_rgb, use_pose=use_pose, pressure_gate_shift=math.log(CONTACT_POS_WEIGHT),
-                                       source_embedding=SOURCE_EMBEDDING, motion_input=MOTION_INPUT and use_pose)
+                                       source_embedding=SOURCE_EMBEDDING, motion_input=MOTION_INPUT and use_pose,
+                                       contact_prior=CONTACT_PRIOR)
     raw.setdefault("data", {}).update(stores=[], mixture=str(mixture), mano_dir=str(mano_dir), clip_len=size.clip_len,
                                       stride=size.stride, num_workers=0, shuffle_blocks=DEMO_SHUFFLE_BLOCKS)
     if use_rgb:
@@ -708,6 +715,11 @@ def write_report(root: Path, *, size_name: str, size: DemoSize, timer: Timer, re
                  "timestamps), because a hand pressing stands still and a hand approaching moves, which the "
                  "per-frame inputs of eq. 1 leave to temporal attention over metre-scale translations.", ""]
                 if MOTION_INPUT else []),
+              *(["`model.contact_prior=true` (a deviation from eq. 1, named in the config): a learned bias per "
+                 "source and vertex on the contact logit, which hope-train starts at the training labels' contact "
+                 "log-odds of each vertex (plus ln of the contact weight), so the model starts as the per-vertex "
+                 "prior and learns what the hand and the image change about it.", ""]
+                if CONTACT_PRIOR else []),
               "### Force head", "",
               f"`train.force_gradient={FORCE_GRADIENT}` (an option named in the config, docs/training.md): the loss "
               "value is the paper's (BCE + L1 on sigmoid(c) x force, per-frame normalisation), but the force head's "
@@ -749,7 +761,8 @@ def write_report(root: Path, *, size_name: str, size: DemoSize, timer: Timer, re
               f"The same data, {size.steps} steps and seed, scored on the pooled held-out split. MANO only: "
               "`model.use_rgb=false`; image only: `model.use_pose=false` (the flat template instead of the posed "
               "vertices; global orientation and translation kept, as in the paper's image-only row; without "
-              "`model.motion_input`, which needs the pose); MANO + image: the demo's model.", "",
+              "`model.motion_input`, which needs the pose); MANO + image: the demo's model. All three have "
+              "`model.contact_prior`, which is not an input.", "",
               "| input | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
         for row in ablation:
             L.append(f"| {row['input']} | " + " | ".join(_f(row.get(c)) for c in cols) + " |")
@@ -844,7 +857,8 @@ def run_demo(out: str | Path, size_name: str = "full", seed: int = 0, ablation: 
         summary = make_summary(evaluation, peak or {}, prediction, time.perf_counter() - t_start, size_name)
         summary.update(backbone=STANDIN_ID if size.use_rgb else None, device=_device(),
                        force_gradient=FORCE_GRADIENT, contact_pos_weight=CONTACT_POS_WEIGHT,
-                       source_embedding=SOURCE_EMBEDDING, motion_input=MOTION_INPUT)
+                       source_embedding=SOURCE_EMBEDDING, motion_input=MOTION_INPUT,
+                       contact_prior=CONTACT_PRIOR)
         (root / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     report = write_report(root, size_name=size_name, size=size, timer=timer, results=results, training=training,
                           evaluation=evaluation, pictures=pictures, prediction=prediction, ablation=ablation_rows,

@@ -8,7 +8,8 @@ class-weighted). force_scale (kPa, set by hope-train from the training labels) p
 output in units of a typical contact pressure.
 
 model.motion_input (not in eq. 1) adds W_m applied to each vertex's camera-frame velocity
-(`vertex_motion`).
+(`vertex_motion`). model.contact_prior (not in eq. 1) adds a learned (source, vertex) bias to the
+contact logit, which hope-train starts at the training labels' per-vertex log-odds.
 
 Orientation enters as the 6D rotation representation (first two columns of the rotation matrix,
 continuous, unlike axis-angle near pi), computed from the schema's axis-angle.
@@ -164,6 +165,8 @@ class VertexFormer(nn.Module):
         self.blocks = nn.ModuleList(Block(cfg, self_attention, cross_attention) for _ in range(cfg.layers))
         self.norm_out = nn.LayerNorm(d)
         self.contact_head = nn.Linear(d, 1)
+        if cfg.contact_prior:  # one row per source (model.sources), or one for all
+            self.contact_prior = nn.Parameter(torch.zeros(len(cfg.sources) if cfg.source_embedding else 1, NUM_VERTICES))
         self.force_head = nn.Linear(d, 1)
 
     def set_canonical_vertices(self, verts: torch.Tensor) -> None:
@@ -208,6 +211,9 @@ class VertexFormer(nn.Module):
             x = block(x, memory)
         x = self.norm_out(x)
         contact_logit = self.contact_head(x).squeeze(-1).float()
+        if self.cfg.contact_prior:
+            rows = batch["source_token"] if self.cfg.source_embedding else torch.zeros(b, dtype=torch.long, device=x.device)
+            contact_logit = contact_logit + self.contact_prior[rows][:, None, :].float()
         force = F.softplus(self.force_head(x).squeeze(-1).float()) * (self.cfg.force_scale or 1.0)
         gate = torch.sigmoid(contact_logit - self.cfg.pressure_gate_shift)
         return {"contact_logit": contact_logit, "force": force, "gate": gate, "pressure": gate * force}

@@ -265,6 +265,42 @@ def label_statistics(sources, max_clips: int = 32) -> list[dict]:
     return stats
 
 
+def contact_prior_logits(sources, rows: list[int], n_rows: int, pos_weight: float = 1.0,
+                         max_clips: int = 1024) -> torch.Tensor:
+    """model.contact_prior's start, (n_rows, 778): per row (model.sources; several stores may share
+    one), each vertex's contact log-odds over the training frames of its stores, plus ln(pos_weight)
+    (where the class-weighted BCE is least). A store counts every frame of its tracks; a stream (or
+    another dataset) its first `max_clips` clips, each counted as a track.
+
+    The rate of vertex v is (hits_v + m * r) / (n_v + m): its labelled frames n_v, and one track's
+    worth of frames m (the mean track length) at the row's overall contact rate r, because a
+    track's frames are not independent draws. A vertex the row never labels (PVDB's back of the
+    hand) is never reported in contact: n_v is then every frame with a hand input, as for a labelled
+    vertex that never touches, so neither starts above the other."""
+    shape = (n_rows, NUM_VERTICES)
+    hits, labelled = np.zeros(shape), np.zeros(shape)
+    frames, tracks = np.zeros((n_rows, 1)), np.zeros((n_rows, 1))
+    for source, row in zip(sources, rows):
+        if hasattr(source, "contact_counts"):
+            counts = source.contact_counts()
+            hits[row] += counts["hits"]
+            labelled[row] += counts["labelled"]
+            frames[row] += counts["frames"]
+            tracks[row] += counts["tracks"]
+            continue
+        for clip in itertools.islice(iter(source), max_clips):
+            valid = np.asarray(clip["contact_valid"], bool).reshape(-1, NUM_VERTICES)
+            hits[row] += (np.asarray(clip["contact"], bool).reshape(-1, NUM_VERTICES) & valid).sum(0)
+            labelled[row] += valid.sum(0)
+            frames[row] += np.asarray(clip["mano_valid"], bool).sum()
+            tracks[row] += 1
+    overall = (hits.sum(1, keepdims=True) + 0.5) / (labelled.sum(1, keepdims=True) + 1.0)
+    m = np.maximum(frames / np.maximum(tracks, 1), 1.0)
+    n = np.where(labelled > 0, labelled, frames)
+    rate = (hits + m * overall) / (n + m)
+    return torch.as_tensor(np.log(pos_weight * rate / (1.0 - rate)), dtype=torch.float32)
+
+
 def initial_scales(plan: UnitPlan, stats: list[dict]) -> tuple[float, dict[int, float]]:
     """(force_scale in the model's unit, learned group -> initial model units per label unit).
 
@@ -576,6 +612,11 @@ def train(cfg: Config, *, datasets: list | None = None, resume: str | Path | Non
     for name, dataset in val_sets:  # a validation store of a source the model has no vector for: refused now
         source_token_ids(cfg.model, [dataset.info.name], f"data.val_stores ({name})")
     model = VertexFormer(cfg.model)
+    if cfg.model.contact_prior and ckpt is None:  # a resumed run has its learned prior in the checkpoint
+        rows = tokens.tolist() if tokens is not None else [0] * len(sources)
+        with torch.no_grad():
+            model.contact_prior.copy_(contact_prior_logits(sources, rows, model.contact_prior.shape[0],
+                                                           cfg.train.contact_pos_weight))
     if poser is not None:
         model.set_canonical_vertices(poser.canonical_vertices())
     model.to(device)

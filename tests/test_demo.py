@@ -4,11 +4,11 @@ beats the trivial baselines on the held-out split (the same data and training as
 the same numbers).
 
 What this run asserts of issue 18's targets: the model beats both baselines on vertex F1 and on
-pressure MAE, and its MAE on contact vertices is below the all-zero baseline's. The targets
-themselves (vertex F1 >= 0.6, contact MAE <= 0.5 x the all-zero baseline's, held-out peak force
-within +-50 %) are measured, not asserted: `demo_out/summary.json` and the report's "Targets"
-table say which hold (the peak force of `make demo` comes from hope-predict on the held-out video;
-here from the same held-out track read from the store)."""
+pressure MAE, its vertex F1 is above 0.46, and its MAE on contact vertices is below the all-zero
+baseline's. The targets themselves (vertex F1 >= 0.6, contact MAE <= 0.5 x the all-zero
+baseline's, held-out peak force within +-50 %) are measured, not asserted: `demo_out/summary.json`
+and the report's "Targets" table say which hold (the peak force of `make demo` comes from
+hope-predict on the held-out video; here from the same held-out track read from the store)."""
 from __future__ import annotations
 
 import json
@@ -61,6 +61,7 @@ def test_the_model_reads_the_stand_in_image_tokens(demo_run):
     model, cfg = model_from_checkpoint(load_checkpoint(result["training"]["checkpoint"]))
     assert cfg.model.use_rgb and cfg.data.backbone_id == "standin-patchstats" and cfg.model.patch_dim == 128
     assert cfg.train.force_gradient == demo.FORCE_GRADIENT and cfg.train.lr_schedule == "cosine"
+    assert cfg.model.contact_prior == demo.CONTACT_PRIOR and model.contact_prior.shape == (4, 778)
 
 
 def test_held_out_peak_force_is_the_labelled_load_on_the_posed_mesh(demo_run):
@@ -91,6 +92,8 @@ def test_model_beats_the_trivial_baselines_on_vertex_f1(demo_run):
     _, result = demo_run
     checks = [c for c in demo.baseline_checks(result["evaluation"]["pooled"]) if c["metric"] == "vertex_f1"]
     assert len(checks) == 2 and all(c["ok"] for c in checks), checks
+    # a floor under the measured F1 (about 0.5 with model.contact_prior, 0.44 without), not the 0.6 target
+    assert result["evaluation"]["pooled"]["vertexformer"]["vertex_f1"] > 0.46
 
 
 def test_model_beats_the_all_zero_baseline_on_pressure_mae(demo_run):

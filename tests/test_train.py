@@ -744,3 +744,62 @@ def test_motion_input_needs_the_pose_and_the_frame_times():
              "rest_wrist": torch.zeros(1, 2, 3), "mano_valid": torch.ones(1, 2, dtype=torch.bool)}
     with pytest.raises(HopeError, match="the batch lacks time_s"):
         model(batch)
+
+
+def test_contact_prior_starts_at_each_sources_training_contact_rates(mano, tmp_path):
+    """model.contact_prior starts, per source, at each vertex's contact log-odds over the training
+    frames (plus ln of the BCE's contact weight), counted here from the written arrays: a frame
+    without a hand and the test split do not count, and a vertex the source never labels starts
+    where a labelled vertex that never touches does, not higher."""
+    from hope_model.model import source_token_ids
+
+    def labelled(track_id, split, contact_rows, rng):
+        track, _ = plane_track(mano, track_id, "right", 23, rng, split=split)
+        f = track.frames
+        f["contact"][:] = False
+        f["contact"][contact_rows] = True
+        f["contact_valid"][:, 700:] = False  # vertices 700-777 never labelled
+        f["contact"][:, 700:] = False
+        f["pressure"][:] = np.where(f["contact"], 10.0, 0.0)
+        f["pressure_valid"][:] = f["contact_valid"]
+        return track
+
+    rng = np.random.default_rng(4)
+    tapping = labelled("a0", "train", (slice(0, None, 4), slice(0, 10)), rng)  # frames 0, 4, ..., 20 on vertices 0-9
+    tapping.frames["contact"][5, 30] = True  # frame 5 has no hand: its label must not count
+    tapping.frames["pressure"][5, 30] = 10.0
+    tapping.frames["mano_valid"][5] = False
+    for name in ("mano_hand_pose", "mano_global_orient", "mano_transl", "mano_betas"):
+        tapping.frames[name][5] = 0
+    everywhere = labelled("a1", "test", (slice(None), slice(0, 700)), rng)  # the test split: not counted
+    quiet = labelled("b0", "train", (slice(0, 0), slice(None)), rng)
+    a = write_store(tmp_path / "a", [tapping, everywhere], source="tapping")
+    b = write_store(tmp_path / "b", [quiet], source="quiet")
+    cfg = tiny_config(a, tmp_path / "run", max_steps=1, lr=1e-9, contact_pos_weight=5.0)
+    cfg.data.clip_len = cfg.data.stride = 2
+    cfg.data.stores.append(StoreSource(path=str(b), weight=1.0, split="train"))
+    cfg.model.source_embedding = cfg.model.contact_prior = True
+    checkpoint = load_checkpoint(train(cfg)["checkpoint"])
+    prior = checkpoint["model"]["contact_prior"].double()
+    rows = source_token_ids(model_from_checkpoint(checkpoint)[1].model, ["tapping", "quiet"], "test").tolist()
+
+    def logit(hits, frames, track_frames, overall):  # one track's worth of frames at the source's rate
+        rate = (hits + track_frames * overall) / (frames + track_frames)
+        return np.log(5.0 * rate / (1 - rate))
+
+    tapping_rate = (6 * 10 + 0.5) / (22 * 700 + 1)  # one track: 22 frames with a hand, 700 labelled vertices
+    quiet_rate = 0.5 / (23 * 700 + 1)
+    expected = np.empty((2, 778))
+    expected[rows[0]] = logit(0, 22, 22, tapping_rate)  # never in contact, labelled or not
+    expected[rows[0], :10] = logit(6, 22, 22, tapping_rate)
+    expected[rows[1]] = logit(0, 23, 23, quiet_rate)
+    torch.testing.assert_close(prior, torch.from_numpy(expected), atol=1e-5, rtol=0)
+    assert torch.sigmoid(prior[:, 10:]).max() < 0.01
+    # each source's row is added to its logits (the source vectors start at zero and have not moved)
+    model, cfg = model_from_checkpoint(checkpoint)
+    clips = StoreClips(str(a), clip_len=2, split="train", use_rgb=False, cover_all=True)
+    batch = torch.utils.data.default_collate([clips[i] for i in range(len(clips))])
+    with torch.no_grad():
+        logits = [model(prepare_batch(batch, poser=HandPoser(mano), source_tokens=source_token_ids(cfg.model, [name], "test")))
+                  ["contact_logit"].double() for name in ("tapping", "quiet")]
+    torch.testing.assert_close(logits[0] - logits[1], (prior[rows[0]] - prior[rows[1]]).expand_as(logits[0]), atol=1e-4, rtol=0)
