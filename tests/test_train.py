@@ -795,6 +795,14 @@ def test_contact_prior_starts_at_each_sources_training_contact_rates(mano, tmp_p
     expected[rows[1]] = logit(0, 23, 23, quiet_rate)
     torch.testing.assert_close(prior, torch.from_numpy(expected), atol=1e-5, rtol=0)
     assert torch.sigmoid(prior[:, 10:]).max() < 0.01
+    # a source without a store behind it (a stream) is counted clip by clip: one whole-track clip
+    # each gives the store's counts
+    from hope_model.data import InMemoryClips
+    from hope_model.train import contact_prior_logits
+
+    whole = [StoreClips(str(p), clip_len=n, split="train", use_rgb=False) for p, n in ((a, 23), (b, 23))]
+    streamed = contact_prior_logits([InMemoryClips([w[0]]) for w in whole], rows, 2, 5.0)
+    torch.testing.assert_close(streamed.double(), torch.from_numpy(expected), atol=1e-5, rtol=0)
     # each source's row is added to its logits (the source vectors start at zero and have not moved)
     model, cfg = model_from_checkpoint(checkpoint)
     clips = StoreClips(str(a), clip_len=2, split="train", use_rgb=False, cover_all=True)
