@@ -151,3 +151,35 @@ def test_dead_full_press_and_drifting_taxels(written):
     assert np.any(second[(slice(None), *cells(press["taxel"]))] > 0)
     low = np.concatenate([c["raw"][(slice(None), *cells(writer.LOW_REST_TAXEL))] for c in info["clips"].values()])
     assert low.max() <= 2901 and np.ptp(low) > 0
+
+
+def test_every_world_sequence_keeps_its_rendered_frames(tmp_path, mano_dir):
+    """A scene file holds one head-camera calibration: release_constraints gives each sequence its
+    scene's field of view, so every clip stores the frames the world rendered (before, clips other than
+    a scene's first were drawn with their own field of view and written as grey frames with dots)."""
+    from hope_data import raster
+    from hope_data.synth.world import make_sequences
+
+    seqs = make_sequences("opentouch", 4, 3, seed=5, mano_dir=mano_dir, width=64, height=48)
+    info = writer.write(tmp_path, seqs, mano_dir=mano_dir, nan_landmark_frames=False)
+    for scene, fov in zip(writer.SCENES, writer.SCENE_FOVS_DEG):
+        with h5py.File(tmp_path / "data" / f"{scene}.hdf5") as f:
+            focal = float(f["calibration/rgb/focal_length"][()])
+            assert focal == pytest.approx(raster.intrinsics(64, 48, fov)[0, 0])
+            for clip in info["scenes"][scene]:
+                seq = next(s for s in seqs if s.sequence_id == info["clips"][f"{scene}::{clip}"]["sequence_id"])
+                stored = [bytes(b) for b in f[f"data/{clip}/rgb_images_jpeg"][()]]
+                rendered = [bytes(b) for b in seq.cameras[0].images]
+                assert len(rendered) == 3 and stored[:3] == rendered  # the first clip has one JPEG too many
+    assert sum(len(v) for v in info["scenes"].values()) == 4
+
+
+def test_rendered_frames_of_another_camera_are_refused(tmp_path, mano_dir):
+    from hope_data.errors import HopeError
+    from hope_data.synth.world import make_sequence
+
+    seqs = [make_sequence("box", "fingertip_press", 3, seed=i, mano_dir=mano_dir, width=64, height=48,
+                          camera_style="ego", camera_fovs=(fov,), sequence_id=f"fov{fov}")
+            for i, fov in enumerate((60.0, 75.0))]
+    with pytest.raises(HopeError, match=r"sequence fov75\.0: field 'camera_K'.*differs from its scene's calibration"):
+        writer.write(tmp_path, seqs, mano_dir=mano_dir, scenes=("fablab_ml_p1",))

@@ -576,8 +576,8 @@ def _label_checked(verts, parts_world, threshold, stiffness):
 def release_constraints(source: str, index: int, width: int = 640, height: int = 480) -> dict:
     """make_sequence options for a source's sequence ``index`` that keep what its release holds fixed,
     as the source's writer assigns them: ARCTIC one allocentric rig per subject and one shape per
-    object, DexYCB one set of intrinsics per camera serial, MOW its renderer's intrinsics for a
-    width x height image."""
+    object, DexYCB one set of intrinsics per camera serial, OpenTouch one head camera per scene file,
+    MOW its renderer's intrinsics for a width x height image."""
     if source == "arctic":
         from hope_data.synth.writers.arctic import object_index, subject_index
 
@@ -586,6 +586,10 @@ def release_constraints(source: str, index: int, width: int = 640, height: int =
         from hope_data.synth.writers.dexycb import CAMERA_FOVS_DEG
 
         return {"camera_fovs": CAMERA_FOVS_DEG}
+    if source == "opentouch":
+        from hope_data.synth.writers.opentouch import SCENE_FOVS_DEG, SCENES
+
+        return {"camera_fovs": (SCENE_FOVS_DEG[index % len(SCENES)],)}
     if source == "mow":
         from converters.mow import mow_intrinsics
 

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hope_data.errors import HopeError
 from hope_data.synth.sequence import SynthCamera, SynthHand, SynthSequence
 
 GRID = 16
@@ -44,6 +45,11 @@ GRASP_ACTION = {"fingertip_press": ("pressing", "Tip Pinch"), "pinch": ("pinchin
                 "wrap": ("grasping", "Medium Wrap"), "palm_press": ("pressing", "Palmar")}
 CSV_COLUMNS = ["clip_id", "action", "grip_type", "object_name", "object_category", "environment", "description",
                "peak_idx", "onset_idx", "post_idx", "ts_start", "ts_end"]
+# A scene file holds one calibration of the head camera (calibration/rgb), so every clip of a scene
+# is recorded with it: world.release_constraints gives sequence i the field of view of scene
+# i % len(SCENES), the writer's round-robin.
+SCENES = ("fablab_ml_p1", "office_ml_p1")
+SCENE_FOVS_DEG = (70.0, 66.0)
 LAYOUT_NAME = "handLayoutNewest_meshid.json"
 SUBDIV_NAME = "mano_right_neutral_subdiv.obj"
 
@@ -199,12 +205,19 @@ def raw_readings(pressure_kpa: np.ndarray, taxel_avg, sub_bary: np.ndarray, sub_
 # ---------------------------------------------------------------------------------------------- images
 
 def _frame_jpegs(seq: SynthSequence, cam, K: np.ndarray, width: int, height: int) -> list[bytes]:
-    """The camera's own JPEGs when they match the scene's calibration (up to the rounding of the
-    int64 principal point), else grey frames with the projected joints drawn as white dots."""
+    """The camera's own JPEGs, which must match the scene's calibration (up to the rounding of the
+    int64 principal point); a sequence made without images (render=False) gets grey frames with the
+    projected joints drawn as white dots. Rendered frames of another camera are an error: written
+    as dots they would silently hide the scene from anything trained on the images."""
     import cv2
 
     n = seq.num_frames
-    if len(cam.images) == n and (cam.width, cam.height) == (width, height) and np.allclose(cam.K, K, atol=1.0):
+    if len(cam.images) == n:
+        if (cam.width, cam.height) != (width, height) or not np.allclose(cam.K, K, atol=1.0):
+            raise HopeError(f"opentouch writer: sequence {seq.sequence_id}: field 'camera_K' "
+                            f"{np.round(cam.K, 2).tolist()} ({cam.width}x{cam.height}) differs from its scene's "
+                            f"calibration/rgb {np.round(K, 2).tolist()} ({width}x{height}); make the sequences "
+                            "with world.release_constraints('opentouch', i) (one head camera per scene)")
         return list(cam.images)
     out = []
     for t in range(n):
@@ -247,7 +260,7 @@ def _axis_rotation(axis: int, angle: float) -> np.ndarray:
 
 
 def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None,
-          scenes: tuple[str, ...] = ("fablab_ml_p1", "office_ml_p1"), jpeg_storage: str = "vlen_uint8",
+          scenes: tuple[str, ...] = SCENES, jpeg_storage: str = "vlen_uint8",
           p_max_kpa: float = 30.0, image_size: tuple[int, int] | None = None, nan_landmark_frames: bool = True,
           stale_landmark_frames: bool = True, mismatched_lengths: bool = True, dead_taxels: int = 2,
           low_rest_taxel: bool = True, unlabelled_clip: bool = True, timestamp_join_row: bool = True,
