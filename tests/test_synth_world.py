@@ -234,6 +234,18 @@ def _palm_tilt_deg(seq, rig) -> float:
     return float(np.degrees(np.arccos(min(1.0, abs(palm @ pad_normal)))))
 
 
+def test_a_palm_press_touches_with_the_palm(mano_dir):
+    """A flat-hand press puts the palm on the pad, not only the thumb tip (before, the thumb's rest curl
+    put its tip below the palm: in 11 of the demo's 12 PVDB palm presses it was all that touched)."""
+    rig = hand_rig(str(mano_dir), "right")
+    for seed in range(6):
+        seq = world.make_sequence("pad", "palm_press", 20, seed, mano_dir, render=False, depth_m=(0.003, 0.005),
+                                  press_direction="scripted")
+        touching = seq.pressure_kpa[int(np.argmax((seq.pressure_kpa > 0).sum(1)))] > 0
+        on_palm, on_thumb = (touching & rig.palm_region).sum(), (touching & rig.distal[0]).sum()
+        assert on_palm >= 5 and on_palm >= 0.2 * touching.sum() and on_thumb < touching.sum(), (seed, on_palm, on_thumb)
+
+
 def test_scripted_palm_press_lies_flat_drawn_one_tilts(mano_dir):
     """press_direction="scripted" presses along the palm normal itself; "drawn" tilts it (same random stream)."""
     rig = hand_rig(str(mano_dir), "right")

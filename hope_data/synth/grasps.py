@@ -137,7 +137,10 @@ def press_grasp(rig, betas, rng, grasp, parts_in_body, q_body, m_body, depth, fi
     scripted = direction == "scripted"
     for _ in range(12):
         if grasp == "palm_press":
-            curls = _random_curls(rng, [0.0, -0.06, -0.06, -0.06, -0.06], [0.2, 0.05, 0.05, 0.05, 0.05])
+            # the thumb lies out beside the flat hand (extended 0.4-0.6 rad): curled 0-0.2 rad, as it
+            # was, its tip sits below the palm, and in 11 of the demo's 12 PVDB palm presses it was the
+            # only part that touched the pad
+            curls = _random_curls(rng, [-0.6, -0.06, -0.06, -0.06, -0.06], [-0.4, 0.05, 0.05, 0.05, 0.05])
             spread = rng.uniform(0.0, 0.8)
             verts = hold_vertices(rig, betas, curls, spread)[0]
             region = rig.palmar  # a flat hand: palm and finger pads meet the surface together
@@ -161,7 +164,10 @@ def press_grasp(rig, betas, rng, grasp, parts_in_body, q_body, m_body, depth, fi
         T = _solve_press(verts, u, target, parts_in_body, q_body, m_body, rng.uniform(-np.pi, np.pi), depth)
         sdf = union_sdf(verts, [(p, T @ Tp) for p, Tp in parts_in_body])
         touching = sdf < 0
-        if touching.any() and region[touching].mean() >= 0.6:
+        pressed = touching.any() and region[touching].mean() >= 0.6
+        if grasp == "palm_press":
+            pressed = pressed and bool((touching & rig.palm_region).any())  # a palm press touches with the palm
+        if pressed:
             # arrive with the pressing fingers a little straighter (lifted off the surface) and let
             # them settle into the press shape as the load comes on: the shape says when it presses
             if grasp == "palm_press":  # the fingers lift; far away the hand is relaxed, slightly curled
