@@ -4,8 +4,8 @@ beats the trivial baselines on the held-out split (the same data and training as
 the same numbers).
 
 What this run asserts of issue 18's targets: the model beats both baselines on vertex F1 and on
-pressure MAE, its vertex F1 is above 0.46, and its MAE on contact vertices is below the all-zero
-baseline's. The targets themselves (vertex F1 >= 0.6, contact MAE <= 0.5 x the all-zero
+pressure MAE, its vertex F1 is above 0.46, and its MAE on contact vertices is below 0.7 x the
+all-zero baseline's. The targets themselves (vertex F1 >= 0.6, contact MAE <= 0.5 x the all-zero
 baseline's, held-out peak force within +-50 %) are measured, not asserted: `demo_out/summary.json`
 and the report's "Targets" table say which hold (the peak force of `make demo` comes from
 hope-predict on the held-out video; here from the same held-out track read from the store)."""
@@ -103,10 +103,12 @@ def test_model_beats_the_all_zero_baseline_on_pressure_mae(demo_run):
 
 
 def test_model_predicts_pressure_where_the_labels_press(demo_run):
-    """On the contact vertices the model's pressure error is below predicting zero there."""
+    """On the contact vertices the model's pressure error is well below predicting zero there: a floor
+    under the measured 0.58 x all-zero's (0.75 before the synthetic palm presses pressed with the
+    palm), not the 0.5 target."""
     _, result = demo_run
     model, zero = result["evaluation"]["pooled"]["vertexformer"], result["evaluation"]["pooled"]["baseline_zero"]
-    assert model["mae_contact"] < 0.95 * zero["mae_contact"], (model["mae_contact"], zero["mae_contact"])
+    assert model["mae_contact"] < 0.7 * zero["mae_contact"], (model["mae_contact"], zero["mae_contact"])
 
 
 def test_zero_baseline_matches_the_stores(demo_run):
