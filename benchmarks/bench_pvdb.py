@@ -22,6 +22,7 @@ def run(quick: bool) -> list[dict]:
     import torch
 
     from converters import pvdb
+    from hope_data import pad as pad_geometry
     from hope_data.mano import get_layer, load_mano_arrays
     from hope_data.geometry import palmar_vertex_mask
     from hope_data.standin import write_standin_mano
@@ -35,7 +36,7 @@ def run(quick: bool) -> list[dict]:
         layer = get_layer(d, "right")
         palmar = np.flatnonzero(palmar_vertex_mask(arrays.v_template, arrays.faces))
         R = cv2.Rodrigues(np.array([2.0, 0.3, -0.2]))[0]
-        cam = pvdb.PadCamera.from_extrinsics(np.diag([1400.0, 1400, 1]), R, np.array([0.0, 0.05, 0.6]))
+        cam = pad_geometry.PadCamera.from_extrinsics(np.diag([1400.0, 1400, 1]), R, np.array([0.0, 0.05, 0.6]))
         kpa = pvdb.pad_maps_padded(rng.uniform(0, 20, (frames, 105, 185)).astype(np.float32))
         go = torch.tensor(rng.normal(0, 0.5, (frames, 3)))
         hp = torch.tensor(rng.normal(0, 0.2, (frames, 45)))
@@ -53,7 +54,7 @@ def run(quick: bool) -> list[dict]:
         t_jpg = _best(lambda: [cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR) for _ in range(n_img)], 2)
         faces = np.asarray(arrays.faces)
         p, pv = pvdb.lift_pressure(verts[:50], cam, kpa[:50], palmar, valid[:50])
-        t_back = _best(lambda: [pvdb.backproject_to_pad(verts[i], p[i], faces, cam, pv[i]) for i in range(50)], 2)
+        t_back = _best(lambda: [pad_geometry.backproject_to_pad(verts[i], p[i], faces, cam, pv[i]) for i in range(50)], 2)
         # a flat hand lying on the pad (pad coordinates directly), so that the fit has sensels to fit
         mask = np.zeros(778, bool)
         mask[palmar] = True
@@ -62,8 +63,8 @@ def run(quick: bool) -> list[dict]:
         pads = [np.stack([52 + v[:, 1] / 0.00128 + rng.normal(0, 0.3), 92 + v[:, 0] / 0.00127 + rng.normal(0, 0.3),
                           v[:, 2] - v[:, 2].min()], 1) for _ in range(n_fit)]
         maps = rng.uniform(0, 20, (n_fit, 105, 185))
-        t_weights = _best(lambda: [pvdb.pad_splat_weights(q, faces, mask) for q in pads], 2)
-        weights = [pvdb.pad_splat_weights(q, faces, mask) for q in pads]
+        t_weights = _best(lambda: [pad_geometry.pad_splat_weights(q, faces, mask) for q in pads], 2)
+        weights = [pad_geometry.pad_splat_weights(q, faces, mask) for q in pads]
         t_fit = _best(lambda: [pvdb.fit_from_weights(*w, m) for w, m in zip(weights, maps)], 2)
         # four noisy views of every frame, fused in the world frame
         n_fuse = 100 if quick else 500

@@ -302,8 +302,8 @@ def evaluate_checkpoint(
                 predictors["baseline_prior"] = rescaled_pressure(prior_predictor(ckpt["vertex_prior"]), to_store_unit)
         projector, truth = pad_projector, None
         if projector is None and dataset.store.attrs.get("source") == "pvdb":
-            from converters.pvdb import PAD_ARRAY, pad_ground_truth
-            from converters.pvdb import pad_projector as pvdb_pad_projector
+            from hope_data.pad import PAD_ARRAY, pad_ground_truth
+            from hope_data.pad import pad_projector as pvdb_pad_projector
 
             if dataset.store.has_group(PAD_ARRAY):
                 projector = pvdb_pad_projector(dataset.store, mano_dir or cfg.data.mano_dir)

@@ -80,3 +80,20 @@ def test_compare_refuses_what_hope_eval_did_not_write(tmp_path):
     (tmp_path / "x.json").write_text('{"a": 1}')
     with pytest.raises(HopeError, match="field 'stores' missing"):
         read_results(tmp_path / "x.json")
+
+
+def test_model_package_imports_no_converter_but_the_demos_and_the_estimate_importer():
+    """DESIGN: hope_model depends only on the store reader. Its imports of `converters`, read from the
+    source: only the demo (which builds raw datasets) and hope-predict's estimate importer; evaluation
+    takes PVDB's pad geometry from hope_data.pad."""
+    import ast
+    from pathlib import Path
+
+    package = Path(__file__).resolve().parents[1] / "hope_model"
+    found = set()
+    for path in sorted(package.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            found.update((path.name, n) for n in names if n.split(".")[0] == "converters")
+    assert found == {("demo.py", "converters.dexycb"), ("predict.py", "converters.estimates")}

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from converters import pvdb
+from hope_data import pad as pad_geometry
 from hope_data.errors import HopeError
 from hope_data.store import open_store
 from hope_data.synth.writers import estimates as est_writer
@@ -84,7 +85,7 @@ def test_units_split_and_reports(converted):
 def test_flat_hand_values_match_pv_route(converted, mano_dir):
     raw, seqs, records, out, report, conv = converted
     store = open_store(out)
-    layer, palmar, faces, arrays = pvdb.mano_for(str(mano_dir), "right")
+    layer, palmar, faces, arrays = pad_geometry.mano_for(str(mano_dir), "right")
     seq = seqs[0]
     seq_dir = raw / "data" / records[0]["unit"]
     meta = json.loads((seq_dir / "metadata.json").read_text())
@@ -126,7 +127,7 @@ def test_tilted_left_hand_and_max_height(converted, mano_dir, tmp_path):
                                       "mano_dir": str(mano_dir), "max_height_mm": 8.0})
     tracks = list(conv_h.convert_unit(rec["unit"]))
     assert [t.side for t in tracks] == ["left"] * 4
-    _, palmar, _, _ = pvdb.mano_for(str(mano_dir), "left")
+    _, palmar, _, _ = pad_geometry.mano_for(str(mano_dir), "left")
     for tr in tracks:
         cam = seq.cameras[int(tr.camera)]
         verts_cam = seq.hand.vertices[0] @ cam.world_to_cam[:3, :3].T + cam.world_to_cam[:3, 3]
@@ -143,14 +144,14 @@ def test_tilted_left_hand_and_max_height(converted, mano_dir, tmp_path):
 def test_backprojection_reproduces_contact_region(converted, mano_dir):
     raw, seqs, records, out, report, conv = converted
     seq = pad_sequence(mano_dir, frames=1, seq_id="bp")  # smooth 20 kPa blob under the palm
-    layer, palmar, faces, arrays = pvdb.mano_for(str(mano_dir), "right")
+    layer, palmar, faces, arrays = pad_geometry.mano_for(str(mano_dir), "right")
     kpa = writer.resample_to_pv_grid(seq.pad_pressure_kpa)[0]
     cam = seq.cameras[0]
     mv = writer.model_view_mm(cam.world_to_cam, writer.pv_world_from_synth(seq))
-    pc = pvdb.PadCamera.from_extrinsics(writer.camera_intrinsics_out(cam), mv[:3, :3], mv[:3, 3] / 1000)
+    pc = pad_geometry.PadCamera.from_extrinsics(writer.camera_intrinsics_out(cam), mv[:3, :3], mv[:3, 3] / 1000)
     verts = seq.hand.vertices[0] @ cam.world_to_cam[:3, :3].T + cam.world_to_cam[:3, 3]
     p, pv = pvdb.lift_pressure(verts[None], pc, pvdb.pad_maps_padded(kpa[None]), palmar, np.ones(1, bool))
-    back = pvdb.backproject_to_pad(verts, p[0], faces, pc, pv[0])
+    back = pad_geometry.backproject_to_pad(verts, p[0], faces, pc, pv[0])
     gt_c, bp_c = kpa > 1.0, back > 1.0
     iou = (gt_c & bp_c).sum() / (gt_c | bp_c).sum()
     assert iou >= 0.85, iou
@@ -161,14 +162,14 @@ def test_backprojection_reproduces_contact_region(converted, mano_dir):
     assert m.compute()["pad_contact_iou"] == pytest.approx(iou)
     assert 0.8 < m.compute()["pad_volumetric_iou"] <= 1.0
     # splatting a constant reproduces the constant wherever the palmar surface covers the pad
-    const = pvdb.backproject_to_pad(verts, np.full(778, 5.0), faces, pc, pv[0])
+    const = pad_geometry.backproject_to_pad(verts, np.full(778, 5.0), faces, pc, pv[0])
     assert np.allclose(const[const > 0], 5.0)
 
 
 def test_pad_coords_of_known_sensels():
     R = cv2.Rodrigues(np.array([0.9, 0.2, -0.3]))[0]
     t = np.array([0.05, -0.02, 0.7])
-    cam = pvdb.PadCamera.from_extrinsics(np.eye(3), R, t)
+    cam = pad_geometry.PadCamera.from_extrinsics(np.eye(3), R, t)
     r, c = np.array([0, 105, 30.5, 77.25]), np.array([0, 185, 100.0, 3.5])
     world = np.stack([0.149 - 0.135 * r / 105, np.full(4, -0.001 + 0.004), 0.016 + 0.235 * c / 185], 1)
     got = cam.pad_coords(world @ R.T + t)
@@ -265,7 +266,7 @@ def test_eval_pad_projector_matches_direct_backprojection(converted, mano_dir):
 
     raw, seqs, records, out, report, conv = converted
     ds = StoreClips(out, clip_len=3, split=None, use_rgb=False, cover_all=True)
-    projector = pvdb.pad_projector(ds.store, str(mano_dir))
+    projector = pad_geometry.pad_projector(ds.store, str(mano_dir))
     i = next(k for k, w in enumerate(ds.windows) if ds.store.tracks[w[0]].sequence.endswith("flat_right"))
     sample = ds[i]
     batch = {k: torch.as_tensor(v)[None] for k, v in sample.items()}
@@ -275,14 +276,14 @@ def test_eval_pad_projector_matches_direct_backprojection(converted, mano_dir):
     track = ds.store.tracks[int(sample["track_index"])]
     w2c = np.asarray(track.meta["world_to_camera_m"])
     K = ds.store.read("camera_K", track.start, track.start + 1)[0].astype(np.float64)
-    cam = pvdb.PadCamera.from_extrinsics(K, w2c[:3, :3], w2c[:3, 3])
-    layer, palmar, faces, _ = pvdb.mano_for(str(mano_dir), "right")
+    cam = pad_geometry.PadCamera.from_extrinsics(K, w2c[:3, :3], w2c[:3, 3])
+    layer, palmar, faces, _ = pad_geometry.mano_for(str(mano_dir), "right")
     verts = get_layer(str(mano_dir), "right")(torch.as_tensor(sample["global_orient"]), torch.as_tensor(sample["hand_pose"]),
                                                torch.as_tensor(sample["betas"]), torch.as_tensor(sample["transl"])).vertices
     mask = np.zeros(778, bool)
     mask[palmar] = True
     for t in range(3):
-        direct = pvdb.backproject_to_pad(verts[t].detach().numpy(), gt[0, t], faces, cam, mask)
+        direct = pad_geometry.backproject_to_pad(verts[t].detach().numpy(), gt[0, t], faces, cam, mask)
         np.testing.assert_allclose(maps[0, t], direct, atol=1e-4)
     assert (maps[0][sample["mano_valid"]] > 1.0).any()  # the 12 kPa press shows up on the pad
     # Scored against the measured maps (hope-eval's PVDB protocol), a perfect vertex predictor reaches the
@@ -290,7 +291,7 @@ def test_eval_pad_projector_matches_direct_backprojection(converted, mano_dir):
     perfect = lambda b: {"contact_prob": b["contact"].float(), "pressure": b["pressure"]}  # noqa: E731
     zero = lambda b: {"contact_prob": torch.zeros_like(b["pressure"]), "pressure": torch.zeros_like(b["pressure"])}  # noqa: E731
     res = evaluate_dataset(ds, {"perfect": perfect, "zero": zero}, poser=None, use_pose=False, pad_projector=projector,
-                           pad_truth=pvdb.pad_ground_truth(ds.store))
+                           pad_truth=pad_geometry.pad_ground_truth(ds.store))
     ceiling = ds.store.manifest["pvdb"]["pad_roundtrip_ceiling"]
     assert res["perfect"]["pad_contact_iou"] == pytest.approx(ceiling["pad_contact_iou"], abs=2e-3)
     assert res["perfect"]["pad_volumetric_iou"] == pytest.approx(ceiling["pad_volumetric_iou"], abs=2e-3)

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from converters import pvdb
+from hope_data import pad as pad_geometry
 from hope_data.errors import HopeError
 from hope_data.store import open_store
 from hope_data.synth.writers import pvdb as writer
@@ -32,17 +33,17 @@ def convert(raw, estimates, out, mano_dir, **args):
 def in_range_maps(seq, mano_dir) -> np.ndarray:
     """Pad maps that are exactly the splat of a per-vertex field on the true hand (a ramp along the
     pad's columns, 0 to 20 kPa): maps a lift can reproduce without loss."""
-    _, palmar, faces, _ = pvdb.mano_for(str(mano_dir), seq.hand.side)
+    _, palmar, faces, _ = pad_geometry.mano_for(str(mano_dir), seq.hand.side)
     T = writer.pv_world_from_synth(seq)
     verts = seq.hand.vertices @ T[:3, :3].T + T[:3, 3]
     cam = seq.cameras[0]
     mv = writer.model_view_mm(np.asarray(cam.world_to_cam), T)
-    up = pvdb.PadCamera.from_extrinsics(np.eye(3), mv[:3, :3], mv[:3, 3] / 1000).up
-    pad = pvdb.world_pad_coords(verts, up)
+    up = pad_geometry.PadCamera.from_extrinsics(np.eye(3), mv[:3, :3], mv[:3, 3] / 1000).up
+    pad = pad_geometry.world_pad_coords(verts, up)
     mask = np.zeros(778, bool)
     mask[palmar] = True
     field = 20.0 * np.clip((pad[..., 1] - 70.0) / 50.0, 0.0, 1.0)
-    return np.stack([pvdb.splat(*pvdb.pad_splat_weights(pad[t], faces, mask), field[t]) for t in range(len(pad))])
+    return np.stack([pad_geometry.splat(*pad_geometry.pad_splat_weights(pad[t], faces, mask), field[t]) for t in range(len(pad))])
 
 
 def perfect_predictor_pad_iou(out, mano_dir) -> dict:
@@ -51,7 +52,7 @@ def perfect_predictor_pad_iou(out, mano_dir) -> dict:
     from hope_model.data import StoreClips
 
     ds = StoreClips(out, clip_len=3, split=None, use_rgb=False, cover_all=True)
-    projector, truth = pvdb.pad_projector(ds.store, str(mano_dir)), pvdb.pad_ground_truth(ds.store)
+    projector, truth = pad_geometry.pad_projector(ds.store, str(mano_dir)), pad_geometry.pad_ground_truth(ds.store)
     metric = PadMapIoU()
     for i, (_, start, _, _) in enumerate(ds.windows):
         sample = ds[i]
@@ -121,10 +122,10 @@ def test_measured_maps_are_stored_for_every_camera(ramp, mano_dir):
             kpa.append(pickle.load(f) / 2.7125)  # our own fixture file
     assert len(store.tracks) == 4
     for track in store.tracks:
-        maps = pvdb.measured_pad_maps(store, track.start, track.start + track.length)
+        maps = pad_geometry.measured_pad_maps(store, track.start, track.start + track.length)
         assert maps.dtype == np.float32 and maps.shape == (3, 105, 185)
         np.testing.assert_allclose(maps, np.stack(kpa), rtol=1e-6, atol=1e-6)
-    arr = store.group[pvdb.PAD_ARRAY]
+    arr = store.group[pad_geometry.PAD_ARRAY]
     assert tuple(arr.metadata.dimension_names) == ("frame", "pad_row", "pad_col")
     assert validate_store(out) == []  # the added groups are checksummed in the manifest
     assert not (out / pvdb.SPOOL).exists()
@@ -270,15 +271,15 @@ def test_ground_truth_refuses_what_it_cannot_read(ramp, mano_dir, tmp_path):
     manifest_path.write_text(json.dumps(manifest))
     store = open_store(tmp_path / "plain")
     with pytest.raises(HopeError, match="array 'pad/pressure_kpa' missing"):
-        pvdb.measured_pad_maps(store, 0, 2)
+        pad_geometry.measured_pad_maps(store, 0, 2)
     with pytest.raises(HopeError, match="no spooled pad maps"):
         pvdb.finish_store(tmp_path / "plain", tmp_path / "nowhere")
     assert (tmp_path / "plain" / "manifest.json").exists()  # refused before touching the store
     good = open_store(root / "exact_sample")
-    truth = pvdb.pad_ground_truth(good)
+    truth = pad_geometry.pad_ground_truth(good)
     batch = {"track_index": torch.tensor([1]), "clip_start": torch.tensor([1]), "pressure": torch.zeros(1, 2, 778)}
     t1 = good.tracks[1]
-    np.testing.assert_array_equal(truth(batch)[0], good.read(pvdb.PAD_ARRAY, t1.start + 1, t1.start + 3))
+    np.testing.assert_array_equal(truth(batch)[0], good.read(pad_geometry.PAD_ARRAY, t1.start + 1, t1.start + 3))
     batch["clip_start"] = torch.tensor([2])
     with pytest.raises(HopeError, match="clip 2\\+2 outside track"):
         truth(batch)
@@ -309,7 +310,7 @@ def test_resume_after_a_crash_keeps_the_spooled_maps(tmp_path, mano_dir):
     store = open_store(tmp_path / "out")
     for t in store.tracks:
         value = 3.0 if t.sequence.endswith(records[0]["name"]) else 6.0
-        np.testing.assert_allclose(pvdb.measured_pad_maps(store, t.start, t.start + t.length), value, rtol=1e-6)
+        np.testing.assert_allclose(pad_geometry.measured_pad_maps(store, t.start, t.start + t.length), value, rtol=1e-6)
 
 
 def test_cli_records_the_options(ramp, mano_dir, tmp_path, capsys):
@@ -326,7 +327,7 @@ def test_cli_records_the_options(ramp, mano_dir, tmp_path, capsys):
     store = open_store(out)
     assert store.attrs["views"]["mode"] == "per-camera" and store.attrs["pad_lift"]["mode"] == "fit"
     assert store.attrs["raw_value_checks"]["jpeg"] == "header"
-    assert store.manifest["pvdb"]["views"] == "per-camera" and store.has_group(pvdb.PAD_ARRAY)
+    assert store.manifest["pvdb"]["views"] == "per-camera" and store.has_group(pad_geometry.PAD_ARRAY)
     with pytest.raises(SystemExit) as exit_info:
         main(["pvdb", str(root / "raw"), str(tmp_path / "x"), "--estimates", str(root / "noisy"),
               "--mano-dir", str(mano_dir), "--lift", "nearest"])
