@@ -383,34 +383,42 @@ def baseline_checks(pooled: dict) -> list[dict]:
 TARGETS = {"vertex_f1": 0.6, "mae_contact_vs_zero": 0.5, "peak_force_ratio": (0.5, 1.5)}
 
 
-def held_out_peak_force(checkpoint: str, store_path: str, mano_dir: Path) -> dict:
-    """Peak normal force over the held-out track with the most labelled load: labels vs model, both
-    summed over the track's pressure-labelled vertices on its posed mesh (N when the store is kPa)."""
+def held_out_peak_forces(checkpoint: str, store_paths: list, mano_dir: Path) -> list[dict]:
+    """Peak normal force on every held-out track of each pressure store: labels vs model, both summed
+    over the track's pressure-labelled vertices on its posed mesh (N when the store is kPa). `load` is
+    the track's summed labelled pressure (kPa x vertex-frames), which picks the store's fallback track."""
     from hope_data import render as R
     from hope_data.store import open_store
     from hope_model.train import load_checkpoint, model_from_checkpoint
 
-    store = open_store(store_path)
-    best, load = None, -1.0
-    for t in store.tracks:
-        if t.split != "test":
-            continue
-        p = store.read("pressure", t.start, t.start + t.length)
-        total = float(np.where(store.read("pressure_valid", t.start, t.start + t.length), p, 0).sum())
-        if total > load:
-            best, load = t.index, total
-    if best is None:
-        return {}
     model, cfg = model_from_checkpoint(load_checkpoint(checkpoint))
-    pr = track_predictions(model, cfg, store, best, mano_dir)
-    fr, info = pr["frames"], pr["info"]
-    ok = np.asarray(fr["mano_valid"], bool)
-    posed, faces = R.posed_vertices(mano_dir, info.side, fr), R.faces_for(mano_dir, info.side)
-    unit = store.attrs.get("pressure_unit", "relative")
-    gt = R.frame_forces(np.where(fr["pressure_valid"], fr["pressure"], 0.0), posed, faces, unit)
-    pred = R.frame_forces(np.where(fr["pressure_valid"], pr["pressure"], 0.0), posed, faces, unit)
-    return {"track_id": info.track_id, "peak_force_gt_n": float(gt[ok].max()), "peak_force_pred_n": float(pred[ok].max()),
-            "unit": "N" if unit == "kPa" else f"{unit} x m^2"}
+    out = []
+    for path in store_paths:
+        store = open_store(path)
+        unit = store.attrs.get("pressure_unit", "relative")
+        for t in store.tracks:
+            if t.split != "test":
+                continue
+            pr = track_predictions(model, cfg, store, t.index, mano_dir)
+            fr = pr["frames"]
+            ok = np.asarray(fr["mano_valid"], bool)
+            if not ok.any():
+                continue
+            posed, faces = R.posed_vertices(mano_dir, t.side, fr), R.faces_for(mano_dir, t.side)
+            labelled = np.where(fr["pressure_valid"], fr["pressure"], 0.0)
+            gt = R.frame_forces(labelled, posed, faces, unit)
+            pred = R.frame_forces(np.where(fr["pressure_valid"], pr["pressure"], 0.0), posed, faces, unit)
+            peak_gt, peak_pred = float(gt[ok].max()), float(pred[ok].max())
+            out.append({"source": str(store.attrs.get("source")), "track_id": t.track_id, "load": float(labelled.sum()),
+                        "peak_force_gt_n": peak_gt, "peak_force_pred_n": peak_pred,
+                        "ratio": peak_pred / peak_gt if peak_gt > 0 else None,
+                        "unit": "N" if unit == "kPa" else f"{unit} x m^2"})
+    return out
+
+
+def within_peak_bar(ratio) -> bool:
+    lo, hi = TARGETS["peak_force_ratio"]
+    return ratio is not None and lo <= ratio <= hi
 
 
 def check_targets(summary: dict) -> list[dict]:
@@ -422,13 +430,12 @@ def check_targets(summary: dict) -> list[dict]:
                      "value": ratio, "ok": ratio <= TARGETS["mae_contact_vs_zero"]})
     if summary.get("peak_force_gt_n"):
         ratio = summary["peak_force_pred_n"] / summary["peak_force_gt_n"]
-        lo, hi = TARGETS["peak_force_ratio"]
         rows.append({"target": f"held-out peak force within +-50 % of the labels ({summary['peak_force_from']})",
-                     "value": ratio, "ok": lo <= ratio <= hi})
+                     "value": ratio, "ok": within_peak_bar(ratio)})
     return rows
 
 
-def make_summary(evaluation: dict, peak: dict, prediction: dict | None, seconds: float, size_name: str) -> dict:
+def make_summary(evaluation: dict, peaks: list[dict], prediction: dict | None, seconds: float, size_name: str) -> dict:
     m, zero = evaluation["pooled"]["vertexformer"], evaluation["pooled"]["baseline_zero"]
     out = {"size": size_name, "seconds": round(seconds, 1), "vertex_f1": m["vertex_f1"], "mae_contact": m["mae_contact"],
            "baseline_zero_mae_contact": zero["mae_contact"], "mae_all": m["mae_all"],
@@ -436,9 +443,14 @@ def make_summary(evaluation: dict, peak: dict, prediction: dict | None, seconds:
     if prediction:  # hope-predict on the held-out video against the synthetic world's pressure
         out.update(peak_force_pred_n=prediction["peak_force_pred"], peak_force_gt_n=prediction["peak_force_gt"],
                    peak_force_from=f"hope-predict on held-out video {prediction['sequence']}")
-    elif peak:
+    elif any(p["source"] == "pvdb" for p in peaks):  # no video: the held-out PVDB track with the most load
+        peak = max((p for p in peaks if p["source"] == "pvdb"), key=lambda p: p["load"])
         out.update(peak_force_pred_n=peak["peak_force_pred_n"], peak_force_gt_n=peak["peak_force_gt_n"],
                    peak_force_from=f"held-out store track {peak['track_id']}")
+    if peaks:  # every held-out pressure track, so that one track's figure can be read against the rest
+        out["peak_force_tracks"] = [{k: p[k] for k in ("source", "track_id", "peak_force_gt_n", "peak_force_pred_n", "ratio")}
+                                    for p in peaks]
+        out["peak_force_tracks_within_50pct"] = sum(within_peak_bar(p["ratio"]) for p in peaks)
     out["targets"] = check_targets(out)
     return out
 
@@ -675,6 +687,18 @@ def write_report(root: Path, *, size_name: str, size: DemoSize, timer: Timer, re
               f"{summary['mae_contact']:.3f} kPa against the all-zero baseline's {summary['baseline_zero_mae_contact']:.3f}"
               + (f", peak force {summary['peak_force_pred_n']:.3g} N against {summary['peak_force_gt_n']:.3g} N"
                  if summary.get("peak_force_gt_n") else "") + ").", ""]
+        if summary.get("peak_force_tracks"):
+            tracks = summary["peak_force_tracks"]
+            L += ["### Peak force on every held-out pressure track", "",
+                  "The peak-force target reads one video: the held-out PVDB sequence with the most load. Here is the "
+                  "same figure for every held-out PVDB and OpenTouch track, from the store's hand (not the video's "
+                  f"estimates), over its pressure-labelled vertices: {summary['peak_force_tracks_within_50pct']} of "
+                  f"{len(tracks)} within +-50 % of the labels.", "",
+                  "| source | track | labelled peak | predicted peak | predicted / labelled |", "|---|---|---|---|---|"]
+            for p in tracks:
+                ratio = "n/a" if p["ratio"] is None else f"{p['ratio']:.2f}" + ("" if within_peak_bar(p["ratio"]) else " (outside)")
+                L.append(f"| {p['source']} | `{p['track_id']}` | {p['peak_force_gt_n']:.3g} | {p['peak_force_pred_n']:.3g} | {ratio} |")
+            L.append("")
     L += ["## Data", "", "| source | status | sequences | tracks (train / test) | frames | pressure unit | contact rule | shards |",
           "|---|---|---|---|---|---|---|---|"]
     for r in results:
@@ -829,7 +853,8 @@ def run_demo(out: str | Path, size_name: str = "full", seed: int = 0, ablation: 
         if test:
             test_seqs[source] = test
     stores = [r.store for r in results if r.ok]
-    training = evaluation = pictures = prediction = peak = ablation_rows = summary = None
+    training = evaluation = pictures = prediction = ablation_rows = summary = None
+    peaks: list[dict] = []
     error = None
     try:
         if not stores:
@@ -843,9 +868,10 @@ def run_demo(out: str | Path, size_name: str = "full", seed: int = 0, ablation: 
         if size.predict_video and "pvdb" in test_seqs:
             prediction = timer.run("hope-predict on a video", predict_on_video, root, test_seqs["pvdb"],
                                    training["checkpoint"], mano_dir)
-        pressure_store = next((r.store for r in results if r.ok and r.source == "pvdb"), None)
-        if pressure_store and not prediction:
-            peak = timer.run("held-out peak force", held_out_peak_force, training["checkpoint"], pressure_store, mano_dir)
+        pressure_stores = [r.store for r in results if r.ok and r.source in ("pvdb", "opentouch")]
+        if pressure_stores:
+            peaks = timer.run("peak force per held-out track", held_out_peak_forces, training["checkpoint"],
+                              pressure_stores, mano_dir) or []
         if size.ablation:
             main = {"checkpoint": training["checkpoint"], **evaluation["pooled"]["vertexformer"]}
             ablation_rows = run_ablation(root, stores, size, mano_dir, main, timer)
@@ -854,7 +880,7 @@ def run_demo(out: str | Path, size_name: str = "full", seed: int = 0, ablation: 
         if not isinstance(e, HopeError):
             traceback.print_exc()
     if evaluation is not None:
-        summary = make_summary(evaluation, peak or {}, prediction, time.perf_counter() - t_start, size_name)
+        summary = make_summary(evaluation, peaks, prediction, time.perf_counter() - t_start, size_name)
         summary.update(backbone=STANDIN_ID if size.use_rgb else None, device=_device(),
                        force_gradient=FORCE_GRADIENT, contact_pos_weight=CONTACT_POS_WEIGHT,
                        source_embedding=SOURCE_EMBEDDING, motion_input=MOTION_INPUT,

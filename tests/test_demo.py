@@ -88,6 +88,36 @@ def test_held_out_peak_force_is_the_labelled_load_on_the_posed_mesh(demo_run):
     assert summary["peak_force_gt_n"] == pytest.approx(max(forces), rel=1e-4)
 
 
+def test_peak_force_is_listed_for_every_held_out_pressure_track(demo_run):
+    """summary.json's peak_force_tracks: one entry per held-out PVDB and OpenTouch track, in store order;
+    the target's figure (no video at this size) is the PVDB entry with the most labelled pressure, and the
+    count within +-50 % is that of the listed ratios."""
+    from hope_data.store import open_store
+
+    out, result = demo_run
+    summary = json.loads((out / "summary.json").read_text())
+    expected, load = [], {}
+    for r in result["results"]:
+        if r.source in ("pvdb", "opentouch"):
+            store = open_store(r.store)
+            for t in store.tracks:
+                if t.split == "test":
+                    expected.append((r.source, t.track_id))
+                    p = store.read("pressure", t.start, t.start + t.length)
+                    load[t.track_id] = float(np.where(store.read("pressure_valid", t.start, t.start + t.length), p, 0).sum())
+    tracks = summary["peak_force_tracks"]
+    assert [(p["source"], p["track_id"]) for p in tracks] == expected
+    heaviest = max((p for p in tracks if p["source"] == "pvdb"), key=lambda p: load[p["track_id"]])
+    assert heaviest["track_id"] in summary["peak_force_from"]
+    assert (heaviest["peak_force_gt_n"], heaviest["peak_force_pred_n"]) == (summary["peak_force_gt_n"], summary["peak_force_pred_n"])
+    for p in tracks:
+        assert p["ratio"] == pytest.approx(p["peak_force_pred_n"] / p["peak_force_gt_n"])
+    assert summary["peak_force_tracks_within_50pct"] == sum(0.5 <= p["ratio"] <= 1.5 for p in tracks)
+    text = (out / "report.md").read_text()
+    assert "### Peak force on every held-out pressure track" in text
+    assert all(f"`{track_id}`" in text for _, track_id in expected)
+
+
 def test_model_beats_the_trivial_baselines_on_vertex_f1(demo_run):
     _, result = demo_run
     checks = [c for c in demo.baseline_checks(result["evaluation"]["pooled"]) if c["metric"] == "vertex_f1"]
