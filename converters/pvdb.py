@@ -218,7 +218,7 @@ def fit_from_weights(pix: np.ndarray, vidx: np.ndarray, w: np.ndarray, kpa: np.n
     return pressure, observed
 
 
-# -- raw-value checks (local until hope_data.checks lands) ---------------------------------------
+# -- raw-value checks: PVDB's own bounds (a hand at the pad); JPEGs through hope_data.checks --------
 def read_force(path: Path) -> np.ndarray:
     """One force/<t>.pkl: a pickled plain numpy array of raw counts, (105, 185)."""
     from hope_data.safe_pickle import NUMPY_ARRAY_ONLY, restricted_load

@@ -448,7 +448,7 @@ def make_summary(evaluation: dict, peaks: list[dict], prediction: dict | None, s
         out.update(peak_force_pred_n=peak["peak_force_pred_n"], peak_force_gt_n=peak["peak_force_gt_n"],
                    peak_force_from=f"held-out store track {peak['track_id']}")
     if peaks:  # every held-out pressure track, so that one track's figure can be read against the rest
-        out["peak_force_tracks"] = [{k: p[k] for k in ("source", "track_id", "peak_force_gt_n", "peak_force_pred_n", "ratio")}
+        out["peak_force_tracks"] = [{k: p[k] for k in ("source", "track_id", "peak_force_gt_n", "peak_force_pred_n", "ratio", "unit")}
                                     for p in peaks]
         out["peak_force_tracks_within_50pct"] = sum(within_peak_bar(p["ratio"]) for p in peaks)
     out["targets"] = check_targets(out)
@@ -697,7 +697,8 @@ def write_report(root: Path, *, size_name: str, size: DemoSize, timer: Timer, re
                   "| source | track | labelled peak | predicted peak | predicted / labelled |", "|---|---|---|---|---|"]
             for p in tracks:
                 ratio = "n/a" if p["ratio"] is None else f"{p['ratio']:.2f}" + ("" if within_peak_bar(p["ratio"]) else " (outside)")
-                L.append(f"| {p['source']} | `{p['track_id']}` | {p['peak_force_gt_n']:.3g} | {p['peak_force_pred_n']:.3g} | {ratio} |")
+                L.append(f"| {p['source']} | `{p['track_id']}` | {p['peak_force_gt_n']:.3g} {p['unit']} | "
+                         f"{p['peak_force_pred_n']:.3g} {p['unit']} | {ratio} |")
             L.append("")
     L += ["## Data", "", "| source | status | sequences | tracks (train / test) | frames | pressure unit | contact rule | shards |",
           "|---|---|---|---|---|---|---|---|"]
