@@ -692,8 +692,8 @@ def write_report(root: Path, *, size_name: str, size: DemoSize, timer: Timer, re
             L += ["### Peak force on every held-out pressure track", "",
                   "The peak-force target reads one video: the held-out PVDB sequence with the most load. Here is the "
                   "same figure for every held-out PVDB and OpenTouch track, from the store's hand (not the video's "
-                  f"estimates), over its pressure-labelled vertices: {summary['peak_force_tracks_within_50pct']} of "
-                  f"{len(tracks)} within +-50 % of the labels.", "",
+                  f"estimates), over its pressure-labelled vertices: {summary['peak_force_tracks_within_50pct']} of the "
+                  f"{sum(p['ratio'] is not None for p in tracks)} with a labelled load within +-50 % of the labels.", "",
                   "| source | track | labelled peak | predicted peak | predicted / labelled |", "|---|---|---|---|---|"]
             for p in tracks:
                 ratio = "n/a" if p["ratio"] is None else f"{p['ratio']:.2f}" + ("" if within_peak_bar(p["ratio"]) else " (outside)")
