@@ -20,7 +20,6 @@ output's `stores/` folder; `--quick` uses the demo's tiny size. On the demo's st
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import tempfile
@@ -204,14 +203,7 @@ def run(quick: bool = False, stores: Path | None = None, mano_dir: Path | None =
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--stores", type=Path, help="a demo output's stores/ folder (default: build the demo's world)")
-    ap.add_argument("--mano-dir", type=Path, help="the stand-in hand those stores were made with (default: STORES/../mano)")
-    ap.add_argument("--quick", action="store_true")
-    args = ap.parse_args()
-    mano_dir = args.mano_dir or (args.stores.parent / "mano" if args.stores else None)
-    for row in run(args.quick, args.stores, mano_dir):
-        print(json.dumps(row))
+    pose_lookup.demo_stores_main(run, __doc__)
 
 
 if __name__ == "__main__":

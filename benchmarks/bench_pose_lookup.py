@@ -128,15 +128,20 @@ def run(quick: bool = False, stores: Path | None = None, mano_dir: Path | None =
     return rows
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def demo_stores_main(run_on_stores, description: str) -> None:
+    """The command line of a benchmark on the demo's stores: run(quick, stores, mano_dir) -> rows."""
+    ap = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--stores", type=Path, help="a demo output's stores/ folder (default: build the demo's world)")
     ap.add_argument("--mano-dir", type=Path, help="the stand-in hand those stores were made with (default: STORES/../mano)")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     mano_dir = args.mano_dir or (args.stores.parent / "mano" if args.stores else None)
-    for row in run(args.quick, args.stores, mano_dir):
+    for row in run_on_stores(args.quick, args.stores, mano_dir):
         print(json.dumps(row))
+
+
+def main() -> None:
+    demo_stores_main(run, __doc__)
 
 
 if __name__ == "__main__":
