@@ -138,7 +138,7 @@ def mano_for(mano_dir, side: str):
     return _MANO_CACHE[key]
 
 
-# -- evaluation hooks (hope-eval) ------------------------------------------------------------------------------
+# -- evaluation hooks (hope-eval) ------------------------------------------------------------
 def measured_pad_maps(store, start: int, stop: int) -> np.ndarray:
     """The measured pad maps of store frames start..stop-1: (n, 105, 185) float32 kPa."""
     try:
@@ -176,7 +176,7 @@ def pad_projector(store, mano_dir):
     """hope-eval's PVDB hook: (batch, per-vertex pressure (B,T,778)) -> pad maps (B,T,105,185).
 
     The hand is posed in the camera frame from the batch's MANO inputs and splatted onto the pad
-    through each track's calibrated camera (the track meta of this converter), with the kernel the
+    through each track's calibrated camera (the track meta the PVDB converter writes), with the kernel the
     `fit` lift inverts (`pad_splat_weights`, palmar triangles).
     """
     import torch
