@@ -95,22 +95,6 @@ def source_rows(store, poser, mano_dir) -> dict:
     return rows
 
 
-def nearest_pose_labels(train: dict, query: dict, leave_sequence_out: bool) -> np.ndarray:
-    """(N, V) bool: each query frame gets the contact of its nearest training pose (mirrored across sides)."""
-    keep = train["valid"].any(1)  # a frame without labels has none to give
-    x, c, left, seq = train["x"][keep], train["contact"][keep], train["left"][keep], train["sequence"][keep]
-    mirror = np.tile(np.array([-1.0, 1.0, 1.0], np.float32), x.shape[1] // 3)
-    sq = (x ** 2).sum(1)
-    out = np.zeros_like(query["contact"])
-    for i, q in enumerate(query["x"]):
-        d = sq + (q ** 2).sum() - 2 * np.where(left == query["left"][i], x @ q, x @ (q * mirror))
-        if leave_sequence_out:
-            d = np.where(seq == query["sequence"][i], np.inf, d)
-        if np.isfinite(d).any():
-            out[i] = c[int(np.argmin(d))]
-    return out
-
-
 def features(rows: dict, lookup: np.ndarray, prior: np.ndarray, rest: np.ndarray, colour: bool) -> np.ndarray:
     n, v = rows["contact"].shape
     parts = [lookup[..., None].astype(np.float32), np.broadcast_to(prior[None, :, None], (n, v, 1)),
@@ -152,10 +136,9 @@ def probe_source(rows: dict, rest: np.ndarray, folds: int = FOLDS, steps: int = 
     for k in range(min(folds, len(sequences))):
         fit = {key: value[fold_of != k] for key, value in rows.items()}
         query = {key: value[fold_of == k] for key, value in rows.items()}
-        labelled = fit["valid"]
-        prior = np.log((fit["contact"] & labelled).sum(0) + 1.0) - np.log((~fit["contact"] & labelled).sum(0) + 1.0)
-        lookup_fit = nearest_pose_labels(fit, fit, leave_sequence_out=True)
-        lookup_query = nearest_pose_labels(fit, query, leave_sequence_out=False)
+        prior = np.log((fit["contact"] & fit["valid"]).sum(0) + 1.0) - np.log((~fit["contact"] & fit["valid"]).sum(0) + 1.0)
+        lookup_fit = pose_lookup.nearest_pose_labels(fit, fit, leave_sequence_out=True)[0]
+        lookup_query = pose_lookup.nearest_pose_labels(fit, query)[0]
         m_fit, m_query = fit["valid"].reshape(-1), query["valid"].reshape(-1)
         y_fit, y_query = fit["contact"].reshape(-1)[m_fit], query["contact"].reshape(-1)[m_query]
         for name, colour in (("pose", False), ("pose+colour", True)):

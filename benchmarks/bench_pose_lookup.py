@@ -54,26 +54,34 @@ def _frames(store, poser, split: str) -> dict[str, np.ndarray]:
     return {k: np.concatenate(v) for k, v in cols.items()} if cols["x"] else {}
 
 
-def lookup_counts(train: dict, query: dict, leave_sequence_out: bool = False) -> np.ndarray:
-    """(tp, fp, fn) of the nearest-training-pose labels over the query's labelled vertices."""
-    keep = train["valid"].any(1)
+def nearest_pose_labels(train: dict, query: dict, leave_sequence_out: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(labels (N, V) bool, found (N,) bool): each labelled query frame gets the contact of the training
+    frame whose posed vertices are nearest (a hand of the other side compared as its mirror in x);
+    found is False for a query frame without labels or without any candidate (labels all False)."""
+    keep = train["valid"].any(1)  # a frame without labels has none to give
     x_train, c_train = train["x"][keep], train["contact"][keep]
     left_train, seq_train = train["left"][keep], train["sequence"][keep]
     mirror = np.tile(np.array([-1.0, 1.0, 1.0], np.float32), x_train.shape[1] // 3)
     sq_train = (x_train ** 2).sum(1)
-    counts = np.zeros(3, np.int64)
+    labels = np.zeros(query["contact"].shape, bool)
+    found = np.zeros(len(labels), bool)
     for i in np.flatnonzero(query["valid"].any(1)):
         q = query["x"][i]
         same = left_train == query["left"][i]
         d = sq_train + (q ** 2).sum() - 2 * np.where(same, x_train @ q, x_train @ (q * mirror))
         if leave_sequence_out:
             d = np.where(seq_train == query["sequence"][i], np.inf, d)
-        if not np.isfinite(d).any():
-            continue
-        pred = c_train[int(np.argmin(d))] & query["valid"][i]
-        truth = query["contact"][i] & query["valid"][i]
-        counts += [(pred & truth).sum(), (pred & ~truth).sum(), (~pred & truth).sum()]
-    return counts
+        if np.isfinite(d).any():
+            labels[i], found[i] = c_train[int(np.argmin(d))], True
+    return labels, found
+
+
+def lookup_counts(train: dict, query: dict, leave_sequence_out: bool = False) -> np.ndarray:
+    """(tp, fp, fn) of the nearest-training-pose labels over the query's labelled vertices."""
+    labels, found = nearest_pose_labels(train, query, leave_sequence_out)
+    valid = query["valid"] & found[:, None]
+    pred, truth = labels & valid, query["contact"] & valid
+    return np.array([(pred & truth).sum(), (pred & ~truth).sum(), (~pred & truth).sum()], np.int64)
 
 
 def f1(counts) -> float:

@@ -57,13 +57,3 @@ def test_the_probe_finds_evidence_in_the_colour_only_where_there_is_some():
     noise = {k: bench.f1(c) for k, c in bench.probe_source(_rows(False), rest, steps=400).items()}
     assert noise["pose+colour"] < 0.6 and noise["pose"] < 0.6, noise
 
-
-def test_the_nearest_pose_of_another_sequence_gives_its_labels():
-    bench = _bench()
-    train = {"x": np.array([[0.0, 0, 0], [1.0, 0, 0], [0.1, 0, 0]], np.float32),
-             "contact": np.array([[True], [False], [False]]), "valid": np.ones((3, 1), bool),
-             "left": np.zeros(3, bool), "sequence": np.array([0, 1, 2])}
-    query = {"x": np.array([[0.04, 0, 0]], np.float32), "contact": np.array([[False]]), "left": np.zeros(1, bool),
-             "sequence": np.array([0])}
-    assert bench.nearest_pose_labels(train, query, leave_sequence_out=False)[0, 0]  # frame 0, 0.04 away
-    assert not bench.nearest_pose_labels(train, query, leave_sequence_out=True)[0, 0]  # frame 2 (0.06): 0 is its own

@@ -47,3 +47,15 @@ def test_leaving_the_query_sequence_out_takes_the_next_nearest_and_unlabelled_ve
     assert tuple(bench.lookup_counts(TRAIN, query, leave_sequence_out=True)) == (1, 0, 0)
     query["contact"][0] = [0, 0]
     assert tuple(bench.lookup_counts(TRAIN, query, leave_sequence_out=True)) == (0, 1, 0)
+
+
+def test_the_nearest_pose_of_another_sequence_gives_its_labels():
+    bench = _bench()
+    train = _frames(x=[[0.0, 0, 0], [1.0, 0, 0], [0.1, 0, 0]], contact=[[1], [0], [0]], left=[False] * 3,
+                    sequence=[0, 1, 2])
+    query = _frames(x=[[0.04, 0, 0], [0.5, 0, 0]], contact=[[0], [0]], left=[False] * 2, sequence=[0, 5],
+                    valid=[[1], [0]])
+    labels, found = bench.nearest_pose_labels(train, query)
+    assert labels[0, 0] and list(found) == [True, False]  # frame 0, 0.04 away; query 1 has no label
+    labels, found = bench.nearest_pose_labels(train, query, leave_sequence_out=True)
+    assert not labels[0, 0] and found[0]  # frame 2 (0.06 away): frame 0 is the query's own sequence
