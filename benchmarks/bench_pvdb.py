@@ -23,8 +23,7 @@ def run(quick: bool) -> list[dict]:
 
     from converters import pvdb
     from hope_data import pad as pad_geometry
-    from hope_data.mano import get_layer, load_mano_arrays
-    from hope_data.geometry import palmar_vertex_mask
+    from hope_data.mano import get_layer, load_mano_arrays, palm_side
     from hope_data.standin import write_standin_mano
 
     torch.set_num_threads(1)
@@ -34,7 +33,7 @@ def run(quick: bool) -> list[dict]:
         write_standin_mano(d)
         arrays = load_mano_arrays(d, "right")
         layer = get_layer(d, "right")
-        palmar = np.flatnonzero(palmar_vertex_mask(arrays.v_template, arrays.faces))
+        palmar = np.flatnonzero(palm_side(arrays).palmar)
         R = cv2.Rodrigues(np.array([2.0, 0.3, -0.2]))[0]
         cam = pad_geometry.PadCamera.from_extrinsics(np.diag([1400.0, 1400, 1]), R, np.array([0.0, 0.05, 0.6]))
         kpa = pvdb.pad_maps_padded(rng.uniform(0, 20, (frames, 105, 185)).astype(np.float32))

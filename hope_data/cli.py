@@ -59,12 +59,17 @@ def pack(out: Annotated[Path, typer.Argument(help="A published HOPE store.")],
 @app.command("validate")
 def validate(out: Annotated[str, typer.Argument(help="Store path or URL.")],
              skip_image_decode: Annotated[bool, typer.Option("--skip-image-decode", help="Do not decode every "
-                                                             "stored JPEG (faster; says so).")] = False) -> None:
-    """Check schema, masks, ranges, labels against the distance rule, every image and every checksum; exit 1
-    listing each defect. Warnings (stand-in hand, no hand inputs, skipped tracks) are printed, not fatal."""
+                                                             "stored JPEG (faster; says so).")] = False,
+             mano_dir: Annotated[Optional[str], typer.Option(
+                 "--mano-dir", help="MANO folder to check that pressure labels lie on the palm side (default "
+                 "$HOPE_MANO_DIR; without one that check is skipped, with a warning).", show_default=False)] = None
+             ) -> None:
+    """Check schema, masks, ranges, labels against the distance rule, the palm side of pressure labels, every
+    image and every checksum; exit 1 listing each defect. Warnings (stand-in hand, no hand inputs, skipped
+    tracks) are printed, not fatal."""
     from hope_data.validate import validate_report
 
-    defects, warnings = validate_report(out, decode_images=not skip_image_decode)
+    defects, warnings = validate_report(out, decode_images=not skip_image_decode, mano_dir=mano_dir)
     for w in warnings:
         typer.echo(f"warning: {w}", err=True)
     if defects:
@@ -107,6 +112,22 @@ def verify(out: Annotated[str, typer.Argument(help="Store or shard folder, path 
         typer.echo(f"{out}: {len(defects)} mismatch(es)", err=True)
         raise typer.Exit(1)
     typer.echo(f"{out}: every checksum matches")
+
+
+@app.command("check-mano")
+def check_mano(mano_dir: Annotated[Optional[str], typer.Argument(
+        help="Folder with MANO_RIGHT.pkl and MANO_LEFT.pkl (default $HOPE_MANO_DIR).", show_default=False)] = None
+        ) -> None:
+    """Print what the toolkit reads from a MANO folder (counts, joints, palm side and palmar vertices per hand,
+    fingertip ids, whether left mirrors right, format quirks); exit 1 where something is implausible."""
+    from hope_data.mano_check import check_mano_dir
+
+    lines, problems = check_mano_dir(mano_dir)
+    typer.echo("\n".join(lines))
+    if problems:
+        for p in problems:
+            typer.echo(p, err=True)
+        raise typer.Exit(1)
 
 
 @app.command("make-standin-mano")

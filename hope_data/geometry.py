@@ -27,7 +27,6 @@ __all__ = [
     "mesh_edges",
     "geodesic_distances",
     "gaussian_smoothing_operator",
-    "estimate_palm_normal",
     "palm_normal_from_joints",
     "palmar_vertex_mask",
     "point_triangle_distance",
@@ -195,30 +194,6 @@ def _outward_sign(verts: np.ndarray, faces: np.ndarray) -> float:
     return -1.0 if volume < 0 else 1.0
 
 
-def estimate_palm_normal(verts, faces) -> np.ndarray:
-    """Unit palm normal of a flat-hand mesh, pointing out of the palm, from its geometry alone.
-
-    Axis: the smallest-variance principal axis of the surface (area-weighted vertices), i.e. the
-    normal of the hand's best-fit plane. Sign: towards the long tail of the surface's distribution
-    along that axis (positive third central moment): the thumb, which in the rest pose stands
-    off the palm plane on the palm side, and any flexion of the fingers both put surface on the
-    palm side only. This is a heuristic; raises ValueError when the mesh is too symmetric to tell
-    (then pass ``palm_normal``, e.g. from ``palm_normal_from_joints``).
-    """
-    verts, faces = _check_mesh(verts, faces)
-    w = vertex_areas(verts, faces)
-    w = w / w.sum()
-    centred = verts - w @ verts
-    cov = (centred * w[:, None]).T @ centred
-    axis = np.linalg.eigh(cov)[1][:, 0]
-    h = centred @ axis
-    spread = np.sqrt(w @ h**2)
-    skew = (w @ h**3) / max(spread, 1e-300) ** 3
-    if not abs(skew) > 1e-3:
-        raise ValueError("cannot tell the palm side of this mesh from its shape; pass palm_normal")
-    return axis * np.sign(skew)
-
-
 def palm_normal_from_joints(wrist, index_mcp, pinky_mcp, side: str = "right") -> np.ndarray:
     """Unit palm normal (out of the palm) from three joint positions of a flat hand.
 
@@ -234,18 +209,18 @@ def palm_normal_from_joints(wrist, index_mcp, pinky_mcp, side: str = "right") ->
     return n / np.linalg.norm(n)
 
 
-def palmar_vertex_mask(verts, faces, palm_normal=None, *, min_cosine: float = 0.0) -> np.ndarray:
+def palmar_vertex_mask(verts, faces, palm_normal, *, min_cosine: float = 0.0) -> np.ndarray:
     """Boolean (V,) mask of palm-side vertices of a flat-hand template.
 
     A vertex is palmar when its outward unit normal n satisfies ``n . palm_normal > min_cosine``.
     Normals follow the face winding, flipped as a whole if the mesh's signed volume is negative
     (inward winding), so the mask does not depend on the winding convention (left files reverse
-    it). ``palm_normal`` points out of the palm in the template's frame; when None it is estimated
-    with ``estimate_palm_normal``. Compute it once on the template and index any posed frame with it.
+    it). ``palm_normal`` points out of the palm in the template's frame: take it from the joints
+    (``hope_data.mano.palm_side``), never from the mesh's shape (a skew statistic that is right on the
+    stand-in points out of the back of the real MANO template). Compute it once on the template and
+    index any posed frame with it.
     """
     verts, faces = _check_mesh(verts, faces)
-    if palm_normal is None:
-        palm_normal = estimate_palm_normal(verts, faces)
     palm_normal = np.asarray(palm_normal, dtype=np.float64)
     palm_normal = palm_normal / np.linalg.norm(palm_normal)
     normals = vertex_normals(verts, faces) * _outward_sign(verts, faces)

@@ -41,6 +41,12 @@ def info_text(path) -> str:
     standin = mano_standin_of(store)
     lines.append("MANO files: " + ("GENERATED STAND-IN HAND, NOT MANO (mano_standin: true)" if standin else
                                    "MANO (mano_standin: false)" if standin is False else "none used"))
+    palm = a.get("palm_side")
+    if isinstance(palm, dict) and palm:
+        lines.append("palm side (from the MANO joints): " + "; ".join(
+            f"{side} {rec.get('palmar_vertices')} palmar vertices, normal {rec.get('normal')}"
+            for side, rec in sorted(palm.items()) if isinstance(rec, dict)))
+    lines.append(f"MANO left model: {a.get('mano_left_model', 'fixed (not recorded)')}")
     source = a.get(a.get("source"))  # the source's own attributes (e.g. "opentouch": lifting rules)
     source = source if isinstance(source, dict) else {}
     if "pressure_valid" in source:

@@ -3,8 +3,11 @@
 Conventions (see shared/formats/mano.md):
 - Files `MANO_RIGHT.pkl` / `MANO_LEFT.pkl`, Python-2 pickles read with latin1 through the
   restricted unpickler (`hope_data.safe_pickle.MANO_ALLOWED`); chumpy is never imported.
-- Left hand: `shapedirs[:, 0, :]` is negated only when it equals the right file's x row (the
-  released-file bug); faces are oriented so that the wrist-closed template has positive volume
+- Left hand: two left models exist and a set of betas belongs to one of them (`LEFT_MODELS`):
+  "fixed" negates `shapedirs[:, 0, :]` when it equals the right file's x row (the released-file
+  bug, smplx issue 48; what HaMeR, WiLoR and HaWoR fit), "as-released" keeps the file as it is (what
+  DexYCB, ARCTIC, ContactPose and EgoPressure ground truth was fitted with). Each source and each
+  estimate set states its own; faces are oriented so that the wrist-closed template has positive volume
   (outward normals), which reverses the winding for a left file that stores the right's faces.
 - Pose: 16 x 3 axis-angle (global orient + 15 joints in internal order). `flat_hand_mean=True`
   means `hand_pose` is relative to the flat hand; False adds `hands_mean`. With `use_pca` the
@@ -12,6 +15,8 @@ Conventions (see shared/formats/mano.md):
   PCA off at k == 45).
 - Joints: 21 in OpenPose order (wrist, thumb x4, index x4, middle x4, ring x4, pinky x4), tips at
   smplx's vertex ids 744, 320, 443, 554, 671. `ManoLayer.joints` gives them alone, skinning only the tips.
+- Palm side (`palm_side`): from the template's joints (J_regressor @ v_template) and the kinematic
+  tree's finger order, never from the mesh's shape statistics.
 - Frames: the global rotation turns the hand about the rest wrist joint (`rest_wrist_joint`), so a
   change of frame is not a rigid map of (global_orient, transl) alone: `transform_mano_to_frame`.
 """
@@ -37,6 +42,11 @@ NUM_VERTS = 778
 NUM_FACES = 1538
 NUM_JOINTS = 16
 FILE_NAMES = {"right": "MANO_RIGHT.pkl", "left": "MANO_LEFT.pkl"}
+# which left model a set of betas was fitted with (see the module docstring)
+LEFT_MODELS = {
+    "fixed": "left shapedirs x row negated where it equals the right's (smplx issue 48; HaMeR, WiLoR, HaWoR)",
+    "as-released": "left file as released, shapedirs unchanged (DexYCB, ARCTIC, ContactPose, EgoPressure fits)",
+}
 MANO_PARENTS = (-1, 0, 1, 2, 0, 4, 5, 0, 7, 8, 0, 10, 11, 0, 13, 14)
 
 # thumb, index, middle, ring, pinky (smplx vertex_ids['mano'], as HaMeR/WiLoR/HaWoR use)
@@ -79,6 +89,7 @@ class ManoArrays:
     side: str = "right"
     path: Path | None = None
     shapedirs_fixed: bool = False  # the left x-row fix was applied on load
+    left_model: str = "fixed"  # the LEFT_MODELS entry it was loaded as (left files only)
 
 
 def resolve_mano_dir(arg: str | Path | None) -> Path:
@@ -159,8 +170,22 @@ def _signed_volume(verts: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
 
 
-def load_mano_arrays(mano_dir: str | Path, side: str) -> ManoArrays:
-    """Read and validate one MANO file as float64 numpy (see module docstring)."""
+def check_left_model(left_model: str, label: str = "left_model") -> str:
+    if left_model not in LEFT_MODELS:
+        raise HopeError(f"{label}: expected one of {', '.join(LEFT_MODELS)}, got {left_model!r}")
+    return left_model
+
+
+def left_model_of(attrs: dict, label: str = "attribute 'mano_left_model'") -> str:
+    """The left model a store's (or an estimate set's) betas belong to: its `mano_left_model`
+    attribute; stores written before it was recorded were labelled with "fixed"."""
+    return check_left_model(attrs.get("mano_left_model", "fixed"), label)
+
+
+def load_mano_arrays(mano_dir: str | Path, side: str, left_model: str = "fixed") -> ManoArrays:
+    """Read and validate one MANO file as float64 numpy (see module docstring); ``left_model``
+    (LEFT_MODELS) matters for the left file only."""
+    check_left_model(left_model)
     path = _mano_path(mano_dir, side)
     raw, is_standin, sha = _read_raw(path)
     parents = _parents(raw["kintree_table"], path)
@@ -172,7 +197,7 @@ def load_mano_arrays(mano_dir: str | Path, side: str) -> ManoArrays:
         faces = np.ascontiguousarray(faces[:, ::-1])
     shapedirs = raw["shapedirs"].astype(np.float64)
     fixed = False
-    if side == "left":
+    if side == "left" and left_model == "fixed":
         right_path = _mano_path(mano_dir, "right")
         right, _, _ = _read_raw(right_path)
         right_x = right["shapedirs"][:, 0, :]
@@ -195,6 +220,7 @@ def load_mano_arrays(mano_dir: str | Path, side: str) -> ManoArrays:
         side=side,
         path=path,
         shapedirs_fixed=fixed,
+        left_model=left_model if side == "left" else "fixed",
     )
 
 
@@ -363,7 +389,7 @@ class ManoLayer(nn.Module):
 def mano_vertices(layer: ManoLayer, global_orient: Any, hand_pose: Any, betas: Any, transl: Any) -> np.ndarray:
     """(N, 778, 3) float64 vertices of `layer` for numpy parameters (betas (10,) or (N, 10)), no autograd."""
     n = len(global_orient)
-    as_t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)  # noqa: E731
+    as_t = lambda a: torch.as_tensor(np.array(a, dtype=np.float64))  # a copy: broadcast views are read-only  # noqa: E731
     with torch.no_grad():
         out = layer(as_t(global_orient), as_t(hand_pose), as_t(np.broadcast_to(betas, (n, layer.num_betas))),
                     as_t(transl))
@@ -409,11 +435,64 @@ def transform_mano_to_frame(global_orient: np.ndarray, transl: np.ndarray, R: np
     return orient, moved
 
 
-@functools.lru_cache(maxsize=8)
-def _cached_layer(mano_dir: str, side: str, device: str) -> ManoLayer:
-    return ManoLayer(load_mano_arrays(mano_dir, side)).to(device).eval()
+@functools.lru_cache(maxsize=16)
+def _cached_layer(mano_dir: str, side: str, device: str, left_model: str) -> ManoLayer:
+    return ManoLayer(load_mano_arrays(mano_dir, side, left_model)).to(device).eval()
 
 
-def get_layer(mano_dir: str | Path, side: str, device: str = "cpu") -> ManoLayer:
-    """Default layer (full 45-d pose, flat hand mean), cached per (dir, side, device)."""
-    return _cached_layer(str(Path(mano_dir).resolve()), side, str(device))
+def get_layer(mano_dir: str | Path, side: str, device: str = "cpu", left_model: str = "fixed") -> ManoLayer:
+    """Default layer (full 45-d pose, flat hand mean), cached per (dir, side, device, left model)."""
+    if side == "right":
+        left_model = "fixed"  # one right model: do not build it twice
+    return _cached_layer(str(Path(mano_dir).resolve()), side, str(device), check_left_model(left_model))
+
+
+# ----------------------------------------------------------------------------------------------
+# Palm side, from the joints every MANO file holds
+
+# internal joint order (formats/mano.md section 4): the index and the little finger's MCP joints
+INDEX_MCP, PINKY_MCP = 1, 7
+PALM_RULE = "joints: n = (J_index_mcp - J_wrist) x (J_pinky_mcp - J_wrist), negated for the left hand; " \
+            "palmar = template vertices whose outward normal has n . normal > 0"
+
+
+@dataclass(frozen=True)
+class PalmSide:
+    side: str
+    normal: np.ndarray  # (3,) unit, out of the palm, template frame
+    palmar: np.ndarray  # (778,) bool
+    tip_normal: np.ndarray  # (3,) the same rule on the fingertip vertices (a cross-check)
+
+    @property
+    def palmar_count(self) -> int:
+        return int(np.count_nonzero(self.palmar))
+
+    def record(self) -> dict:
+        """What a store records of it (no vertex data)."""
+        return {"rule": PALM_RULE, "side": self.side, "normal": [round(float(x), 6) for x in self.normal],
+                "palmar_vertices": self.palmar_count}
+
+
+def palm_side(arrays: ManoArrays) -> PalmSide:
+    """The palm side of a MANO file's flat template, from its joints and kinematic tree alone.
+
+    A right palm seen face-on with the fingers up has the index on the viewer's right, so
+    (index MCP - wrist) x (little MCP - wrist) points out of the palm; a left hand is the mirror image
+    (the cross product of mirrored vectors flips, hence the negation). Joints come from J_regressor,
+    finger identity from the internal joint order that the kinematic tree fixes (1-3 index, 7-9
+    little), so no statistic of the mesh's shape enters (a skew rule points out of the back of the
+    real template). Raises HopeError where the joints cannot give a side.
+    """
+    from hope_data.geometry import palm_normal_from_joints, palmar_vertex_mask
+
+    label = str(arrays.path) if arrays.path is not None else f"MANO {arrays.side}"
+    joints = np.asarray(arrays.J_regressor) @ arrays.v_template
+    tips = arrays.v_template[list(FINGERTIP_VERTEX_IDS)]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        normal = palm_normal_from_joints(joints[0], joints[INDEX_MCP], joints[PINKY_MCP], arrays.side)
+        tip_normal = palm_normal_from_joints(joints[0], tips[1], tips[4], arrays.side)
+    if not (np.all(np.isfinite(normal)) and np.all(np.isfinite(tip_normal))):
+        raise HopeError(f"{label}: key 'J_regressor': wrist, index and little-finger joints are collinear; "
+                        "no palm side can be derived")
+    palmar = palmar_vertex_mask(arrays.v_template, arrays.faces, normal)
+    return PalmSide(arrays.side, normal, palmar, tip_normal)

@@ -129,11 +129,10 @@ def mano_for(mano_dir, side: str):
     """(layer, palmar vertex indices, faces, arrays) per process, built once."""
     key = (str(mano_dir), side)
     if key not in _MANO_CACHE:
-        from hope_data.geometry import palmar_vertex_mask
-        from hope_data.mano import get_layer, load_mano_arrays
+        from hope_data.mano import get_layer, load_mano_arrays, palm_side
 
         arrays = load_mano_arrays(mano_dir, side)
-        palmar = np.flatnonzero(palmar_vertex_mask(arrays.v_template, arrays.faces))
+        palmar = np.flatnonzero(palm_side(arrays).palmar)
         _MANO_CACHE[key] = (get_layer(mano_dir, side), palmar, np.asarray(arrays.faces), arrays)
     return _MANO_CACHE[key]
 

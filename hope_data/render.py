@@ -81,14 +81,20 @@ class View:
 
 
 def template_views(verts: np.ndarray, faces: np.ndarray, joints: np.ndarray | None = None,
-                   size: int = 256) -> list[View]:
-    """Palmar and dorsal cameras framing a flat-hand mesh, fingers up.
+                   size: int = 256, palm_normal: np.ndarray | None = None) -> list[View]:
+    """Palmar and dorsal cameras framing the flat right template, fingers up.
 
-    The palm normal comes from the mesh (geometry.estimate_palm_normal); "up" runs from the wrist
-    joint (joints[0], else the vertex nearest the mean of the lowest-variance end) to the centroid.
+    The palm normal is ``palm_normal``, else the right-hand rule on the wrist, index and little MCP
+    joints of ``joints`` (21, OpenPose order), as `mano.palm_side` does, never the mesh's shape;
+    "up" runs from the wrist joint (joints[0], else the vertex nearest the mean of the
+    lowest-variance end) to the centroid.
     """
     verts = np.asarray(verts, np.float64)
-    normal = geometry.estimate_palm_normal(verts, faces)
+    if palm_normal is None:
+        if joints is None:
+            raise ValueError("template_views: pass the template's joints or its palm_normal")
+        palm_normal = geometry.palm_normal_from_joints(joints[0], joints[5], joints[17], "right")
+    normal = np.asarray(palm_normal, np.float64) / np.linalg.norm(palm_normal)
     centre = 0.5 * (verts.min(0) + verts.max(0))
     wrist = np.asarray(joints[0], np.float64) if joints is not None else verts[np.argmin(verts @ _long_axis(verts))]
     up = verts.mean(0) - wrist
@@ -379,13 +385,14 @@ def template_mesh(mano_dir, side: str = "right") -> tuple[np.ndarray, np.ndarray
     return out.vertices[0].double().numpy(), layer.faces.numpy(), out.joints[0].double().numpy()
 
 
-def posed_vertices(mano_dir, side: str, frames: dict) -> np.ndarray:
-    """(F, 778, 3) camera-frame vertices from schema MANO fields (mano_global_orient, ...)."""
+def posed_vertices(mano_dir, side: str, frames: dict, left_model: str = "fixed") -> np.ndarray:
+    """(F, 778, 3) camera-frame vertices from schema MANO fields (mano_global_orient, ...); ``left_model``:
+    the store's (`mano.left_model_of(store.attrs)`)."""
     import torch
 
     from hope_data.mano import get_layer
 
-    layer = get_layer(mano_dir, side)
+    layer = get_layer(mano_dir, side, left_model=left_model)
     t = lambda k: torch.as_tensor(np.asarray(frames[k], np.float32))  # noqa: E731
     with torch.no_grad():
         out = layer(t("mano_global_orient"), t("mano_hand_pose"), t("mano_betas"), t("mano_transl"))
@@ -458,7 +465,9 @@ def load_track(store_path, track: int, mano_dir) -> TrackLabels:
     load = pressure.sum(1) if has_pressure and pressure.max() > 0 else touching.astype(np.float64)
     peak = int(np.argmax(load))
     mano_ok = np.asarray(fr["mano_valid"], bool)
-    posed = posed_vertices(mano_dir, info.side, fr) if mano_ok.any() else None
+    from hope_data.mano import left_model_of
+
+    posed = posed_vertices(mano_dir, info.side, fr, left_model_of(store.attrs)) if mano_ok.any() else None
     has_image = np.array([len(b) > 0 for b in fr["images"]], bool).reshape(info.length)
     known_k = np.any(fr["camera_K"].reshape(info.length, -1) != 0, axis=1)
     ok = mano_ok & has_image & known_k

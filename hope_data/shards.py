@@ -53,7 +53,7 @@ HEX32_RE = re.compile(r"^[0-9a-f]{32}$")
 NPY_EXT = re.compile(r"^[A-Za-z0-9_]+(\.[A-Za-z0-9_-]+)?\.npy$")
 JPG_EXT = re.compile(r"^frame_([0-9]+)\.jpg$")
 STORE_ATTRS_IN_META = ("schema_version", "source", "source_release", "pressure_unit", "contact_rule",
-                       "mano_origin", "image_mode", "mano_standin")
+                       "mano_origin", "image_mode", "mano_standin", "mano_left_model")
 MAX_MEMBER_BYTES = 64 << 20    # any member, whatever its type
 MAX_IMAGE_BYTES = 32 << 20
 MAX_JSON_BYTES = 1 << 20

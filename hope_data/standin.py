@@ -5,6 +5,13 @@ No MANO data is used: the mesh is built from tubes. Canonical placement of the r
 side, the wrist joint sits near (0.095, 0.006, 0.006) and the middle fingertip ~18 cm from the
 wrist ring. The left file mirrors x.
 
+Geometry variants (``VARIANTS``), so that rules are tested on hands whose shape statistics disagree:
+"standin" as above; "dorsal-heavy" adds a hump over the back of the palm and the proximal digits,
+so that the surface's skew along the palm axis points out of the back of the hand, as on the real
+MANO template (where a skew heuristic returns the dorsal side); "rotated" turns the whole model by
+a fixed rotation, so nothing may assume the canonical axes. ``palm_direction(variant)`` is the
+construction's palm direction (the ground truth a test compares derived rules with).
+
 Topology: 778 vertices, 1538 faces, one open surface (a disk: Euler characteristic 1) whose only
 boundary is a 16-vertex wrist ring carrying MANO's wrist-cap vertex ids (so `closed_faces` makes
 it watertight); fingertip apexes carry smplx's tip ids 744, 320, 443, 554, 671. Built as an
@@ -36,6 +43,12 @@ STANDIN_LABEL = "HOPE STAND-IN, NOT MANO"
 NUM_VERTS = 778
 M = 4  # half the ring size of a digit (8 vertices per ring)
 WRIST_OFFSET = np.array([0.095, 0.006, 0.006])
+VARIANTS = ("standin", "dorsal-heavy", "rotated")
+PALM_DIRECTION = np.array([0.0, -1.0, 0.0])  # canonical right hand: the palm faces -y
+# "rotated": a fixed turn about a skew axis (60 degrees)
+_VARIANT_ROTATION = np.array([[0.6666667, -0.3333333, 0.6666667],
+                              [0.6666667, 0.6666667, -0.3333333],
+                              [-0.3333333, 0.6666667, 0.6666667]])
 
 # digit name -> (joint ids proximal..distal, tip vertex id)
 DIGITS = {
@@ -293,8 +306,31 @@ def _smooth_field(rng, verts, n_waves=3, wavelength=0.08):
     return out / n_waves
 
 
-def standin_arrays(seed: int = 0) -> tuple[dict, dict]:
+def palm_direction(variant: str = "standin", side: str = "right") -> np.ndarray:
+    """Unit direction out of the palm of a variant's flat template, by construction."""
+    d = _VARIANT_ROTATION @ PALM_DIRECTION if variant == "rotated" else PALM_DIRECTION.copy()
+    return d * np.array([-1.0, 1.0, 1.0]) if side == "left" else d
+
+
+def _dorsal_hump(verts: np.ndarray, part: np.ndarray) -> np.ndarray:
+    """Raise the back (+y) of the palm and the digits' bases by up to 9 mm, fading towards the wrist
+    and the fingertips: the surface then skews to the dorsal side."""
+    palmish = np.array([p in ("palm", "web") or p.endswith("_base") for p in part])
+    y_mid = np.median(verts[palmish, 1])
+    x = verts[:, 0]
+    x_lo, x_hi = np.percentile(x[palmish], [5, 95])
+    along = np.clip((x - x_lo) / max(x_hi - x_lo, 1e-9), 0.0, 1.0)
+    fade = np.sin(np.pi * along) ** 2  # zero at the knuckles' far end and at the wrist
+    lift = np.where(palmish & (verts[:, 1] > y_mid), 0.009 * fade, 0.0)
+    out = verts.copy()
+    out[:, 1] += lift
+    return out
+
+
+def standin_arrays(seed: int = 0, variant: str = "standin") -> tuple[dict, dict]:
     """The right and left stand-in models as dicts of dense float64 arrays (file key names)."""
+    if variant not in VARIANTS:
+        raise ValueError(f"variant: expected one of {', '.join(VARIANTS)}, got {variant!r}")
     rng = np.random.default_rng(seed)
     geo = _build_geometry()
     perm = _relabel(geo)
@@ -304,6 +340,8 @@ def standin_arrays(seed: int = 0) -> tuple[dict, dict]:
     faces = perm[geo["faces"]]
     part = np.empty(V, dtype=object)
     part[perm] = geo["part"]
+    if variant == "dorsal-heavy":
+        verts = _dorsal_hump(verts, part)
 
     # joint regressor: ring centroids (wrist: wrist ring + first palm ring; CMC: radial palm patch)
     rows: dict[int, list[int]] = {0: list(geo["wrist"]) + list(geo["palm_rings"][0][0])}
@@ -389,6 +427,14 @@ def standin_arrays(seed: int = 0) -> tuple[dict, dict]:
     vt *= np.sign(vt[np.arange(45), np.abs(vt).argmax(1)])[:, None]
     hands_coeffs = (poses - hands_mean) @ vt.T
 
+    if variant == "rotated":  # every position and displacement field turns; axis-angles turn too
+        R = _VARIANT_ROTATION
+        verts, J = verts @ R.T, J @ R.T
+        shapedirs20 = np.einsum("ij,vjk->vik", R, shapedirs20)
+        posedirs = np.einsum("ij,vjk->vik", R, posedirs)
+        vt = np.einsum("ij,cpj->cpi", R, vt.reshape(45, 15, 3)).reshape(45, 45)
+        hands_mean = (hands_mean.reshape(15, 3) @ R.T).reshape(45)  # hands_coeffs unchanged: R is orthogonal
+
     kintree = np.array([MANO_PARENTS, range(16)], dtype=np.int64)
     kintree[0, 0] = 4294967295
     right = dict(v_template=verts, shapedirs20=shapedirs20, posedirs=posedirs, J_regressor=jreg,
@@ -459,11 +505,11 @@ def mano_pickle_bytes(model: dict, *, chumpy_style: bool = True, extra: dict | N
     return data
 
 
-def write_standin_mano(out_dir: str | Path, seed: int = 0) -> tuple[Path, Path]:
-    """Write MANO_RIGHT.pkl and MANO_LEFT.pkl stand-ins into out_dir; returns their paths."""
+def write_standin_mano(out_dir: str | Path, seed: int = 0, variant: str = "standin") -> tuple[Path, Path]:
+    """Write MANO_RIGHT.pkl and MANO_LEFT.pkl stand-ins (a `VARIANTS` geometry) into out_dir; returns their paths."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    right, left = standin_arrays(seed)
+    right, left = standin_arrays(seed, variant)
     paths = out_dir / "MANO_RIGHT.pkl", out_dir / "MANO_LEFT.pkl"
     for path, model in zip(paths, (right, left)):
         tmp = path.with_suffix(".pkl.tmp")

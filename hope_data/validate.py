@@ -9,7 +9,7 @@ import numpy as np
 
 from hope_data.checks import check_jpeg
 from hope_data.errors import HopeError
-from hope_data.schema import FRAME_FIELDS, check_attrs, check_frames, distance_threshold
+from hope_data.schema import FRAME_FIELDS, NUM_VERTICES, check_attrs, check_frames, distance_threshold
 from hope_data.store import FRAMES, MANIFEST, open_store, sha256_file
 
 VALIDATE_CHUNK = 4096  # frames per pass: validation streams, it never loads a whole store
@@ -78,22 +78,28 @@ def checksum_defects(root, manifest: dict) -> list[str]:
     return defects
 
 
-def validate_store(path, *, decode_images: bool = True) -> list[str]:
+def validate_store(path, *, decode_images: bool = True, mano_dir=None) -> list[str]:
     """All defects found; an empty list means the store is valid (its warnings: `validate_report`)."""
-    return validate_report(path, decode_images=decode_images)[0]
+    return validate_report(path, decode_images=decode_images, mano_dir=mano_dir)[0]
 
 
-def validate_report(path, *, decode_images: bool = True) -> tuple[list[str], list[str]]:
+def validate_report(path, *, decode_images: bool = True, mano_dir=None) -> tuple[list[str], list[str]]:
     """(defects, warnings). Defects make a store invalid (exit 1); warnings are printed and do not
-    fail: a stand-in hand, no hand inputs, tracks or sequences left out during conversion."""
+    fail: a stand-in hand, no hand inputs, tracks or sequences left out during conversion.
+
+    ``mano_dir`` (else $HOPE_MANO_DIR): the MANO files to check a pressure store's labels against the
+    palm side with (`palm_side_defects`); without one that check is skipped and a warning says so."""
     try:
         store = open_store(path, verify=False)  # validate re-hashes every file itself; a damaged chunk must not stop the content checks
     except HopeError as e:
         return [str(e)], []
+    mano_dir = mano_dir or os.environ.get("HOPE_MANO_DIR") or None
     defects, warnings = [], []
     for s in getattr(store, "parts", [store]):
-        defects += _validate_one(s, decode_images)
-        warnings += store_warnings(s)
+        one, valid_counts = _validate_one(s, decode_images)
+        palm_defects, palm_warnings = palm_side_defects(s, valid_counts, mano_dir)
+        defects += one + palm_defects
+        warnings += store_warnings(s) + palm_warnings
     if not decode_images:
         warnings.append(f"{path}: images were not decoded (--skip-image-decode)")
     return defects, warnings
@@ -134,6 +140,56 @@ def store_warnings(store) -> list[str]:
     if failed:
         out.append(f"{where}: {len(failed)} sequence(s) failed to convert (manifest.json failed_units)")
     return out
+
+
+PALMAR_FRACTION_MIN = 0.9  # of pressure-valid vertex-frames; a glove or a pad measures the palm side
+
+
+def palm_side_defects(store, valid_counts: dict[str, np.ndarray], mano_dir) -> tuple[list[str], list[str]]:
+    """(defects, warnings) of a pressure store's palm side.
+
+    ``valid_counts``: per hand side, how many frames have a pressure label at each vertex. A store
+    with pressure labels must record `palm_side` (the joint rule, `mano.palm_side`); with MANO files
+    of the same kind as the store's (stand-in or not), at least PALMAR_FRACTION_MIN of its
+    pressure-valid vertex-frames must lie on the palmar vertices those files give."""
+    where = str(store.path)
+    labelled = {side: c for side, c in valid_counts.items() if c.sum() > 0}
+    if not labelled:
+        return [], []
+    recorded = store.attrs.get("palm_side")
+    if not isinstance(recorded, dict) or not all(isinstance(recorded.get(s), dict) and "joints" in
+                                                 str(recorded[s].get("rule", "")) for s in labelled):
+        return [f"{where}: attribute 'palm_side' is missing or names no joint rule for the "
+                f"{'/'.join(sorted(labelled))} hand: its pressure labels were placed by an older palm rule (one "
+                f"that picks the back of the real MANO hand); convert again"], []
+    if not mano_dir:
+        return [], [f"{where}: the palm side of the pressure labels was not checked against MANO files (pass "
+                    f"--mano-dir or set HOPE_MANO_DIR)"]
+    from hope_data.mano import load_mano_arrays, palm_side
+
+    defects, warnings = [], []
+    for side, counts in sorted(labelled.items()):
+        try:
+            arrays = load_mano_arrays(mano_dir, side)
+            palm = palm_side(arrays)
+        except HopeError as e:
+            return [f"{where}: palm side not checked: {e}"], []
+        if bool(arrays.is_standin) != bool(store.attrs.get("mano_standin")):
+            warnings.append(f"{where}: palm side not checked: the store was made with "
+                            f"{'the stand-in hand' if store.attrs.get('mano_standin') else 'MANO files'}, "
+                            f"{mano_dir} holds {'the stand-in' if arrays.is_standin else 'MANO files'}")
+            continue
+        fraction = float(counts[palm.palmar].sum() / counts.sum())
+        if fraction < PALMAR_FRACTION_MIN:
+            defects.append(f"{where}: field 'pressure_valid': only {100 * fraction:.1f} % of the {side} hand's "
+                           f"pressure-valid vertex-frames lie on the palm side that {arrays.path}'s joints give "
+                           f"(at least {100 * PALMAR_FRACTION_MIN:.0f} % expected): labels on the back of the hand; "
+                           f"convert again")
+        if recorded[side].get("palmar_vertices") != palm.palmar_count:
+            warnings.append(f"{where}: attribute 'palm_side' records {recorded[side].get('palmar_vertices')} palmar "
+                            f"{side} vertices, {arrays.path} gives {palm.palmar_count}: other MANO files than the "
+                            f"conversion's?")
+    return defects, warnings
 
 
 def _label_defects(frames: dict, attrs: dict) -> tuple[int, int]:
@@ -177,15 +233,16 @@ def _image_defects(store, where: str, limit: int = 20) -> list[str]:
     return bad
 
 
-def _validate_one(store, decode_images: bool = True) -> list[str]:
-
+def _validate_one(store, decode_images: bool = True) -> tuple[list[str], dict[str, np.ndarray]]:
+    """(defects, per hand side the count of pressure-valid frames at each vertex)."""
     where = str(store.path)
     defects = []
+    valid_counts = {"right": np.zeros(NUM_VERTICES, np.int64), "left": np.zeros(NUM_VERTICES, np.int64)}
     try:
         check_attrs(store.attrs, f"{where}/{FRAMES} attributes")
     except HopeError as e:
         defects.append(str(e))
-        return defects
+        return defects, valid_counts
     n = store.num_frames
     for name, spec in {**FRAME_FIELDS, **store.store_fields}.items():
         arr = store.array(name)
@@ -213,6 +270,7 @@ def _validate_one(store, decode_images: bool = True) -> list[str]:
     if len({t.track_id for t in store.tracks}) != len(store.tracks):
         defects.append(f"{where}: track table: field 'track_id' is not unique")
     relabel, relabel_first = 0, -1
+    tracks_of_side = {side: [t.index for t in store.tracks if t.side == side] for side in valid_counts}
     for a in range(0, n, VALIDATE_CHUNK):
         b = min(n, a + VALIDATE_CHUNK)
         try:
@@ -224,6 +282,8 @@ def _validate_one(store, decode_images: bool = True) -> list[str]:
             check_frames(frames, store.attrs, f"{where}: frames {a}..{b - 1}")
         except HopeError as e:
             defects.append(str(e))
+        for side, indices in tracks_of_side.items():
+            valid_counts[side] += frames["pressure_valid"][np.isin(track[a:b], indices)].sum(0)
         wrong, first = _label_defects(frames, store.attrs)
         relabel += wrong
         relabel_first = a + first if relabel_first < 0 and first >= 0 else relabel_first
@@ -240,4 +300,4 @@ def _validate_one(store, decode_images: bool = True) -> list[str]:
         defects.append(f"{where}: {MANIFEST} counts ({c.get('tracks')} tracks, {c.get('frames')} frames) differ from "
                        f"the arrays ({len(store.tracks)} tracks, {n} frames)")
     defects += [f"{where}/{d}" for d in checksum_defects(store.path, manifest)]
-    return defects
+    return defects, valid_counts

@@ -26,6 +26,7 @@ from torch.utils.data import Dataset, IterableDataset, Sampler
 
 from hope_data.errors import HopeError
 from hope_data.features import SCALE, TOKENS, precision_of, scale_path, tokens_path
+from hope_data.mano import left_model_of
 
 LABEL_FIELDS = ("pressure", "pressure_valid", "contact", "contact_valid")
 MANO_FIELDS = ("mano_hand_pose", "mano_global_orient", "mano_transl", "mano_betas", "mano_valid")
@@ -47,8 +48,11 @@ def decode_frames(jpegs: list[bytes], size: int = IMAGE_SIZE, where: str = "imag
     return out
 
 
-def clip_to_sample(clip: dict, *, side: str, source_index: int = 0, where: str = "clip") -> dict[str, np.ndarray]:
+def clip_to_sample(clip: dict, *, side: str, source_index: int = 0, where: str = "clip",
+                   left_model: str = "fixed") -> dict[str, np.ndarray]:
     """A store/shard clip dict (schema field names) -> a training sample (model field names).
+
+    ``left_model`` (hope_data.mano.LEFT_MODELS): the left MANO model the clip's betas belong to.
 
     Frames without a hand input (mano_valid false) keep zero inputs, the schema's fill, whatever
     the source holds there; a frame marked valid with a non-finite value is an error.
@@ -74,6 +78,7 @@ def clip_to_sample(clip: dict, *, side: str, source_index: int = 0, where: str =
         "pressure_valid": np.asarray(clip["pressure_valid"], dtype=bool) & mano_valid[:, None],
         "contact_valid": np.asarray(clip["contact_valid"], dtype=bool) & mano_valid[:, None],
         "is_left": np.asarray(side == "left"),
+        "left_as_released": np.asarray(side == "left" and left_model == "as-released"),
         "source": np.asarray(source_index, dtype=np.int64),
         "frame_mask": np.ones(len(mano_valid), dtype=bool),  # frames a metric counts (evaluation)
     }
@@ -165,6 +170,15 @@ def _lookup(group, path: str):
         return group[path]
     except KeyError:
         return None
+
+
+def _left_model(store, hand_input: str) -> str:
+    """The left model of the hand input: the store's own MANO, or an attached estimate set's."""
+    if hand_input == "gt":
+        return left_model_of(store.attrs, f"{store.path}: attribute 'mano_left_model'")
+    record = store.manifest.get("estimates", {}).get(hand_input, {})
+    return left_model_of(record if isinstance(record, dict) else {},
+                         f"{store.path}: estimate set {hand_input!r} field 'mano_left_model'")
 
 
 def hand_input_arrays(store, path: str, hand_input: str = "gt") -> dict[str, str]:
@@ -303,6 +317,7 @@ class StoreClips(Dataset):
         self.store = open_store(store_path)
         self.clip_len, self.source_index, self.use_rgb = clip_len, source_index, use_rgb
         self.hand_input = hand_input
+        self.left_model = _left_model(self.store, hand_input)
         self.arrays = ({name: name for name in LABEL_FIELDS + ("timestamp_ns",)}
                        | hand_input_arrays(self.store, self.path, hand_input))
         self.features = feature_arrays(self.store, backbone_id, self.path) if use_rgb else None
@@ -399,7 +414,8 @@ class StoreClips(Dataset):
         where = f"{self.path} track {self.store.tracks[track_index].track_id} frames {start}+{length}"
         if self.hand_input != "gt":
             where += f" (estimates/{self.hand_input})"
-        sample = clip_to_sample(clip, side=self.sides[track_index], source_index=self.source_index, where=where)
+        sample = clip_to_sample(clip, side=self.sides[track_index], source_index=self.source_index, where=where,
+                                left_model=self.left_model)
         sample["frame_mask"] = np.arange(length) >= first_new
         if self.cover_all:  # evaluation scores every labelled frame, also those the hand input misses
             sample["label_pressure_valid"] = np.asarray(clip["pressure_valid"], dtype=bool)
@@ -582,7 +598,9 @@ class StreamClips(IterableDataset):
                 self.info.pressure_unit = unit
             elif unit is not None and unit != self.info.pressure_unit and clip["pressure_valid"].any():
                 raise HopeError(f"{where}: field 'pressure_unit' is {unit!r}, the stream's is {self.info.pressure_unit!r}")
-            sample = clip_to_sample(clip, side=meta.get("side", "right"), source_index=self.source_index, where=where)
+            store_meta = meta.get("store") or {}
+            sample = clip_to_sample(clip, side=meta.get("side", "right"), source_index=self.source_index, where=where,
+                                    left_model=left_model_of(store_meta, f"{where}: field 'mano_left_model'"))
             if self.use_rgb:
                 if self.stream.feature:
                     sample[TOKENS] = clip[TOKENS]
@@ -618,7 +636,8 @@ class StreamMixture(IterableDataset):
 class HandPoser(nn.Module):
     """Hand-local vertices: MANO posed with zero global orientation and zero translation.
 
-    Holds the right and the left layer; each sample uses its track's side.
+    Holds the right layer and both left models (hope_data.mano.LEFT_MODELS); each sample uses its
+    track's side and, for a left hand, the model its betas belong to (`left_as_released`).
     """
 
     def __init__(self, mano_dir, device="cpu"):
@@ -627,7 +646,14 @@ class HandPoser(nn.Module):
 
         mano_dir = resolve_mano_dir(mano_dir)
         self.right = get_layer(mano_dir, "right", device=device)
-        self.left = get_layer(mano_dir, "left", device=device)
+        self.left = get_layer(mano_dir, "left", device=device, left_model="fixed")
+        self.left_released = get_layer(mano_dir, "left", device=device, left_model="as-released")
+
+    def _groups(self, is_left, left_as_released):
+        """(layer, mask) over the flattened samples: right, left "fixed", left "as-released"."""
+        left = is_left.bool()
+        released = left & (left_as_released.bool() if left_as_released is not None else torch.zeros_like(left))
+        return ((self.right, ~left), (self.left, left & ~released), (self.left_released, released))
 
     def _pose(self, layer, hand_pose, betas):
         zeros = torch.zeros(hand_pose.shape[0], 3, dtype=hand_pose.dtype, device=hand_pose.device)
@@ -640,24 +666,25 @@ class HandPoser(nn.Module):
         return self._pose(self.right, zeros, torch.zeros(1, 10))[0].cpu()
 
     @torch.no_grad()
-    def rest_wrist(self, betas, is_left) -> torch.Tensor:
+    def rest_wrist(self, betas, is_left, left_as_released=None) -> torch.Tensor:
         """betas (B,T,10), is_left (B,) -> (B,T,3): the rest wrist joint J0, MANO's centre of global rotation."""
         out = torch.empty(*betas.shape[:-1], 3, device=betas.device)
-        left = is_left.reshape(-1).bool()
-        for layer, mask in ((self.right, ~left), (self.left, left)):
+        released = left_as_released.reshape(-1) if left_as_released is not None else None
+        for layer, mask in self._groups(is_left.reshape(-1), released):
             if mask.any():  # J0 is linear in betas (hope_data.mano.rest_wrist_joint)
                 j = layer.J_template[0, :3] + betas[mask].float() @ layer.J_shapedirs[:, :3]
                 out[mask] = j.to(out.dtype)
         return out
 
     @torch.no_grad()
-    def forward(self, hand_pose, betas, is_left) -> torch.Tensor:
-        """hand_pose (B,T,45), betas (B,T,10), is_left (B,) -> (B,T,778,3)."""
+    def forward(self, hand_pose, betas, is_left, left_as_released=None) -> torch.Tensor:
+        """hand_pose (B,T,45), betas (B,T,10), is_left (B,), left_as_released (B,) or None -> (B,T,778,3)."""
         b, t = hand_pose.shape[:2]
         flat_pose, flat_betas = hand_pose.reshape(b * t, 45).float(), betas.reshape(b * t, 10).float()
-        left = is_left.reshape(b, 1).expand(b, t).reshape(-1).bool()
+        per_frame = lambda x: x.reshape(b, 1).expand(b, t).reshape(-1)  # noqa: E731
+        released = per_frame(left_as_released) if left_as_released is not None else None
         verts = torch.empty(b * t, 778, 3, device=hand_pose.device)
-        for layer, mask in ((self.right, ~left), (self.left, left)):
+        for layer, mask in self._groups(per_frame(is_left), released):
             if mask.any():
                 verts[mask] = self._pose(layer, flat_pose[mask], flat_betas[mask]).to(verts.dtype)
         return verts.reshape(b, t, 778, 3)
@@ -676,8 +703,8 @@ def prepare_batch(batch: dict, *, poser: HandPoser | None, backbone=None, device
     if "verts_local" not in out and use_pose:
         if poser is None:
             raise HopeError("data.mano_dir: a MANO directory is needed to pose the hand vertices")
-        out["verts_local"] = poser(out["hand_pose"], out["betas"], out["is_left"])
-        out["rest_wrist"] = poser.rest_wrist(out["betas"], out["is_left"])
+        out["verts_local"] = poser(out["hand_pose"], out["betas"], out["is_left"], out.get("left_as_released"))
+        out["rest_wrist"] = poser.rest_wrist(out["betas"], out["is_left"], out.get("left_as_released"))
     if SCALE in out:
         # int8 tokens travel as they are stored (half the bytes of float16) and are dequantised here,
         # on the device, by hope_data.features.dequantize's rule: q * scale per token.

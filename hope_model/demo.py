@@ -32,6 +32,7 @@ import numpy as np
 import typer
 
 from hope_data.errors import HopeError
+from hope_data.mano import left_model_of
 
 SOURCES = ("pvdb", "opentouch", "dexycb", "arctic")
 # (kind, grasp, options) cycled per source. The pressure sources perform scripted presses (as
@@ -404,7 +405,8 @@ def held_out_peak_forces(checkpoint: str, store_paths: list, mano_dir: Path) -> 
             ok = np.asarray(fr["mano_valid"], bool)
             if not ok.any():
                 continue
-            posed, faces = R.posed_vertices(mano_dir, t.side, fr), R.faces_for(mano_dir, t.side)
+            posed = R.posed_vertices(mano_dir, t.side, fr, left_model_of(store.attrs))
+            faces = R.faces_for(mano_dir, t.side)
             labelled = np.where(fr["pressure_valid"], fr["pressure"], 0.0)
             gt = R.frame_forces(labelled, posed, faces, unit)
             pred = R.frame_forces(np.where(fr["pressure_valid"], pr["pressure"], 0.0), posed, faces, unit)
@@ -574,7 +576,7 @@ def make_pictures(root: Path, results: list[SourceResult], checkpoint: str, mano
         t = (fr["timestamp_ns"] - fr["timestamp_ns"][0]) / 1e9
         ok = np.asarray(fr["mano_valid"], bool)
         if ok.any():
-            posed = R.posed_vertices(mano_dir, info.side, fr)
+            posed = R.posed_vertices(mano_dir, info.side, fr, left_model_of(store.attrs))
             side_faces = R.faces_for(mano_dir, info.side)
             if has_p:
                 gt_force = R.frame_forces(np.where(fr["pressure_valid"], fr["pressure"], 0.0), posed, side_faces, unit)

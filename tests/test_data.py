@@ -283,3 +283,33 @@ def test_streamed_clips_need_tokens_of_the_configured_backbone(feature_store, tm
         (STANDIN_ID, True, "int8")
     sample = next(iter(stream))
     assert sample["patch_tokens"].dtype == np.int8 and sample["patch_scale"].shape == (10, 196)
+
+
+def test_left_hands_are_posed_with_the_left_model_their_store_states(tmp_path, mano_dir):
+    """A store whose left betas were fitted with the MANO left file as released (DexYCB, ARCTIC) is posed
+    with that model; a store that says nothing, or "fixed", with the x-row fix (smplx issue 48)."""
+    from hope_data.mano import get_layer, mano_vertices
+    from hope_model.data import HandPoser
+
+    poser = HandPoser(mano_dir)
+    for left_model in ("as-released", "fixed", None):
+        attrs = {"mano_left_model": left_model} if left_model else {}
+        path = write_store(tmp_path / f"store_{left_model}", [5, 5, 5], attrs=attrs)
+        ds = StoreClips(path, clip_len=5, use_rgb=False, cover_all=True)
+        samples = [ds[i] for i in range(len(ds))]
+        batch = prepare_batch(torch.utils.data.default_collate(samples), poser=poser)
+        store = open_store(path)
+        for i, s in enumerate(samples):
+            side = store.tracks[i].side
+            want_model = left_model or "fixed"
+            assert bool(s["left_as_released"]) == (side == "left" and want_model == "as-released")
+            zero = np.zeros((5, 3))
+            expect = mano_vertices(get_layer(mano_dir, side, left_model=want_model), zero, s["hand_pose"],
+                                   s["betas"], zero)
+            np.testing.assert_allclose(batch["verts_local"][i].numpy(), expect, atol=2e-5)
+            if side == "left":  # the two left models differ on these betas: the test can fail
+                other = "fixed" if want_model == "as-released" else "as-released"
+                wrong = mano_vertices(get_layer(mano_dir, side, left_model=other), zero, s["hand_pose"], s["betas"], zero)
+                assert np.abs(wrong - expect).max() > 1e-3
+    with pytest.raises(HopeError, match="attribute 'mano_left_model': expected one of fixed, as-released"):
+        StoreClips(write_store(tmp_path / "bad", [5], attrs={"mano_left_model": "mirrored"}), clip_len=5, use_rgb=False)

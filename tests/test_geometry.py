@@ -294,17 +294,6 @@ def test_palmar_mask_picks_the_given_side_and_follows_winding():
         np.testing.assert_array_equal(g.palmar_vertex_mask(v, f[:, ::-1], palm_normal=normal), mask)
 
 
-def test_palm_normal_estimate_follows_the_curl():
-    v, f = slab(bend=0.03)  # the far end curls towards -z: the palm faces -z
-    n = g.estimate_palm_normal(v, f)
-    assert n @ [0, 0, -1] > 0.99
-    mask = g.palmar_vertex_mask(v, f)
-    flat = (np.abs(v[:, 0]) < 0.02) & (np.abs(v[:, 1]) < 0.03)
-    assert mask[flat & (v[:, 2] < 0)].all() and not mask[flat & (v[:, 2] > 0)].any()
-    with pytest.raises(ValueError):
-        g.estimate_palm_normal(*slab())  # a symmetric slab has no palm side
-
-
 def test_palm_normal_from_joints_handedness():
     # right palm towards +z, fingers +y: the index side is +x
     n = g.palm_normal_from_joints([0, 0, 0], [0.02, 0.08, 0], [-0.03, 0.07, 0], "right")

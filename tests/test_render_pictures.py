@@ -32,8 +32,13 @@ def template(mano_dir):
     return R.template_mesh(mano_dir)
 
 
-def palm_patch(verts, faces, radius=0.035):
-    palmar = geometry.palmar_vertex_mask(verts, faces)
+def template_palmar(verts, faces, joints):
+    """Palmar vertices of the right template, from its wrist, index and little MCP joints (mano.palm_side's rule)."""
+    return geometry.palmar_vertex_mask(verts, faces, geometry.palm_normal_from_joints(joints[0], joints[5], joints[17]))
+
+
+def palm_patch(verts, faces, joints, radius=0.035):
+    palmar = template_palmar(verts, faces, joints)
     centre = verts[palmar].mean(0)
     seed = np.flatnonzero(palmar)[np.argmin(np.linalg.norm(verts[palmar] - centre, axis=1))]
     return palmar & (np.linalg.norm(verts - verts[seed], axis=1) < radius)
@@ -41,7 +46,7 @@ def palm_patch(verts, faces, radius=0.035):
 
 def test_contact_vertices_appear_in_their_colour(template):
     verts, faces, joints = template
-    contact = palm_patch(verts, faces)
+    contact = palm_patch(verts, faces, joints)
     inner = interior(contact, faces)
     assert inner.sum() >= 10
     colours = R.contact_colors(contact)
@@ -77,10 +82,10 @@ def test_pressure_and_coverage_colours():
 
 def test_overlay_projects_contact_colour(template):
     verts, faces, joints = template
-    contact = palm_patch(verts, faces)
+    contact = palm_patch(verts, faces, joints)
     inner = interior(contact, faces)
     # put the flat hand 0.4 m in front of a camera, palm towards it
-    normal = geometry.estimate_palm_normal(verts, faces)
+    normal = geometry.palm_normal_from_joints(joints[0], joints[5], joints[17])
     cam_view = R.template_views(verts, faces, joints, size=200)[0]
     verts_cam = verts @ cam_view.world_to_cam[:3, :3].T + cam_view.world_to_cam[:3, 3]
     assert (normal @ cam_view.world_to_cam[:3, :3].T)[2] < 0  # palm faces the camera
@@ -152,7 +157,7 @@ def labelled_store(out, mano_dir, *, pressure: bool, zero_k: bool = False, no_ma
     from hope_data.store import StoreWriter, Track
 
     verts, faces, joints = R.template_mesh(mano_dir)
-    patch = palm_patch(verts, faces)
+    patch = palm_patch(verts, faces, joints)
     view = R.template_views(verts, faces, joints, size=200)[0]
     rot, t = view.world_to_cam[:3, :3], view.world_to_cam[:3, 3]
     t = t + np.array([0.0, 0.0, 0.4]) - (verts @ rot.T + t).mean(0)
@@ -166,7 +171,7 @@ def labelled_store(out, mano_dir, *, pressure: bool, zero_k: bool = False, no_ma
     f["contact_valid"][:] = True
     f["contact"][TOUCH] = patch
     if pressure:
-        palmar = geometry.palmar_vertex_mask(verts, faces)
+        palmar = template_palmar(verts, faces, joints)
         f["pressure_valid"][:] = palmar
         f["pressure"][TOUCH] = np.where(patch & palmar, 5.0, 0.0)
     f["camera_K"][:] = 0.0 if zero_k else K_TEST
@@ -205,7 +210,7 @@ def test_contact_panels_carry_a_legend_of_their_colours(template, tmp_path):
     import cv2
 
     verts, faces, joints = template
-    row = {"name": "gt", "contact": palm_patch(verts, faces), "contact_valid": np.ones(778, bool)}
+    row = {"name": "gt", "contact": palm_patch(verts, faces, joints), "contact_valid": np.ones(778, bool)}
     path = R.label_figure(tmp_path / "l.png", verts, faces, [row], joints=joints)
     img = cv2.imread(str(path))[:, :, ::-1].astype(int)
     for name, rgb in R.CONTACT_LEGEND:  # unshaded swatches: the mesh's shaded pixels never equal them

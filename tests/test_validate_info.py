@@ -172,3 +172,76 @@ def test_info_lists_dead_taxels_masked_frames_and_skipped_tracks(tmp_path):
     assert "frames masked for NaN/absurd raw values: mano 2, object_pose 1" in text
     assert "skipped tracks: 1\n  s0/1/right: x.jpg: truncated JPEG" in text
     assert f"warning: {path}: 1 track(s) were skipped during conversion (first s0/1/right: x.jpg: truncated JPEG)" in text
+
+
+class PressureTiny(TinyConverter):
+    """TinyConverter with pressure labels on the vertices of `pressure_valid` (778,), and the palm side recorded."""
+
+    def __init__(self, raw, *, pressure_valid, record_palm=True, **kw):
+        super().__init__(raw, **kw)
+        self.pressure_valid, self.record_palm = pressure_valid, record_palm
+
+    def store_attrs(self) -> dict:
+        from hope_data.mano import load_mano_arrays, palm_side
+
+        attrs = super().store_attrs()
+        if self.record_palm:
+            attrs["palm_side"] = {"right": palm_side(load_mano_arrays(self.mano_dir, "right")).record()}
+        return attrs
+
+    def convert_unit(self, unit):
+        tracks = super().convert_unit(unit)
+        for t in tracks:
+            t.frames["pressure_valid"][:] = self.pressure_valid
+            t.frames["pressure"][:, self.pressure_valid] = 2.0
+        return tracks
+
+
+def pressure_store(tmp_path, name, mano_dir, mask, **kw):
+    run_conversion(PressureTiny(tmp_path, mano_dir=mano_dir, pressure_valid=mask, distance_mm=near_threshold(),
+                                cast=exact, **kw), tmp_path / name, progress=False)
+    return tmp_path / name
+
+
+def test_validate_checks_the_palm_side_of_pressure_labels(tmp_path, mano_dir, mano_right, monkeypatch):
+    from hope_data.mano import palm_side
+
+    monkeypatch.delenv("HOPE_MANO_DIR", raising=False)
+    palmar = palm_side(mano_right).palmar
+    palm_store = pressure_store(tmp_path, "palm", mano_dir, palmar)
+    assert validate_report(palm_store, mano_dir=mano_dir) == ([], [w for w in validate_report(palm_store)[1]
+                                                                   if "not checked" not in w])
+    assert f"palm side (from the MANO joints): right {palmar.sum()} palmar vertices, normal [" in info_text(palm_store)
+    back = pressure_store(tmp_path, "back", mano_dir, ~palmar)
+    defects, _ = validate_report(back, mano_dir=mano_dir)
+    assert defects == [f"{back}: field 'pressure_valid': only 0.0 % of the right hand's pressure-valid vertex-frames lie "
+                       f"on the palm side that {mano_dir / 'MANO_RIGHT.pkl'}'s joints give (at least 90 % expected): "
+                       "labels on the back of the hand; convert again"]
+    # 80 % on the palm is still too few
+    mixed = palmar.copy()
+    mixed[np.flatnonzero(~palmar)[: int(palmar.sum() / 4)]] = True
+    assert "only 80.0 %" in validate_report(pressure_store(tmp_path, "mixed", mano_dir, mixed), mano_dir=mano_dir)[0][0]
+    # HOPE_MANO_DIR serves as well; without any MANO folder the check is skipped, and says so
+    monkeypatch.setenv("HOPE_MANO_DIR", str(mano_dir))
+    assert len(validate_report(back)[0]) == 1
+    monkeypatch.delenv("HOPE_MANO_DIR")
+    defects, warnings = validate_report(back)
+    assert defects == [] and any("palm side of the pressure labels was not checked" in w for w in warnings)
+
+
+def test_pressure_store_without_the_joint_palm_rule_is_invalid(tmp_path, mano_dir, mano_right, monkeypatch):
+    from hope_data.mano import palm_side
+
+    monkeypatch.delenv("HOPE_MANO_DIR", raising=False)
+    old = pressure_store(tmp_path, "old", mano_dir, palm_side(mano_right).palmar, record_palm=False)
+    defects, _ = validate_report(old)
+    assert len(defects) == 1 and "attribute 'palm_side' is missing or names no joint rule for the right hand" in defects[0]
+    assert main_exit(["validate", str(old), "--mano-dir", str(mano_dir)]) == 1
+    # a contact-only store needs no palm side
+    assert validate_report(tiny_store(tmp_path, "contact_only", mano_dir=mano_dir))[0] == []
+
+
+def main_exit(argv) -> int:
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    return exc.value.code

@@ -100,11 +100,12 @@ def rigid_to_mano(R: np.ndarray, t: np.ndarray, root: np.ndarray) -> tuple[np.nd
 
 
 @lru_cache(maxsize=8)
-def hand_rig(mano_dir: str, side: str) -> HandRig:
+def hand_rig(mano_dir: str, side: str, left_model: str = "fixed") -> HandRig:
+    """``left_model`` (mano.LEFT_MODELS): the left model the source's fits use (left hands only)."""
     from hope_data import mano
 
-    layer = mano.get_layer(Path(mano_dir), side)
-    arrays = mano.load_mano_arrays(Path(mano_dir), side)
+    layer = mano.get_layer(Path(mano_dir), side, left_model=left_model)
+    arrays = mano.load_mano_arrays(Path(mano_dir), side, left_model)
     faces = np.asarray(arrays.faces, dtype=np.int64)
     template = np.asarray(arrays.v_template, dtype=np.float64)
     parents = np.asarray(arrays.parents, dtype=np.int64)
@@ -124,7 +125,8 @@ def hand_rig(mano_dir: str, side: str) -> HandRig:
     children = {int(p): j for j, p in enumerate(parents) if p > 0}
     tip_of_finger = {k: joints21[4 + 4 * k] for k in range(5)}
 
-    rig.palm_normal = geometry.palm_normal_from_joints(joints21[0], joints21[5], joints21[17], side)
+    palm = mano.palm_side(arrays)
+    rig.palm_normal = palm.normal
     lateral = joints21[17] - joints21[5]
     rig.lateral = lateral / np.linalg.norm(lateral)
     fwd = joints21[9] - joints21[0]
@@ -141,7 +143,7 @@ def hand_rig(mano_dir: str, side: str) -> HandRig:
     rig.flex_axes, rig.finger_of_joint, rig.level_of_joint, rig.spread_sign = axes, finger, level, spread_sign
 
     rig.outward_faces = faces if geometry._outward_sign(template, faces) > 0 else faces[:, ::-1].copy()
-    rig.palmar = geometry.palmar_vertex_mask(template, faces, rig.palm_normal)
+    rig.palmar = palm.palmar
     dominant = np.asarray(arrays.weights).argmax(axis=1)
     leaf = [j for j in range(1, 16) if j not in children]
     rig.tip_pads = np.zeros((5, len(template)), bool)

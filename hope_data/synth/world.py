@@ -43,10 +43,13 @@ GRASPS_FOR_KIND = {
 SOURCE_PLANS = {
     "pvdb": {"kinds": ("pad",), "grasps": PRESS_GRASPS, "cameras": 4, "style": "orbit", "left": 0.3},
     "opentouch": {"kinds": ("box", "cylinder", "sphere"), "grasps": GRASPS, "cameras": 1, "style": "ego", "left": 0.0},
-    "dexycb": {"kinds": ("box", "sphere", "cylinder"), "grasps": ("wrap", "pinch"), "cameras": 4, "style": "orbit", "left": 0.25},
-    "arctic": {"kinds": ("articulated_box",), "grasps": PRESS_GRASPS, "cameras": 2, "style": "ego+orbit", "left": 0.0},
+    "dexycb": {"kinds": ("box", "sphere", "cylinder"), "grasps": ("wrap", "pinch"), "cameras": 4, "style": "orbit", "left": 0.25,
+               "left_model": "as-released"},
+    "arctic": {"kinds": ("articulated_box",), "grasps": PRESS_GRASPS, "cameras": 2, "style": "ego+orbit", "left": 0.0,
+               "left_model": "as-released"},
     "mow": {"kinds": ("box", "sphere", "cylinder"), "grasps": GRASPS, "cameras": 1, "style": "orbit", "left": 0.0, "frames": 1},
 }
+# "left_model": the MANO left model the release's fits use (mano.LEFT_MODELS; "fixed" where absent)
 # how deep the deepest hand vertex sits inside the object during the hold, drawn per sequence
 CONTACT_DEPTH_M = (0.0008, 0.003)
 MAX_PENETRATION_M = 0.006  # a retried grasp never pushes any vertex deeper than this
@@ -388,7 +391,8 @@ def make_sequence(kind: str, grasp: str, frames: int, seed: int, mano_dir=None, 
                   sequence_id: str | None = None, fingers: tuple[int, ...] | None = None,
                   depth_m: tuple[float, float] = CONTACT_DEPTH_M, press_direction: str = "drawn",
                   rig_seed: int | None = None, camera_fovs: tuple[float, ...] | None = None,
-                  object_seed: int | None = None, camera_K: np.ndarray | None = None) -> SynthSequence:
+                  object_seed: int | None = None, camera_K: np.ndarray | None = None,
+                  left_model: str = "fixed") -> SynthSequence:
     """One hand-object sequence: the hand approaches, touches or grasps, holds and releases.
 
     Deterministic for (arguments, seed). ``fingers`` (fingertip press only; 0 thumb .. 4 little)
@@ -402,7 +406,8 @@ def make_sequence(kind: str, grasp: str, frames: int, seed: int, mano_dir=None, 
     seed alone, so sequences with one object_seed press the same object (ARCTIC has 11 objects and
     one template each). ``camera_K``: every camera renders with these intrinsics (3x3, pixels; MOW's
     renderer has one fixed rule); None: a centred principal point. ``two_hands`` (articulated box
-    only) adds the other hand pressing the box body, stored in ``other_hands`` with its own labels. ``camera_style`` is
+    only) adds the other hand pressing the box body, stored in ``other_hands`` with its own labels. ``left_model``
+    (mano.LEFT_MODELS) poses left hands with the model the source's fits use. ``camera_style`` is
     "orbit" (look-at cameras around the scene), "ego" (a head-mounted view) or "ego+orbit".
     """
     if kind not in KINDS:
@@ -435,7 +440,7 @@ def make_sequence(kind: str, grasp: str, frames: int, seed: int, mano_dir=None, 
             return _build(kind, grasp, frames, rng, mano_dir, side, num_cameras, width, height, fps,
                           contact_threshold_m, stiffness_kpa_per_mm, render, two_hands, camera_style,
                           sequence_id or f"{kind}_{grasp}_{seed}", fingers, depth_m, press_direction, rig_seed,
-                          camera_fovs, object_seed, camera_K)
+                          camera_fovs, object_seed, camera_K, left_model)
         except (_TooDeep, NoGrasp) as exc:
             last_error = exc
     raise RuntimeError(f"could not build a {kind}/{grasp} sequence for seed {seed}: {last_error}")
@@ -448,8 +453,8 @@ class _TooDeep(Exception):
 def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, height, fps,
            contact_threshold_m, stiffness, render, two_hands, camera_style, sequence_id, fingers=None,
            depth_m=CONTACT_DEPTH_M, press_direction="drawn", rig_seed=None, camera_fovs=None,
-           object_seed=None, camera_K=None) -> SynthSequence:
-    rig = hand_rig(mano_dir, side)
+           object_seed=None, camera_K=None, left_model="fixed") -> SynthSequence:
+    rig = hand_rig(mano_dir, side, left_model)
     betas = rng.normal(0.0, 0.5, 10)
     depth = rng.uniform(*depth_m)
     shape_rng = None if object_seed is None else np.random.default_rng([int(object_seed), 5151])
@@ -512,7 +517,7 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
     other_hands = []
     if two_hands and kind == "articulated_box":
         other_side = "left" if side == "right" else "right"
-        rig2 = hand_rig(mano_dir, other_side)
+        rig2 = hand_rig(mano_dir, other_side, left_model)
         betas2 = rng.normal(0.0, 0.5, 10)
         dims = contact_face["dims"]
         q2 = np.array([-dims["length"] * rng.uniform(0.35, 0.65), -dims["height"] * rng.uniform(0.4, 0.6), dims["width"] / 2])
@@ -617,7 +622,7 @@ def make_sequences(source: str, n: int, frames: int, seed: int, mano_dir=None, *
             kind, grasp, frames, int(rng.integers(2**31)), mano_dir, side=side,
             num_cameras=num_cameras or plan["cameras"], width=width, height=height, fps=fps, render=render,
             two_hands=(source == "arctic" and i % 2 == 1), camera_style=plan["style"],
-            sequence_id=f"{source}_{i:03d}_{kind}_{grasp}", **kwargs))
+            sequence_id=f"{source}_{i:03d}_{kind}_{grasp}", left_model=plan.get("left_model", "fixed"), **kwargs))
         if progress is not None:
             progress(1)
     return out
