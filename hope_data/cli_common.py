@@ -38,6 +38,10 @@ def run_cli(converter, out: Path, *, workers: int = 1, limit: int | None = None,
     pack = {"clip_len": clip_len, "stride": stride} if fmt in ("wds", "both") else None
     report = run_conversion(converter, out, workers=workers, limit=limit, resume=resume, overwrite=overwrite,
                             part=part, pack=pack)
+    if report.already_complete:
+        typer.echo(f"{report.out}: complete already ({report.units_total} sequences, {report.tracks} tracks, "
+                   f"{report.frames} frames, same arguments): nothing to do")
+        return 1 if strict and report.failed else 0
     typer.echo(f"{report.out}: {report.units_converted} of {report.units_total} sequences converted "
                f"({report.units_skipped_resume} already done), {report.tracks} tracks, {report.frames} frames")
     if report.failed:

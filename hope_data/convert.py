@@ -7,9 +7,13 @@ appends the labels, so it does not cap throughput as workers are added.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import json
 import os
+import signal
 import subprocess
+import threading
 import sys
 import traceback
 from collections import deque
@@ -23,8 +27,9 @@ from pathlib import Path
 from hope_data.errors import HopeError
 from hope_data.lock import exclusive_lock
 from hope_data.progress import progress as progress_bar
-from hope_data.store import (PreparedUnit, StoreWriteError, StoreWriter, Track, discard_prepared,
-                             prepare_unit)
+from hope_data.schema import SCHEMA_VERSION
+from hope_data.store import (MANIFEST, PreparedUnit, StoreWriteError, StoreWriter, Track, _resume_key,
+                             discard_prepared, prepare_unit)
 
 TOOLKIT_VERSION = "0.1.0"
 
@@ -75,6 +80,75 @@ class ConversionReport:
     frames: int = 0
     failed: dict[str, str] = field(default_factory=dict)
     manifest: dict | None = None
+    already_complete: bool = False  # --resume found the store published with these arguments: nothing to do
+
+
+class ConversionStopped(HopeError):
+    """A termination signal (SIGTERM, SIGHUP: a batch scheduler's requeue) stopped the conversion at a
+    unit boundary; every unit finished before it is durable and `--resume` continues after it."""
+
+
+STOP_SIGNALS = tuple(s for s in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None)) if s is not None)
+
+
+class _StopOnSignal:
+    """While active, a stop signal raises ConversionStopped at once when no unit is being written into the
+    store, else as soon as that unit is recorded (so a finished unit is never half-kept)."""
+
+    def __init__(self, writer: StoreWriter, report: ConversionReport):
+        self.writer, self.report, self.pending = writer, report, None
+        self._saved: dict = {}
+
+    def _message(self, signum: int) -> str:
+        r = self.report
+        return (f"{self.writer.out}: stopped by {signal.Signals(signum).name} after {r.units_converted + r.units_skipped_resume}"
+                f" of {r.units_total} sequences (each finished one is kept); run the same command with --resume")
+
+    def _handle(self, signum, frame) -> None:
+        if getattr(self.writer, "_unit_open", False):
+            self.pending = signum  # raised by `unit_recorded` once the unit is complete
+            return
+        raise ConversionStopped(self._message(signum))
+
+    def unit_recorded(self) -> None:
+        if self.pending is not None:
+            signum, self.pending = self.pending, None
+            raise ConversionStopped(self._message(signum))
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in STOP_SIGNALS:
+                self._saved[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, old in self._saved.items():
+            signal.signal(sig, old)
+
+
+def _complete_store_report(out: Path, attrs: dict, units: list[str]) -> ConversionReport | None:
+    """--resume on a published store: a report of nothing to do when it was made with these arguments; an
+    error when with others (so a requeued job succeeds and a changed command does not pass silently)."""
+    path = out / MANIFEST
+    if not path.is_file():
+        return None
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+        published = manifest["attrs"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise HopeError(f"{path}: not a readable HOPE manifest; pass --overwrite to convert again") from None
+    if _plain_json(_resume_key(published)) != _plain_json(_resume_key({"schema_version": SCHEMA_VERSION, **attrs})):
+        raise HopeError(f"{path}: a complete store made with other arguments exists (field 'attrs' differs); "
+                        "pass --overwrite to replace it")
+    counts = manifest.get("counts", {}) if isinstance(manifest.get("counts"), dict) else {}
+    failed = manifest.get("failed_units", {}) if isinstance(manifest.get("failed_units"), dict) else {}
+    return ConversionReport(out=out, units_total=len(units), units_skipped_resume=len(units), manifest=manifest,
+                            tracks=int(counts.get("tracks", 0)), frames=int(counts.get("frames", 0)),
+                            failed=dict(failed), already_complete=True)
+
+
+def _plain_json(value):
+    return json.loads(json.dumps(value, sort_keys=True, default=str))
 
 
 def git_commit() -> str:
@@ -123,7 +197,7 @@ def _convert_one(converter: Converter, unit: str, attrs: dict, scratch: Path, im
         if not tracks:
             raise HopeError(f"{unit}: no track could be made")
         return unit, prepare_unit(unit, tracks, attrs, scratch, image_chunk_bytes), None
-    except StoreWriteError:  # the disk, not the unit: stop the run
+    except (StoreWriteError, ConversionStopped):  # the disk or a stop signal, not the unit: stop the run
         raise
     except HopeError as e:
         return unit, None, str(e)
@@ -160,10 +234,11 @@ def _ready(converter: Converter) -> int:
 def _stop_pool(pool: ProcessPoolExecutor) -> None:
     """Stop a pool now (an error or Ctrl-C): queued units are dropped and running workers terminated
     (`_processes`: Python < 3.14 has no public way to stop a pool's busy workers)."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())  # shutdown() forgets them
     pool.shutdown(wait=False, cancel_futures=True)
-    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+    for proc in procs:
         proc.terminate()
-    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+    for proc in procs:
         proc.join(5)
 
 
@@ -189,75 +264,90 @@ def run_conversion(converter: Converter, out: str | Path, *, workers: int = 1, l
                       "arguments": {**converter.arguments, "part": part, "limit": limit}},
     }
     # One lock over conversion and packing (the writer and the packer re-enter it).
-    with exclusive_lock(out, "conversion"), StoreWriter(out, attrs, overwrite=overwrite, resume=resume,
-                                                        image_chunk_bytes=converter.image_chunk_bytes,
-                                                        checkpoint_seconds=checkpoint_seconds) as writer:
-        report = ConversionReport(out=out, units_total=len(units))
-        todo = [u for u in units if u not in writer.units_done]
-        report.units_skipped_resume = len(units) - len(todo)
-        bar = progress_bar(total=len(todo), desc=f"convert {converter.name}", unit="seq", disable=not progress)
+    with exclusive_lock(out, "conversion"):
+        done = _complete_store_report(out, attrs, units) if resume and not overwrite else None
+        if done is not None:
+            if pack and not (out / "wds").is_dir():
+                from hope_data.shards import pack_store
 
-        def consume(unit: str, prepared: PreparedUnit | None, error: str | None) -> None:
-            if error is None:
-                try:  # the unit was checked whole where it was converted; only its ids need the store
-                    writer.check_ids(prepared)
-                except HopeError as e:
-                    discard_prepared(prepared)
-                    error = str(e)
-            if error is not None:
-                report.failed[unit] = error
-                bar.write(f"skipped {unit}: {error}", file=sys.stderr)
-            else:
-                writer.add_prepared(prepared)
-                report.frames += prepared.num_frames
-                report.tracks += len(prepared.tracks)
-                report.units_converted += 1
-                writer.mark_unit_done(unit, len(prepared.tracks))
-            bar.update()
+                pack_store(out, **pack)
+            return done
+        with StoreWriter(out, attrs, overwrite=overwrite, resume=resume, image_chunk_bytes=converter.image_chunk_bytes,
+                         checkpoint_seconds=checkpoint_seconds) as writer:
+            report = ConversionReport(out=out, units_total=len(units))
+            with _StopOnSignal(writer, report) as stop:
+                _convert_units(converter, writer, units, report, workers, progress, stop)
+            if not writer.track_meta:
+                raise HopeError(f"{converter.raw}: none of {len(units)} {converter.name} sequences converted; first "
+                                f"error: {next(iter(report.failed.values()), 'none')}")
+            extra = {"failed_units": report.failed, "units_total": len(units), "part": part, **converter.extra_manifest()}
+            extra.update(converter.before_publish(writer) or {})
+            report.manifest = writer.publish(extra)
+            if pack:
+                from hope_data.shards import pack_store
 
-        pool = None
-        if workers > 1 and len(todo) > 1:  # started first: the workers import while the first unit converts
-            pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_worker_init,
-                                       initargs=(os.getpid(),))
-        try:
-            queue = iter(todo)
-            # In this process until the store has its layout (the first unit converted sets the chunk sizes).
-            for _ in range(workers if pool else 0):
-                pool.submit(_ready, converter)
-            while pool is None or writer.image_chunk_bytes is None:
-                unit = next(queue, None)
-                if unit is None:
-                    break
-                consume(*_convert_one(converter, unit, writer.attrs, writer.scratch, writer.image_chunk_bytes))
-            if pool:
-                # Results are written in unit order, with at most 2 x workers units in flight (bounded memory).
-                job = partial(_convert_one, converter, attrs=writer.attrs, scratch=writer.scratch,
-                              image_chunk_bytes=writer.image_chunk_bytes)
-                pending: deque = deque()
-                for unit in queue:
-                    pending.append(pool.submit(job, unit))
-                    if len(pending) >= 2 * workers:
-                        break
-                while pending:
-                    consume(*pending.popleft().result())
-                    nxt = next(queue, None)
-                    if nxt is not None:
-                        pending.append(pool.submit(job, nxt))
-        except BaseException:
-            if pool:
-                _stop_pool(pool)
-            raise
-        if pool:
-            pool.shutdown()
-        bar.close()
-        if not writer.track_meta:
-            raise HopeError(f"{converter.raw}: none of {len(units)} {converter.name} sequences converted; first error: "
-                            f"{next(iter(report.failed.values()), 'none')}")
-        extra = {"failed_units": report.failed, "units_total": len(units), "part": part, **converter.extra_manifest()}
-        extra.update(converter.before_publish(writer) or {})
-        report.manifest = writer.publish(extra)
-        if pack:
-            from hope_data.shards import pack_store
-
-            pack_store(out, **pack)
+                pack_store(out, **pack)
     return report
+
+
+def _convert_units(converter: Converter, writer: StoreWriter, units: list[str], report: ConversionReport,
+                   workers: int, progress: bool, stop: _StopOnSignal) -> None:
+    """Convert every unit the store does not hold yet, in this process or a pool, in unit order."""
+    todo = [u for u in units if u not in writer.units_done]
+    report.units_skipped_resume = len(units) - len(todo)
+    bar = progress_bar(total=len(todo), desc=f"convert {converter.name}", unit="seq", disable=not progress)
+
+    def consume(unit: str, prepared: PreparedUnit | None, error: str | None) -> None:
+        if error is None:
+            try:  # the unit was checked whole where it was converted; only its ids need the store
+                writer.check_ids(prepared)
+            except HopeError as e:
+                discard_prepared(prepared)
+                error = str(e)
+        if error is not None:
+            report.failed[unit] = error
+            bar.write(f"skipped {unit}: {error}", file=sys.stderr)
+        else:
+            writer.add_prepared(prepared)
+            report.frames += prepared.num_frames
+            report.tracks += len(prepared.tracks)
+            report.units_converted += 1
+            writer.mark_unit_done(unit, len(prepared.tracks))
+            stop.unit_recorded()
+        bar.update()
+
+    pool = None
+    if workers > 1 and len(todo) > 1:  # started first: the workers import while the first unit converts
+        pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_worker_init,
+                                   initargs=(os.getpid(),))
+    try:
+        queue = iter(todo)
+        # In this process until the store has its layout (the first unit converted sets the chunk sizes).
+        for _ in range(workers if pool else 0):
+            pool.submit(_ready, converter)
+        while pool is None or writer.image_chunk_bytes is None:
+            unit = next(queue, None)
+            if unit is None:
+                break
+            consume(*_convert_one(converter, unit, writer.attrs, writer.scratch, writer.image_chunk_bytes))
+        if pool:
+            # Results are written in unit order, with at most 2 x workers units in flight (bounded memory).
+            job = partial(_convert_one, converter, attrs=writer.attrs, scratch=writer.scratch,
+                          image_chunk_bytes=writer.image_chunk_bytes)
+            pending: deque = deque()
+            for unit in queue:
+                pending.append(pool.submit(job, unit))
+                if len(pending) >= 2 * workers:
+                    break
+            while pending:
+                consume(*pending.popleft().result())
+                nxt = next(queue, None)
+                if nxt is not None:
+                    pending.append(pool.submit(job, nxt))
+    except BaseException:
+        if pool:
+            _stop_pool(pool)
+        raise
+    if pool:
+        pool.shutdown()
+    bar.close()

@@ -151,10 +151,11 @@ def palm_side_defects(store, valid_counts: dict[str, np.ndarray], mano_dir) -> t
     ``valid_counts``: per hand side, how many frames have a pressure label at each vertex. A store
     with pressure labels must record `palm_side` (the joint rule, `mano.palm_side`); with MANO files
     of the same kind as the store's (stand-in or not), at least PALMAR_FRACTION_MIN of its
-    pressure-valid vertex-frames must lie on the palmar vertices those files give."""
+    pressure-valid vertex-frames must lie on the palmar vertices those files give. A store made without
+    MANO files (no `mano_standin` attribute) placed no label by a palm rule and is not checked."""
     where = str(store.path)
     labelled = {side: c for side, c in valid_counts.items() if c.sum() > 0}
-    if not labelled:
+    if not labelled or "mano_standin" not in store.attrs:  # no labels, or none placed with MANO files
         return [], []
     recorded = store.attrs.get("palm_side")
     if not isinstance(recorded, dict) or not all(isinstance(recorded.get(s), dict) and "joints" in

@@ -76,7 +76,7 @@ def _hold(raw: Path, unit: str) -> None:
     tmp.write_text(str(os.getpid()))
     os.replace(tmp, raw / "pids" / unit)  # readers never see an empty file
     in_worker = multiprocessing.parent_process() is not None
-    while ((raw / "hold").exists() and in_worker) or (raw / "hold_all").exists():
+    while ((raw / "hold").exists() and in_worker) or (raw / "hold_all").exists() or (raw / f"hold_{unit}").exists():
         time.sleep(0.05)
 
 
@@ -331,6 +331,41 @@ def test_killed_parent_stops_workers_and_resume_matches(tmp_path):
     assert report.units_skipped_resume == 1  # the unit converted before the kill was checkpointed
     _same_store(tmp_path / "out", tmp_path / "ref")
     assert validate_store(tmp_path / "out") == []
+
+
+@pytest.mark.attack("SIGTERM (a scheduler's requeue) halfway through a conversion, then the same command with "
+                    "--resume twice", "exit 1 with 'stopped by SIGTERM after 5 of 10 sequences'; the first resume "
+                    "converts only the other 5 and equals an uninterrupted run; the second says nothing to do, exit 0")
+@pytest.mark.parametrize("workers", [1, 2])
+def test_sigterm_keeps_finished_units_and_resume_is_idempotent(tmp_path, workers):
+    raw = _raw(tmp_path, n_units=10, bad=False)
+    run_conversion(ToyConverter(raw, {"images": True}), tmp_path / "ref", progress=False)
+    for p in (raw / "pids").iterdir():
+        p.unlink()
+    (raw / "hold_seq05").write_text("")  # the 6th unit waits: 5 are finished when the signal comes
+    run = _toy_cli(raw, tmp_path / "out", "--workers", workers, "--images", wait=False)
+    _wait_for(lambda: (raw / "pids" / "seq05").exists(), what="the conversion to reach seq05")
+    if workers > 1:  # the writer has recorded every unit before seq05
+        _wait_for(lambda: (raw / "pids" / "seq07").exists(), what="the pool to run ahead")
+        time.sleep(1.0)
+    run.send_signal(signal.SIGTERM)
+    out, err = run.communicate(timeout=120)
+    assert run.returncode == 1
+    assert f"{tmp_path / 'out'}: stopped by SIGTERM after 5 of 10 sequences (each finished one is kept); run the " \
+           "same command with --resume" in err
+    (raw / "hold_seq05").unlink()
+    again = _toy_cli(raw, tmp_path / "out", "--workers", workers, "--images", "--resume")
+    assert again.returncode == 0, again.stderr
+    assert "5 of 10 sequences converted (5 already done), 10 tracks" in again.stdout
+    _same_store(tmp_path / "out", tmp_path / "ref")
+    assert validate_store(tmp_path / "out") == []
+    third = _toy_cli(raw, tmp_path / "out", "--resume", "--images")  # a requeued array task on a finished store
+    assert third.returncode == 0, third.stderr
+    assert f"{tmp_path / 'out'}: complete already (10 sequences, 20 tracks, " in third.stdout
+    assert "nothing to do" in third.stdout
+    other = _toy_cli(raw, tmp_path / "out", "--resume")  # other arguments (no images): refused, store untouched
+    assert other.returncode == 1 and "a complete store made with other arguments exists" in other.stderr
+    _same_store(tmp_path / "out", tmp_path / "ref")
 
 
 def _file_size_limit(limit: int):
