@@ -10,11 +10,17 @@ STAMP := $(VENV)/.hope-installed
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml
+	@echo "setup: creating $(VENV) (about 1.5 minutes on a fresh machine)"
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@echo "setup: [1/3] pip"
 	$(PY) -m pip install -q --upgrade pip
+	@echo "setup: [2/3] PyTorch, CPU build (torch==2.13.0), before anything that depends on it"
 	$(PY) -m pip install -q torch==2.13.0
+	@echo "setup: [3/3] this toolkit and its extras (dev, backbone)"
 	$(PY) -m pip install -q -e '.[dev,backbone]'
 	touch $(STAMP)
+	@echo "setup: done. Put the commands (hope-convert, hope-synth, hope-train, ...) on PATH with:"
+	@echo "    source $(VENV)/bin/activate"
 
 test: $(STAMP)
 	$(PY) -m pytest tests

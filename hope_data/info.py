@@ -67,7 +67,8 @@ def info_text(path) -> str:
     if failed:
         lines.append(f"failed sequences: {len(failed)}")
         lines += [f"  {u}: {w}" for u, w in sorted(failed.items())]
-    lines += [f"warning: {w}" for part in getattr(store, "parts", [store]) for w in store_warnings(part)]
+    # the stand-in is said once, on the "MANO files" line above
+    lines += [f"warning: {w}" for part in getattr(store, "parts", [store]) for w in store_warnings(part, standin=False)]
     return "\n".join(lines)
 
 

@@ -119,11 +119,12 @@ def _mano_frames(manifest: dict) -> int:
     return max([manifest.get("counts", {}).get("frames_with_mano", 0), *estimates])
 
 
-def store_warnings(store) -> list[str]:
-    """What a user must know before training on one store (not a folder of parts), one line each."""
+def store_warnings(store, *, standin: bool = True) -> list[str]:
+    """What a user must know before training on one store (not a folder of parts), one line each
+    (``standin=False``: without the stand-in hand's, for a caller that says it otherwise)."""
     where, manifest = str(store.path), store.manifest
     out = []
-    if mano_standin_of(store):
+    if standin and mano_standin_of(store):
         out.append(f"{where}: made with the generated STAND-IN hand (make-standin-mano; mano_standin: true in the "
                    f"store attributes and manifest), not MANO: for tests and demos only; do not train or share it "
                    f"as MANO data")

@@ -197,3 +197,35 @@ def test_cli_refuses_unknown_choices_before_writing(tmp_path, mano_dir, option, 
     assert res.exit_code == 1
     assert [line for line in res.stderr.splitlines() if line.startswith("error")] == [message]
     assert not out.exists()
+
+
+def test_fixed_image_sizes_are_kept_at_their_aspect(tmp_path, mano_dir):
+    """PVDB writes 1920x1080 and DexYCB 640x480: a render size of another aspect ratio is refused before any
+    work, the default keeps the aspect, and a size of the same aspect is honoured (then written at the
+    release's size)."""
+    import time
+
+    import cv2
+    from typer.testing import CliRunner
+
+    from hope_data.synth import cli
+    from hope_data.synth.writers import dexycb, pvdb
+
+    assert cli.render_size("pvdb", pvdb, None, None) == (640, 360)
+    assert cli.render_size("dexycb", dexycb, None, None) == (640, 480)
+    assert cli.render_size("pvdb", pvdb, 160, None) == (160, 90)
+    assert cli.render_size("arctic", object(), 96, 72) == (96, 72)  # no fixed size: as given
+    res = CliRunner().invoke(cli.app, ["pvdb", str(tmp_path / "pv"), "--width", "160", "--height", "120",
+                                       "--mano-dir", str(mano_dir)])
+    assert res.exit_code == 1 and "--width/--height: pvdb's frames are 1920x1080; 160x120 has another aspect " \
+                                  "ratio and would be stretched: give e.g. --width 160 --height 90" in res.output
+    assert not (tmp_path / "pv").exists()
+    t0 = time.monotonic()
+    res = CliRunner().invoke(cli.app, ["dexycb", str(tmp_path / "dex"), "--sequences", "32", "--mano-dir", str(mano_dir)])
+    assert res.exit_code == 1 and f"--sequences: dexycb holds at most {dexycb.MAX_SEQUENCES} sequences" in res.output
+    assert time.monotonic() - t0 < 5 and not (tmp_path / "dex").exists()
+    res = CliRunner().invoke(cli.app, ["pvdb", str(tmp_path / "pv"), "--sequences", "1", "--frames", "1", "--cameras",
+                                       "1", "--width", "64", "--height", "36", "--mano-dir", str(mano_dir)])
+    assert res.exit_code == 0, res.output
+    jpg = next((tmp_path / "pv").rglob("camera_0/*.jpg"))
+    assert cv2.imread(str(jpg)).shape == (1080, 1920, 3)

@@ -282,7 +282,7 @@ def test_cli_writes_the_layout_and_passes_writer_flags(tmp_path, mano_dir):
     runner = CliRunner()
     out = tmp_path / "pv"
     res = runner.invoke(app, ["pvdb", str(out), "--sequences", "1", "--frames", "3", "--seed", "2", "--mano-dir",
-                              str(mano_dir), "--width", "64", "--height", "48", "--cameras", "1", "--retake",
+                              str(mano_dir), "--width", "64", "--height", "36", "--cameras", "1", "--retake",
                               "--participant", "9001_cli"])
     assert res.exit_code == 0, res.output
     seq_dirs = sorted(p.name for p in (out / "data" / "test" / "9001_cli").iterdir())

@@ -85,6 +85,7 @@ def test_stand_in_store_is_flagged_in_attrs_manifest_info_validate_and_mix(tmp_p
     store = open_store(standin)
     assert store.attrs["mano_standin"] is True and store.manifest["attrs"]["mano_standin"] is True
     assert "MANO files: GENERATED STAND-IN HAND, NOT MANO (mano_standin: true)" in info_text(standin)
+    assert info_text(standin).count("STAND-IN") == 1  # said once, not again as a warning
     defects, warnings = validate_report(standin)
     assert defects == [] and any("generated STAND-IN hand" in w for w in warnings)
     main(["validate", str(standin)])  # warnings do not fail

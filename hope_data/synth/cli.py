@@ -28,6 +28,34 @@ def _writer(source: str):
         raise
 
 
+def _fixed_image_size(module) -> tuple[int, int] | None:
+    """(width, height) of every image a source's release holds, where the writer states one (PVDB, DexYCB)."""
+    if hasattr(module, "IMAGE_SIZE"):
+        return tuple(module.IMAGE_SIZE)
+    if hasattr(module, "WIDTH") and hasattr(module, "HEIGHT"):
+        return module.WIDTH, module.HEIGHT
+    return None
+
+
+def render_size(source: str, module, width: int | None, height: int | None) -> tuple[int, int]:
+    """The size to render at: the options, else 640 wide at the source's aspect; refused where the source's
+    images have a fixed size of another aspect ratio (the writer would stretch them)."""
+    fixed = _fixed_image_size(module)
+    if width is None and height is None:
+        return (640, round(640 * fixed[1] / fixed[0])) if fixed else (640, 480)
+    if fixed is None:
+        return width or 640, height or 480
+    if width is None or height is None:
+        width = width or round(height * fixed[0] / fixed[1])
+        height = height or round(width * fixed[1] / fixed[0])
+    if abs(width * fixed[1] - height * fixed[0]) > max(fixed):  # more than a pixel's rounding
+        w, h = fixed
+        raise HopeError(f"--width/--height: {source}'s frames are {w}x{h}; {width}x{height} has another aspect ratio "
+                        f"and would be stretched: give e.g. --width {width} --height {round(width * h / w)} (rendered "
+                        f"at that size, written at {w}x{h})")
+    return width, height
+
+
 def _convert(value: str, default, name: str):
     try:
         if isinstance(default, bool):
@@ -91,8 +119,10 @@ def synth(
     seed: Annotated[int, typer.Option("--seed", help="Everything written is a function of the seed.")] = 0,
     mano_dir: Annotated[Optional[Path], typer.Option("--mano-dir", help="Your licensed MANO files; without it a "
                         "generated stand-in hand is written to OUT/.standin_mano and used.")] = None,
-    width: Annotated[int, typer.Option("--width", min=16, help="Rendered image width.")] = 640,
-    height: Annotated[int, typer.Option("--height", min=16, help="Rendered image height.")] = 480,
+    width: Annotated[Optional[int], typer.Option("--width", min=16, help="Rendered image width (default 640; PVDB and "
+                     "DexYCB write their release's fixed size, so keep its aspect: 16:9, 4:3).", show_default=False)] = None,
+    height: Annotated[Optional[int], typer.Option("--height", min=16, help="Rendered image height (default: 640 wide at "
+                      "the source's aspect, else 480).", show_default=False)] = None,
     cameras: Annotated[Optional[int], typer.Option("--cameras", min=1, help="Cameras per sequence "
                        "(default: the source's usual count).")] = None,
     estimates: Annotated[str, typer.Option("--estimates", help="Hand-reconstructor output to write for every video, "
@@ -118,6 +148,11 @@ def synth(
         datasets.check_choices(source, fmt, estimate_noise)
         module = _writer(source)
         flags = parse_writer_flags(list(ctx.args), module.write)
+        width, height = render_size(source, module, width, height)
+        limit = getattr(module, "MAX_SEQUENCES", None)
+        if limit is not None and sequences > limit:  # checked before minutes of work, not after
+            raise HopeError(f"--sequences: {source} holds at most {limit} sequences here ({module.__name__}."
+                            f"MAX_SEQUENCES), got {sequences}")
         if mano_dir is None:
             from hope_data.standin import write_standin_mano
 
