@@ -6,6 +6,13 @@ parts) and, optionally (HACO does it), to the other hand is below the threshold.
 hand and camera view: view 0 is egocentric (protocol p2), views 1-8 allocentric (protocol p1).
 Raw values are checked first (hope_data.checks): a NaN or absurd pose masks its frames, an
 unreadable view file or JPEG costs that view's two tracks, not the sequence.
+
+The egocentric camera has lens distortion (egocam.dist.npy ``dist8``, OpenCV order k1, k2, p1, p2,
+k3, k4, k5, k6, as ARCTIC's ``common/transforms.py`` distort_pts3d_all applies it); its frames are
+undistorted to a pinhole image with the same intrinsics and size (``EgoUndistortion``), so that
+``camera_K`` describes the stored image for every consumer that projects with it. Allocentric views
+have no distortion in ARCTIC's code and are stored as released. Left hands are posed with the left
+MANO model as released (``LEFT_MODEL``).
 Layout and conventions: ../shared/formats/arctic.md.
 """
 from __future__ import annotations
@@ -39,6 +46,16 @@ from hope_data.store import Track
 FPS = 30.0  # capture rate (inference; only used for timestamp_ns)
 VAL_SUBJECTS, TEST_SUBJECTS = ("s05",), ("s03",)  # used only when splits_json is absent (inferred)
 ARTICULATED_PART_VALUE = 0  # ARCTIC's code articulates the parts.json == 0 vertices (object_tensors.py)
+# ARCTIC's own code (common/body_models.py construct_layers) builds the left hand as
+# smplx.MANO(is_rhand=False) from MANO_LEFT.pkl as released, without the left shapedirs fix, so its
+# left betas belong to the unfixed model: pose them with it (hope_data.mano.LEFT_MODELS)
+LEFT_MODEL = "as-released"
+EGO_JPEG_QUALITY = 95  # an undistorted egocentric frame is re-encoded at this quality (as OpenTouch/MOW crops)
+EGO_CROP_SCALE = 0.3  # scripts_data/crop_images.py EGO_IMAGE_SCALE: cropped_images/.../0 is the whole frame resized
+EGO_UNDISTORTION = ("view 0: dist8 (OpenCV k1,k2,p1,p2,k3,k4,k5,k6) removed with cv2.initUndistortRectifyMap(K, "
+                    "dist8, None, K) + cv2.remap (bilinear, black where the raw frame has no pixel); the new K is the "
+                    f"egocam intrinsics unchanged, same image size; JPEG re-encoded at quality {EGO_JPEG_QUALITY}; "
+                    "an all-zero dist8 keeps the JPEG bytes as released")
 
 
 def find_data_root(raw: Path) -> Path:
@@ -109,6 +126,103 @@ def read_object(path: Path) -> tuple[np.ndarray, np.ndarray]:
             & (np.linalg.norm(obj7[:, 4:7], axis=1) / 1000.0 <= MAX_TRANSL_M)
     obj7[~ok] = 0.0
     return obj7, ok
+
+
+def read_dist8(data: dict, path: Path) -> np.ndarray:
+    """egocam.dist.npy's ``dist8``: 8 finite numbers (k1, k2, p1, p2, k3, k4, k5, k6), else HopeError."""
+    if not isinstance(data, dict) or "dist8" not in data:
+        raise HopeError(f"{path}: field 'dist8' is missing")
+    try:
+        dist = np.asarray(data["dist8"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise HopeError(f"{path}: field 'dist8' is not numeric") from None
+    if dist.size != 8 or dist.ndim > 2 or (dist.ndim == 2 and 1 not in dist.shape):
+        raise HopeError(f"{path}: field 'dist8' has shape {dist.shape}, expected 8 numbers (k1,k2,p1,p2,k3,k4,k5,k6)")
+    dist = dist.reshape(8)
+    if not np.isfinite(dist).all():
+        raise HopeError(f"{path}: field 'dist8' is not finite ({', '.join(f'{x:g}' for x in dist)})")
+    return dist
+
+
+class EgoUndistortion:
+    """One sequence's egocentric frames made pinhole: the same K (or, for ARCTIC's cropped images,
+    that K resized by 0.3) and the same size, through maps built once per image size.
+
+    Keeping K (rather than cv2.getOptimalNewCameraMatrix) keeps camera_K equal to ARCTIC's own
+    intrinsics, so ARCTIC's undistorted 2-D projections (project2d with K_ego) land on the stored
+    pixels, and the image keeps its size; with barrel distortion (k1 < 0) every stored pixel comes
+    from the raw frame (the raw frame's outermost rim falls outside the stored one).
+    """
+
+    def __init__(self, K: np.ndarray, dist8: np.ndarray, full_size: tuple[int, int] | None = None):
+        self.K, self.dist8 = np.asarray(K, np.float64), np.asarray(dist8, np.float64)
+        self.identity = not np.any(self.dist8)
+        self.full_size = full_size  # (width, height) of the full frame when the images are 0.3 resizes of it
+        self._maps: dict[tuple[int, int], tuple] = {}
+
+    def stored_K(self, width: int, height: int, where: str) -> np.ndarray:
+        """Intrinsics of a width x height frame (a cropped_images frame: the full frame's K resized)."""
+        if self.full_size is None:
+            return self.K
+        W, H = self.full_size
+        want = (int(W * EGO_CROP_SCALE), int(H * EGO_CROP_SCALE))
+        if (width, height) != want:
+            raise HopeError(f"{where}: cropped egocentric image is {width}x{height}, expected {want[0]}x{want[1]} "
+                            f"(ARCTIC's {EGO_CROP_SCALE:g} resize of the {W}x{H} frame in misc.json image_size)")
+        sx, sy = width / W, height / H
+        # a whole-image resize moves pixel centres as u' = sx (u + 0.5) - 0.5
+        A = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+        return A @ self.K
+
+    def _maps_for(self, width: int, height: int, where: str):
+        key = (width, height)
+        if key not in self._maps:
+            import cv2
+
+            K = self.stored_K(width, height, where)
+            mx, my = cv2.initUndistortRectifyMap(K, self.dist8, None, K, (width, height), cv2.CV_32FC1)
+            outside = (mx < -0.5) | (mx > width - 0.5) | (my < -0.5) | (my > height - 0.5)
+            fixed = cv2.convertMaps(mx, my, cv2.CV_16SC2)  # fixed-point maps: the fast remap
+            self._maps[key] = (K, fixed, float(outside.mean()))
+        return self._maps[key]
+
+    def apply(self, images: list[bytes], paths: list[Path]) -> tuple[list[bytes], np.ndarray, dict]:
+        """(stored JPEGs, their K (3, 3), the record for the track meta); HopeError for a bad frame."""
+        import cv2
+
+        out, K, uncovered, size = [], self.K, 0.0, None
+        for data, path in zip(images, paths):
+            why = check_jpeg(data, decode=self.identity and self.full_size is None)
+            if why:
+                raise HopeError(f"{path}: {why}")
+            if self.identity and self.full_size is None:
+                out.append(data)  # a pinhole camera already: the bytes as released
+                continue
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+            if img is None or img.size == 0:
+                raise HopeError(f"{path}: JPEG does not decode")
+            height, width = img.shape[:2]
+            if size is not None and (width, height) != size:
+                raise HopeError(f"{path}: egocentric image is {width}x{height}, the sequence's first is "
+                                f"{size[0]}x{size[1]}")
+            size = (width, height)
+            if self.identity:
+                K = self.stored_K(width, height, str(path))
+                out.append(data)
+                continue
+            K, (m1, m2), uncovered = self._maps_for(width, height, str(path))
+            flat = cv2.remap(img, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            ok, buf = cv2.imencode(".jpg", flat, [cv2.IMWRITE_JPEG_QUALITY, EGO_JPEG_QUALITY])
+            if not ok:
+                raise HopeError(f"{path}: cannot encode the undistorted frame")
+            out.append(buf.tobytes())
+        record = {"dist8": [float(x) for x in self.dist8], "undistorted": not self.identity,
+                  "camera_K": np.asarray(K, np.float64).round(6).tolist(),
+                  "source_images": "full" if self.full_size is None else f"cropped ({EGO_CROP_SCALE:g} resize)"}
+        if not self.identity:
+            record.update({"method": "cv2.initUndistortRectifyMap + cv2.remap, new K = K",
+                           "jpeg_quality": EGO_JPEG_QUALITY, "uncovered_fraction": round(uncovered, 6)})
+        return out, np.asarray(K, np.float64), record
 
 
 def axis_angle_to_matrix(rotvec: np.ndarray) -> np.ndarray:
@@ -239,7 +353,10 @@ class ArcticConverter(Converter):
             "distance_clamp_mm": self.clamp_mm,
             "mano_origin": "ground_truth",
             "image_mode": "full" if self.images == "images" else "crop",
-            "mano_files": {f"MANO_{s.upper()}.pkl": load_mano_arrays(self.mano_dir, s).sha256 for s in ("right", "left")},
+            "mano_files": {f"MANO_{s.upper()}.pkl": load_mano_arrays(self.mano_dir, s, LEFT_MODEL).sha256
+                           for s in ("right", "left")},
+            "mano_left_model": LEFT_MODEL,
+            "egocentric_undistortion": EGO_UNDISTORTION,
             "licence": {"name": "ARCTIC licence (non-commercial research)", "url": "https://arctic.is.tue.mpg.de/",
                         "redistribution": "not_allowed", "note": "registration required; do not share derived stores"},
             "assumptions": [
@@ -248,7 +365,12 @@ class ArcticConverter(Converter):
                 "annotation row = image number - misc.json ioi_offset; images with row < 0 skipped",
                 "pressure is never valid (ARCTIC has no pressure); contact from distance only",
                 f"timestamp_ns = annotation row / {FPS:g} fps (inferred capture rate)",
-                "cropped_images: camera_K unknown (crop boxes are not shipped), stored as zeros",
+                f"left hands posed with the MANO left model {LEFT_MODEL!r} (ARCTIC's code: smplx without the "
+                "left shapedirs fix)",
+                "egocentric frames undistorted to a pinhole image with the egocam intrinsics (see "
+                "egocentric_undistortion; the coefficients read are in each view-0 track's meta)",
+                "cropped_images: allocentric camera_K unknown (crop boxes are not shipped), stored as zeros; the "
+                f"egocentric frame is the whole frame resized by {EGO_CROP_SCALE:g}, its K the resized egocam K",
                 "a frame with a NaN/absurd object or hand pose is unlabelled (and that hand's MANO masked), "
                 "never 'no contact'; a view whose files are unusable is skipped and listed in skipped_tracks",
             ],
@@ -283,10 +405,11 @@ class ArcticConverter(Converter):
         # hands in the world frame: stored pose is mean-relative; the schema wants absolute
         world = {}
         for side in ("right", "left"):
-            arrays = load_mano_arrays(self.mano_dir, side)
+            arrays = load_mano_arrays(self.mano_dir, side, LEFT_MODEL)
             h = mano[side]
             absolute = np.where(h["ok"][:, None], h["pose"] + arrays.hands_mean[None], 0.0)
-            verts = mano_vertices(get_layer(self.mano_dir, side), h["rot"], absolute, h["shape"], h["trans"])
+            verts = mano_vertices(get_layer(self.mano_dir, side, left_model=LEFT_MODEL), h["rot"], absolute,
+                                  h["shape"], h["trans"])
             world[side] = (arrays, absolute, verts)
         labeller = DistanceLabeller(parts, threshold_mm=self.threshold_mm, clamp_mm=self.clamp_mm)
         labels = {}
@@ -327,7 +450,8 @@ class ArcticConverter(Converter):
         if world2cam.shape != (8, 4, 4) or intris.shape != (8, 3, 3):
             raise HopeError(f"{misc_path}: fields '{sid}.world2cam'/'intris_mat' have shapes {world2cam.shape}/"
                             f"{intris.shape}, expected (8, 4, 4)/(8, 3, 3)")
-        return {"path": misc_path, "ioi": int(misc["ioi_offset"]), "world2cam": world2cam, "intris": intris}
+        return {"path": misc_path, "ioi": int(misc["ioi_offset"]), "world2cam": world2cam, "intris": intris,
+                "image_size": misc.get("image_size")}
 
     def _view_tracks(self, unit, view, n_frames, misc, mano, world, labels, obj_ok) -> list[Track]:
         """Both hands' tracks of one view; HopeError when the view's files are unusable."""
@@ -348,9 +472,11 @@ class ArcticConverter(Converter):
         if rows.max() >= n_frames:
             raise HopeError(f"{folder}/{numbers.max():05d}.jpg: image maps to annotation row {rows.max()} "
                             f"(ioi_offset {ioi}) but {seq}.object.npy has {n_frames} rows")
+        ego = None
         if view == 0:
-            w2c_all, K0 = self._egocam(self.root / "raw_seqs" / sid / f"{seq}.egocam.dist.npy", n_frames)
-            w2c, K = w2c_all[rows], np.broadcast_to(K0, (len(rows), 3, 3))
+            w2c_all, K0, dist8 = self._egocam(self.root / "raw_seqs" / sid / f"{seq}.egocam.dist.npy", n_frames)
+            w2c = w2c_all[rows]
+            ego = EgoUndistortion(K0, dist8, None if self.images == "images" else self._full_ego_size(misc, sid))
         else:
             w2c, K = misc["world2cam"][view - 1], misc["intris"][view - 1]
             if not (np.isfinite(w2c).all() and np.isfinite(K).all()):
@@ -359,11 +485,19 @@ class ArcticConverter(Converter):
         camera_ok = np.isfinite(w2c).all(axis=(1, 2))
         w2c = np.where(camera_ok[:, None, None], w2c, np.eye(4))
         # read once per view: both hands' tracks hold the same bytes objects
-        images = [(folder / f"{n:05d}.jpg").read_bytes() for n in numbers]
-        for n, data in zip(numbers, images):
-            why = check_jpeg(data)
-            if why:
-                raise HopeError(f"{folder}/{n:05d}.jpg: {why}")
+        paths = [folder / f"{n:05d}.jpg" for n in numbers]
+        images = [p.read_bytes() for p in paths]
+        camera_meta = {}
+        if ego is not None:  # undistorted once per view, shared by both hands
+            images, K, camera_meta["egocentric_camera"] = ego.apply(images, paths)
+            K = np.broadcast_to(K, (len(rows), 3, 3))
+        else:
+            for path, data in zip(paths, images):
+                why = check_jpeg(data)
+                if why:
+                    raise HopeError(f"{path}: {why}")
+            if self.images != "images":
+                K = np.zeros((len(rows), 3, 3))  # crop boxes are not shipped: unknown
         out = []
         for side in ("right", "left"):
             arrays, absolute, _ = world[side]
@@ -379,7 +513,7 @@ class ArcticConverter(Converter):
             fr["contact_valid"][:] = lab.valid[rows, None]
             fr["contact"][:] = lab.contact[rows]
             fr["object_distance_mm"][:] = stored_distance(lab.distance_mm[rows], lab.contact[rows], self.threshold_mm)
-            fr["camera_K"][:] = K if self.images == "images" else 0.0
+            fr["camera_K"][:] = K
             fr["source_frame"][:] = numbers
             fr["timestamp_ns"][:] = np.round(rows * (1e9 / FPS)).astype(np.int64)
             mask_frames(fr, ~camera_ok)  # no extrinsics: neither the hand nor its labels relate to the image
@@ -391,19 +525,32 @@ class ArcticConverter(Converter):
                              meta={"subject": sid, "view": view, "protocol": protocol, "ioi_offset": ioi,
                                    "split_from_json": from_json, "object": seq.split("_")[0],
                                    "egocentric": view == 0, "other_hand_in_rule": self.other_hand,
-                                   "masked_frames": {k: v for k, v in masked.items() if v}}))
+                                   "masked_frames": {k: v for k, v in masked.items() if v}, **camera_meta}))
         return out
 
     @staticmethod
-    def _egocam(path: Path, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
-        """(world->ego (F, 4, 4), NaN on frames whose extrinsics are not finite; K (3, 3))."""
+    def _egocam(path: Path, n_frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(world->ego (F, 4, 4), NaN on frames whose extrinsics are not finite; K (3, 3); dist8 (8,))."""
         data = load_saved_dict(path, label=str(path))
         rot = _field(data, "R_k_cam_np", path, (n_frames, 3, 3), "")
         trans = _field(data, "T_k_cam_np", path, (n_frames, 3, 1), "")
         K = _field(data, "intrinsics", path, (3, 3), "")
         if not np.isfinite(K).all():
             raise HopeError(f"{path}: field 'intrinsics' is not finite")
-        return pose_matrix(rot, trans[..., 0]), K
+        return pose_matrix(rot, trans[..., 0]), K, read_dist8(data, path)
+
+    @staticmethod
+    def _full_ego_size(misc: dict, sid: str) -> tuple[int, int]:
+        """misc.json image_size[0] (width, height): the full egocentric frame a cropped one was resized from."""
+        sizes = misc.get("image_size")
+        try:
+            w, h = (int(x) for x in sizes[0])
+        except (TypeError, ValueError, IndexError):
+            raise HopeError(f"{misc['path']}: field '{sid}.image_size' has no [width, height] for view 0 "
+                            "(needed for the cropped egocentric intrinsics)") from None
+        if w <= 0 or h <= 0:
+            raise HopeError(f"{misc['path']}: field '{sid}.image_size' view 0 is {w}x{h}")
+        return w, h
 
 
 def command(
@@ -411,7 +558,9 @@ def command(
     out: Annotated[Path, typer.Argument(help="Output HOPE store folder.")],
     mano_dir: ManoDir = None,
     views: Annotated[str, typer.Option("--views", help="all | ego (view 0, protocol p2) | allo (views 1-8, p1).")] = "all",
-    images: Annotated[str, typer.Option("--images", help="images (full, with intrinsics) | cropped_images.")] = "images",
+    images: Annotated[str, typer.Option("--images", help="images (full, with intrinsics; view 0 undistorted) | "
+                                        "cropped_images (view 0: the 0.3 resize, undistorted, its K derived; "
+                                        "views 1-8: K unknown, zeros).")] = "images",
     threshold_mm: ThresholdMmOption = DEFAULT_THRESHOLD_MM,
     clamp_mm: ClampMmOption = DEFAULT_CLAMP_MM,
     other_hand: Annotated[bool, typer.Option("--other-hand/--no-other-hand", help="Count the other hand as a contact "

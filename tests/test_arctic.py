@@ -1,6 +1,7 @@
 """ARCTIC converter: both hands, articulated object, other hand as a surface, ioi_offset, views, bad input."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -17,14 +18,19 @@ N = 6
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory, mano_dir):
+    # ARCTIC's left hands are fitted with the left model as released: the world poses them so too
     seq = make_sequence("articulated_box", "palm_press", N, 4, mano_dir, num_cameras=2, camera_style="ego+orbit",
-                        two_hands=True, render=False)
+                        two_hands=True, render=False, left_model=ac.LEFT_MODEL)
     root = tmp_path_factory.mktemp("arctic")
     records = writer.write(root, [seq], mano_dir=mano_dir, ioi_offset=IOI, images_before=2, missing_object_model=True,
                            truncated_mano=True, image_beyond_annotations=True)
     conv = ac.ArcticConverter(root, mano_dir)
     tracks = list(conv.convert_unit(records[0]["unit"]))
     return seq, root, records, conv, tracks
+
+
+def decode(jpeg: bytes) -> np.ndarray:
+    return cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
 
 
 def world_hands(seq):
@@ -81,7 +87,13 @@ def test_ioi_offset_applied_once(world):
         np.testing.assert_array_equal(t.frames["source_frame"], np.arange(N) + IOI)  # images below ioi skipped
         np.testing.assert_allclose(t.frames["mano_hand_pose"], hands[t.side].hand_pose, atol=1e-5)
         unit = records[0]["unit"]
-        assert t.images[0] == (root / "arctic_data/data/images" / unit / t.camera / f"{IOI:05d}.jpg").read_bytes()
+        raw = (root / "arctic_data/data/images" / unit / t.camera / f"{IOI:05d}.jpg").read_bytes()
+        if t.camera != "0":
+            assert t.images[0] == raw
+        else:  # the egocentric frame is stored undistorted (cv2.undistort here: another OpenCV path)
+            K, dist8 = np.asarray(seq.cameras[0].K), np.asarray(writer.EGO_DIST8)
+            want = cv2.undistort(decode(raw), K, dist8).astype(int)
+            assert np.abs(decode(t.images[0]).astype(int) - want)[2:-2, 2:-2].mean() < 1.5
 
 
 def test_camera_frame_mano_reproduces_the_world_mesh_in_the_camera(world, mano_dir):
@@ -94,9 +106,12 @@ def test_camera_frame_mano_reproduces_the_world_mesh_in_the_camera(world, mano_d
         W = np.asarray(seq.cameras[int(t.camera)].world_to_cam)
         fr = t.frames
         as_t = lambda a: torch.as_tensor(np.asarray(a, np.float64))  # noqa: E731
-        v = get_layer(mano_dir, t.side)(as_t(fr["mano_global_orient"]), as_t(fr["mano_hand_pose"]),
-                                        as_t(fr["mano_betas"]), as_t(fr["mano_transl"])).vertices.double().numpy()
+        args = [as_t(fr[k]) for k in ("mano_global_orient", "mano_hand_pose", "mano_betas", "mano_transl")]
+        v = get_layer(mano_dir, t.side, left_model=ac.LEFT_MODEL)(*args).vertices.double().numpy()
         np.testing.assert_allclose(v, hands[t.side].vertices @ W[:3, :3].T + W[:3, 3], atol=3e-5)
+        if t.side == "left":  # the other left model would not reproduce the world's hand
+            fixed = get_layer(mano_dir, "left", left_model="fixed")(*args).vertices.double().numpy()
+            assert np.abs(fixed - v).max() > 1e-3
         np.testing.assert_allclose(fr["camera_K"][0], seq.cameras[int(t.camera)].K, rtol=1e-6)
 
 
@@ -310,3 +325,180 @@ def test_saved_dict_leaf_rule(tmp_path):
             load_saved_dict(path)
         field = "right.x" if kind != "dict" else "right.x.b"
         assert str(e.value) == f"s.npy: field '{field}' holds a {kind}, expected numeric arrays, numbers or text"
+
+
+# ---------------------------------------------------------------------------------------------- egocentric lens
+
+# points in the egocentric camera frame (metres), spread over the field of view
+EGO_POINTS = np.array([[0.0, 0.0, 0.5], [0.22, 0.15, 0.5], [-0.25, -0.17, 0.5], [0.25, -0.17, 0.5], [-0.12, 0.17, 0.5]])
+DOT_W, DOT_H, DOT_SIGMA = 400, 300, 3.0
+
+
+def _dots(width, height, centres, sigma):
+    """A black image with a bright Gaussian dot at each sub-pixel centre (pixel centres at integers)."""
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    img = np.zeros((height, width))
+    for cx, cy in centres:
+        img += np.exp(-((u - cx) ** 2 + (v - cy) ** 2) / (2 * sigma ** 2))
+    img = np.clip(255 * img, 0, 255).astype(np.uint8)
+    return cv2.imencode(".jpg", np.repeat(img[..., None], 3, axis=2), [cv2.IMWRITE_JPEG_QUALITY, 98])[1].tobytes()
+
+
+def _centroids(jpeg):
+    """Intensity-weighted centroid of each bright blob of a decoded JPEG."""
+    gray = decode(jpeg).max(axis=2).astype(np.float64)
+    n, labels = cv2.connectedComponents((gray > 40).astype(np.uint8))
+    v, u = np.mgrid[0:gray.shape[0], 0:gray.shape[1]]
+    return np.array([[np.average(u[labels == k], weights=gray[labels == k]),
+                      np.average(v[labels == k], weights=gray[labels == k])] for k in range(1, n)])
+
+
+def _nearest(found, want):
+    return np.array([np.linalg.norm(found - w, axis=1).min() for w in want])
+
+
+@pytest.fixture(scope="module")
+def dotted(tmp_path_factory, mano_dir):
+    """An ARCTIC tree whose raw egocentric frames show bright dots where the lens (K, dist8) puts EGO_POINTS;
+    the cropped_images tree holds ARCTIC's 0.3 resize of those frames."""
+    seq = make_sequence("articulated_box", "palm_press", 3, 4, mano_dir, num_cameras=2, camera_style="ego+orbit",
+                        width=DOT_W, height=DOT_H, render=False, left_model=ac.LEFT_MODEL)
+    root = tmp_path_factory.mktemp("arctic_dots")
+    records = writer.write(root, [seq], mano_dir=mano_dir, ioi_offset=IOI, images_before=0, cropped_images=True)
+    K, dist8 = np.asarray(seq.cameras[0].K, np.float64), np.asarray(writer.EGO_DIST8, np.float64)
+    p_raw = cv2.projectPoints(EGO_POINTS, np.zeros(3), np.zeros(3), K, dist8)[0][:, 0]
+    raw = _dots(DOT_W, DOT_H, p_raw, DOT_SIGMA)
+    data = root / "arctic_data/data"
+    for path in (data / "images" / records[0]["unit"] / "0").glob("*.jpg"):
+        path.write_bytes(raw)
+        (data / "cropped_images" / records[0]["unit"] / "0" / path.name).write_bytes(writer._crop_jpeg(raw, 0))
+    return seq, root, K, dist8, p_raw
+
+
+@pytest.mark.parametrize("images", ["images", "cropped_images"])
+def test_a_point_projected_with_the_stored_K_lands_where_the_lens_put_it(dotted, tmp_path, images):
+    """Raw frame: the dot of X sits at cv2.projectPoints(X, K, dist8). Stored frame: the same dot sits at the
+    plain pinhole projection of X with the store's camera_K (within 1 px)."""
+    from hope_data.store import open_store
+
+    seq, root, K, dist8, p_raw = dotted
+    run_conversion(ac.ArcticConverter(root, MANO[0], images=images), tmp_path / "s", progress=False)
+    store = open_store(tmp_path / "s")
+    ego = [t for t in store.tracks if t.camera == "0"]
+    assert len(ego) == 2
+    for t in store.tracks:
+        Ks = store.read("camera_K", t.start, t.start + t.length).astype(np.float64)
+        if t.camera != "0":  # allocentric: as released (a crop's box is not shipped: unknown)
+            want = seq.cameras[1].K if images == "images" else np.zeros((3, 3))
+            np.testing.assert_allclose(Ks, np.broadcast_to(want, Ks.shape), rtol=1e-6)
+            continue
+        assert t.meta["egocentric_camera"]["undistorted"] and t.meta["egocentric_camera"]["dist8"] == list(dist8)
+        stored_K = Ks[0]
+        np.testing.assert_array_equal(Ks, np.broadcast_to(stored_K, Ks.shape))
+        pinhole = EGO_POINTS[:, :2] / EGO_POINTS[:, 2:] @ stored_K[:2, :2].T + stored_K[:2, 2]
+        for jpeg in store.images(t.start, t.start + t.length):
+            found = _centroids(jpeg)
+            assert len(found) == len(EGO_POINTS)
+            assert _nearest(found, pinhole).max() < 1.0
+        if images == "images":
+            np.testing.assert_allclose(stored_K, K, rtol=1e-6)  # the rule: K kept
+            raw_jpeg = (root / "arctic_data/data/images" / t.sequence / "0" / f"{IOI:05d}.jpg").read_bytes()
+            # without the undistortion the pinhole projection misses the raw dots by pixels
+            assert _nearest(_centroids(raw_jpeg), pinhole).max() > 5.0
+            np.testing.assert_allclose(_nearest(_centroids(raw_jpeg), p_raw), 0, atol=0.3)
+        else:  # the resized frame's K: pixel centres move as u' = s (u + 0.5) - 0.5, s = 120 / 400
+            s = int(DOT_W * 0.3) / DOT_W
+            np.testing.assert_allclose(stored_K[:2, :2], s * K[:2, :2], rtol=1e-6)
+            np.testing.assert_allclose(stored_K[:2, 2], s * (K[:2, 2] + 0.5) - 0.5, rtol=1e-6)
+
+
+def _with_dist8(world, tmp_path, dist8):
+    _, root, records, conv, _ = world
+    raw = _copy(root, tmp_path)
+    unit = records[0]["unit"]
+    path = _raw_seq(raw, unit, "egocam.dist")
+    ego = np.load(path, allow_pickle=True).item()  # our own file
+    if dist8 is None:
+        del ego["dist8"]
+    else:
+        ego["dist8"] = dist8
+    np.save(path, ego)
+    return raw, unit, path, ac.ArcticConverter(raw, conv.mano_dir).convert_unit(unit)
+
+
+@pytest.mark.attack("ARCTIC egocam.dist.npy whose dist8 holds a NaN, an infinity, 7 numbers, text, or is missing",
+                    "the egocentric view's two tracks are skipped with a one-line reason naming the file and "
+                    "'dist8'; the allocentric view converts")
+@pytest.mark.parametrize("dist8, why", [
+    (np.array([-0.1, np.nan, 0, 0, 0, 0, 0, 0]), "is not finite (-0.1, nan, 0, 0, 0, 0, 0, 0)"),
+    (np.array([-0.1, 0, 0, 0, 0, 0, 0, np.inf]), "is not finite (-0.1, 0, 0, 0, 0, 0, 0, inf)"),
+    (np.zeros(7), "has shape (7,), expected 8 numbers (k1,k2,p1,p2,k3,k4,k5,k6)"),
+    ("k1 k2", "is not numeric"),
+    (None, "is missing"),
+])
+def test_bad_dist8_costs_the_egocentric_view(world, tmp_path, dist8, why):
+    raw, unit, path, got = _with_dist8(world, tmp_path, dist8)
+    assert {(t.camera, t.side) for t in got} == {("1", "right"), ("1", "left")}
+    skipped = got[0].meta["skipped_tracks"]
+    assert skipped == {f"{unit}/0/{side}": f"{path}: field 'dist8' {why}" for side in ("right", "left")}
+
+
+def test_zero_dist8_keeps_the_jpeg_bytes(world, tmp_path):
+    seq, _, _, _, tracks = world
+    raw, unit, _, got = _with_dist8(world, tmp_path, np.zeros(8))
+    ego = [t for t in got if t.camera == "0"]
+    assert len(ego) == 2
+    for t in ego:
+        files = [(raw / "arctic_data/data/images" / unit / "0" / f"{n:05d}.jpg").read_bytes()
+                 for n in t.frames["source_frame"]]
+        assert t.images == files  # no decode, no re-encode
+        assert t.meta["egocentric_camera"] == {"dist8": [0.0] * 8, "undistorted": False, "source_images": "full",
+                                               "camera_K": np.asarray(seq.cameras[0].K).round(6).tolist()}
+    before = {(t.camera, t.side): t for t in tracks}
+    for t in ego:  # only the images and their record change
+        assert t.images != before[(t.camera, t.side)].images
+        for k, v in t.frames.items():
+            np.testing.assert_array_equal(v, before[(t.camera, t.side)].frames[k])
+
+
+def test_rendered_egocentric_frames_come_back_to_the_pinhole_render(tmp_path, mano_dir):
+    """The writer shows the world's pinhole render through the lens; the stored frame is that render again."""
+    seq = make_sequence("articulated_box", "palm_press", 3, 4, mano_dir, num_cameras=2, camera_style="ego+orbit",
+                        width=160, height=120, left_model=ac.LEFT_MODEL)
+    records = writer.write(tmp_path / "raw", [seq], mano_dir=mano_dir, ioi_offset=IOI, images_before=0)
+    got = [t for t in ac.ArcticConverter(tmp_path / "raw", mano_dir, views="ego").convert_unit(records[0]["unit"])]
+    render = [decode(b).astype(float) for b in seq.cameras[0].images]
+    raw = [decode((tmp_path / "raw/arctic_data/data/images" / records[0]["unit"] / "0" / f"{f + IOI:05d}.jpg")
+                  .read_bytes()).astype(float) for f in range(3)]
+    stored = [decode(b).astype(float) for b in got[0].images]
+    inner = np.s_[2:-2, 2:-2]
+    before = np.mean([np.abs(r - w)[inner].mean() for r, w in zip(raw, render)])
+    after = np.mean([np.abs(s - w)[inner].mean() for s, w in zip(stored, render)])
+    assert after < 4.0 < before and after < before / 4, (before, after)
+
+
+# ---------------------------------------------------------------------------------------------- left MANO model
+
+def test_left_hand_labels_equal_the_worlds_only_with_the_released_left_model(world, monkeypatch):
+    """The world labels each hand against the object itself (its own distances); the converter, posing
+    ARCTIC's left betas with the left model as released, gets the same labels; with the fixed left model
+    it would not."""
+    seq, root, records, conv, _ = world
+    hands = world_hands(seq)
+    assert set(hands) == {"right", "left"} and hands["left"].contact.any()
+    assert conv.store_attrs()["mano_left_model"] == ac.LEFT_MODEL == "as-released"
+
+    def contact(left_model):
+        monkeypatch.setattr(ac, "LEFT_MODEL", left_model)
+        got = ac.ArcticConverter(root, conv.mano_dir, other_hand=False, views="allo").convert_unit(records[0]["unit"])
+        return {t.side: t.frames for t in got}
+
+    released = contact("as-released")
+    for side in ("right", "left"):
+        rows = released[side]["source_frame"] - IOI
+        assert released[side]["contact_valid"].all()
+        np.testing.assert_array_equal(released[side]["contact"], hands[side].contact[rows])
+    fixed = contact("fixed")
+    np.testing.assert_array_equal(fixed["right"]["contact"], released["right"]["contact"])  # the right model is one
+    wrong = fixed["left"]["contact"] != hands["left"].contact[fixed["left"]["source_frame"] - IOI]
+    assert wrong.sum() > 0, "the fixed left model gives the same labels: this test could not fail"

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -111,3 +112,103 @@ def test_an_objects_sequences_share_its_template(tmp_path, mano_dir):
                              render=False, object_seed=99)
     with pytest.raises(ValueError, match="object 'box' has another shape"):
         writer.write(tmp_path / "bad", seqs, mano_dir=mano_dir)
+
+
+# ---------------------------------------------------------------------------------------------- egocentric lens
+
+def _dot_jpeg(width, height, centres, sigma=2.0):
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    img = sum(np.exp(-((u - cx) ** 2 + (v - cy) ** 2) / (2 * sigma ** 2)) for cx, cy in centres)
+    img = np.clip(255 * img, 0, 255).astype(np.uint8)
+    return cv2.imencode(".jpg", np.repeat(img[..., None], 3, axis=2), [cv2.IMWRITE_JPEG_QUALITY, 98])[1].tobytes()
+
+
+def _centroids(jpeg):
+    gray = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE).astype(np.float64)
+    n, labels = cv2.connectedComponents((gray > 40).astype(np.uint8))
+    v, u = np.mgrid[0:gray.shape[0], 0:gray.shape[1]]
+    return np.array([[np.average(u[labels == k], weights=gray[labels == k]),
+                      np.average(v[labels == k], weights=gray[labels == k])] for k in range(1, n)])
+
+
+def test_egocam_dist8_is_a_real_wide_lens(written):
+    _, data, records = written
+    sid, name = records[0]["unit"].split("/")
+    dist8 = load_saved_dict(data / "raw_seqs" / sid / f"{name}.egocam.dist.npy")["dist8"]
+    assert dist8.shape == (8,) and np.isfinite(dist8).all()
+    k1, k2, p1, p2 = dist8[:4]
+    assert -0.3 <= k1 <= -0.1 and 0 < abs(p1) < 1e-2 and 0 < abs(p2) < 1e-2  # barrel, a little tangential
+    np.testing.assert_array_equal(dist8, writer.EGO_DIST8)
+
+
+@pytest.fixture(scope="module")
+def lens(tmp_path_factory, mano_dir):
+    """A sequence whose pinhole 'renders' show dots at the pinhole projection of known camera-frame points."""
+    W, H = 200, 150
+    seq = make_sequence("articulated_box", "fingertip_press", 2, 7, mano_dir, num_cameras=2, camera_style="ego+orbit",
+                        width=W, height=H, render=False)
+    K = np.asarray(seq.cameras[0].K, np.float64)
+    X = np.array([[0.0, 0.0, 1.0], [0.45, 0.3, 1.0], [-0.5, -0.33, 1.0], [0.5, -0.35, 1.0], [-0.3, 0.35, 1.0]])
+    pinhole = X[:, :2] @ K[:2, :2].T + K[:2, 2]
+    for cam in seq.cameras:
+        cam.images = [_dot_jpeg(W, H, pinhole)] * seq.num_frames
+    return seq, X, K, tmp_path_factory.mktemp("arctic_lens")
+
+
+def test_egocentric_frames_are_the_render_seen_through_the_lens(lens):
+    """A camera-frame point drawn at its pinhole pixel lands at cv2.projectPoints(X, K, dist8) in the raw
+    frame (the writer inverts the lens with cv2.undistortPoints: the check goes the other way)."""
+    seq, X, K, tmp = lens
+    records = writer.write(tmp / "d", [seq], ioi_offset=IOI, images_before=0)
+    folder = tmp / "d/arctic_data/data/images" / records[0]["unit"]
+    want = cv2.projectPoints(X, np.zeros(3), np.zeros(3), K, np.asarray(writer.EGO_DIST8))[0][:, 0]
+    got = _centroids((folder / "0" / f"{IOI:05d}.jpg").read_bytes())
+    assert len(got) == len(X)
+    err = np.array([np.linalg.norm(got - w, axis=1).min() for w in want])
+    assert err.max() < 0.3, err
+    pinhole = X[:, :2] @ K[:2, :2].T + K[:2, 2]
+    assert np.linalg.norm(want - pinhole, axis=1).max() > 4.0  # the lens moves them by pixels
+    assert (folder / "1" / f"{IOI:05d}.jpg").read_bytes() == seq.cameras[1].images[0]  # allocentric: as rendered
+
+
+def test_a_pinhole_egocam_writes_the_render_unchanged(lens):
+    seq, _, _, tmp = lens
+    records = writer.write(tmp / "z", [seq], ioi_offset=IOI, images_before=0, ego_dist8=np.zeros(8))
+    sid, name = records[0]["unit"].split("/")
+    data = tmp / "z/arctic_data/data"
+    assert not load_saved_dict(data / "raw_seqs" / sid / f"{name}.egocam.dist.npy")["dist8"].any()
+    assert (data / "images" / sid / name / "0" / f"{IOI:05d}.jpg").read_bytes() == seq.cameras[0].images[0]
+
+
+def test_cropped_images_are_arctics_resizes(lens):
+    seq, X, K, tmp = lens
+    records = writer.write(tmp / "c", [seq], ioi_offset=IOI, images_before=0, cropped_images=True)
+    data = tmp / "c/arctic_data/data"
+    unit = records[0]["unit"]
+    for view, size in (("0", (int(200 * 0.3), int(150 * 0.3))), ("1", (1000, 1000))):
+        full = sorted(p.name for p in (data / "images" / unit / view).glob("*.jpg"))
+        assert sorted(p.name for p in (data / "cropped_images" / unit / view).glob("*.jpg")) == full
+        img = cv2.imdecode(np.frombuffer((data / "cropped_images" / unit / view / full[0]).read_bytes(), np.uint8),
+                           cv2.IMREAD_COLOR)
+        assert (img.shape[1], img.shape[0]) == size
+    # the egocentric crop is the whole distorted frame resized: dots at s (p + 0.5) - 0.5
+    s = int(200 * 0.3) / 200
+    want = s * (cv2.projectPoints(X, np.zeros(3), np.zeros(3), K, np.asarray(writer.EGO_DIST8))[0][:, 0] + 0.5) - 0.5
+    got = _centroids((data / "cropped_images" / unit / "0" / f"{IOI:05d}.jpg").read_bytes())
+    assert len(got) == len(X)
+    assert max(np.linalg.norm(got - w, axis=1).min() for w in want) < 0.3
+
+
+def test_left_hands_are_written_for_arctics_left_model(tmp_path, mano_dir):
+    from converters.arctic import LEFT_MODEL
+
+    assert writer.left_model() == LEFT_MODEL == "as-released"  # the world's plan and the converter agree
+    make = lambda model: make_sequence("articulated_box", "palm_press", 2, 4, mano_dir, num_cameras=1,  # noqa: E731
+                                       camera_style="ego", two_hands=True, render=False, left_model=model)
+    with pytest.warns(UserWarning, match="not posed with ARCTIC's 'as-released' left MANO model"):
+        writer.write(tmp_path / "fixed", [make("fixed")], mano_dir=mano_dir)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        writer.write(tmp_path / "released", [make(LEFT_MODEL)], mano_dir=mano_dir)

@@ -9,10 +9,24 @@ convention: 0 = the articulated top, 1 = the rigid bottom; top.obj, bottom.obj),
 ``images/<sid>/<seq>/<view>/<n:05d>.jpg`` with ``n = row + ioi_offset`` (view 0 egocentric), and
 ``splits_json/protocol_p1.json`` / ``protocol_p2.json``. Awkward cases are extra copies of the first
 sequence.
+
+The egocentric camera has lens distortion, as the real head camera: ``egocam.dist.npy`` holds a
+non-zero ``dist8`` (OpenCV order k1, k2, p1, p2, k3, k4, k5, k6, as ARCTIC's
+``common/transforms.py`` applies it) and the view-0 images are the world's pinhole renders warped
+through it, so a camera-frame point X lands at ``cv2.projectPoints(X, K, dist8)`` in the raw image.
+With ``cropped_images=True`` the writer also writes ``cropped_images/``: view 0 the whole (distorted)
+frame resized by ARCTIC's 0.3 (``scripts_data/crop_images.py``), allocentric views a 1000 x 1000
+resize of a centred square (a stand-in box: the processed bboxes are not written).
+
+Left hands are written as they are; ARCTIC's converter poses them with the left MANO model as
+released (ARCTIC's own code does), which the world's ARCTIC plan names (`left_model()`): make them
+with ``make_sequence(..., left_model=left_model())`` (``make_sequences("arctic", ...)`` does); a
+left hand posed with another model is written with a warning (its labels would not match).
 """
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import cv2
@@ -28,6 +42,13 @@ VAL_SUBJECTS, TEST_SUBJECTS = ("s05",), ("s03",)
 # the real egocam.dist.npy holds the head-mounted camera's marker *names* (a list of str) beside the
 # numeric arrays; these names are made up, the type is the real one
 EGO_MARKERS = ("ego_m1", "ego_m2", "ego_m3", "ego_m4")
+# the head camera's lens (k1, k2, p1, p2, k3, k4, k5, k6): barrel distortion of a wide camera, a
+# little tangential and rational part; made up, but of the real model and order. Over a 78-degree
+# image the corners move by about a fifth of the half-diagonal, and the map stays one-to-one.
+EGO_DIST8 = (-0.16, 0.025, 5e-4, -3e-4, -0.002, 0.015, 0.001, -0.0002)
+EGO_CROP_SCALE = 0.3  # scripts_data/crop_images.py EGO_IMAGE_SCALE
+ALLO_CROP_SIZE = 1000  # scripts_data/crop_images.py cap_dim
+JPEG_QUALITY = 95
 
 
 def _obj_text(vertices_mm: np.ndarray, faces: np.ndarray) -> str:
@@ -74,6 +95,30 @@ def _parked_hand(side: str, like: SynthHand, mean: np.ndarray) -> dict:
             "shape": np.asarray(like.betas, np.float64).copy(), "fitting_err": np.full(n, 1e-3)}
 
 
+def left_model() -> str:
+    """The left MANO model ARCTIC's hands are posed with (hope_data.mano.LEFT_MODELS), as the world plans it."""
+    from hope_data.synth.world import SOURCE_PLANS
+
+    return SOURCE_PLANS["arctic"].get("left_model", "fixed")
+
+
+def _warn_other_left_model(seq: SynthSequence, mano_dir) -> None:
+    """Warn when a left hand's vertices are not left_model()'s posing of its parameters."""
+    from hope_data.mano import get_layer, mano_vertices
+
+    model = left_model()
+    for hand in [seq.hand, *seq.other_hands]:
+        if hand.side != "left":
+            continue
+        verts = mano_vertices(get_layer(mano_dir, "left", left_model=model), hand.global_orient[:1],
+                              hand.hand_pose[:1], np.asarray(hand.betas)[None], hand.transl[:1])
+        err = float(np.abs(verts - hand.vertices[:1]).max())
+        if err > 1e-4:  # the two left models differ by millimetres; float32 rounding by microns
+            warnings.warn(f"{seq.sequence_id}: the left hand is not posed with ARCTIC's {model!r} left MANO model "
+                          f"({err * 1000:.2f} mm off); make it with make_sequence(..., left_model={model!r}) or "
+                          "its labels will not match the converted hand", stacklevel=4)
+
+
 def mano_dict(seq: SynthSequence, mano_dir, shape_per_frame: bool = False) -> dict:
     from hope_data.mano import load_mano_arrays
 
@@ -100,22 +145,71 @@ def _jpeg(cam, f: int) -> bytes:
     return cv2.imencode(".jpg", np.full((cam.height, cam.width, 3), 90, np.uint8))[1].tobytes()
 
 
+def distortion_maps(K: np.ndarray, dist8, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """(map_x, map_y) float32 (height, width): the pinhole-image pixel that each pixel of the distorted
+    image shows, i.e. the inverse of the lens (cv2.undistortPoints, iterated to convergence), so that
+    ``cv2.remap(pinhole, map_x, map_y)`` is the image the lens makes. Checked by projecting back."""
+    K = np.asarray(K, np.float64)
+    dist = np.asarray(dist8, np.float64)
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    pix = np.stack([u.ravel(), v.ravel()], axis=1)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-6)
+    ideal = cv2.undistortPoints(pix[:, None, :], K, dist, None, K, criteria=crit)[:, 0]
+    # forward again through the lens model: the image rim (where the inverse is hardest) and a
+    # sparse grid of distorted pixels must come back to themselves
+    check = ((u % 7 == 0) & (v % 7 == 0)) | (u == 0) | (v == 0) | (u == width - 1) | (v == height - 1)
+    idx = np.flatnonzero(check.ravel())
+    ray = np.concatenate([(ideal[idx] - K[:2, 2]) / np.diag(K)[:2], np.ones((len(idx), 1))], axis=1)
+    back = cv2.projectPoints(ray, np.zeros(3), np.zeros(3), K, dist)[0][:, 0]
+    err = np.abs(back - pix[idx]).max()
+    if not err < 1e-3:
+        raise ValueError(f"distortion {list(dist)} cannot be inverted over a {width}x{height} image "
+                         f"(round trip {err:.3g} px)")
+    return (ideal[:, 0].reshape(height, width).astype(np.float32),
+            ideal[:, 1].reshape(height, width).astype(np.float32))
+
+
+def distort_jpeg(data: bytes, maps: tuple[np.ndarray, np.ndarray]) -> bytes:
+    """A pinhole JPEG as the lens shows it (bilinear; black where the lens sees past the render)."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    out = cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])[1].tobytes()
+
+
+def _crop_jpeg(data: bytes, view: int) -> bytes:
+    """ARCTIC's cropped_images/ version of a frame: view 0 resized whole by 0.3 (int sizes, as the
+    script's int(width * 0.3)); allocentric views a centred square resized to 1000 x 1000."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    h, w = img.shape[:2]
+    if view == 0:
+        out = cv2.resize(img, (int(w * EGO_CROP_SCALE), int(h * EGO_CROP_SCALE)), interpolation=cv2.INTER_AREA)
+    else:
+        side = min(w, h)
+        x0, y0 = (w - side) // 2, (h - side) // 2
+        out = cv2.resize(img[y0:y0 + side, x0:x0 + side], (ALLO_CROP_SIZE, ALLO_CROP_SIZE),
+                         interpolation=cv2.INTER_LINEAR)
+    return cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])[1].tobytes()
+
+
 def write_sequence(data: Path, sid: str, seq_name: str, obj_name: str, seq: SynthSequence, mano_dir, *,
                    ioi_offset: int, images_before: int, shape_per_frame: bool, write_template: bool = True,
-                   truncate_mano: bool = False, image_beyond: bool = False) -> None:
+                   truncate_mano: bool = False, image_beyond: bool = False, ego_dist8=EGO_DIST8,
+                   cropped_images: bool = False) -> None:
     raw = data / "raw_seqs" / sid
     raw.mkdir(parents=True, exist_ok=True)
     n = seq.num_frames
     obj, verts, faces, parts = object_arrays(seq)
     np.save(raw / f"{seq_name}.object.npy", obj)
     mano_path = raw / f"{seq_name}.mano.npy"
+    _warn_other_left_model(seq, mano_dir)
     np.save(mano_path, mano_dict(seq, mano_dir, shape_per_frame))  # ARCTIC saves dicts: a pickled 0-d holder
     if truncate_mano:
         mano_path.write_bytes(mano_path.read_bytes()[: mano_path.stat().st_size // 2])
     ego = seq.cameras[0]
     w2e = np.asarray(ego.world_to_cam, np.float64)
     egocam = {"R_k_cam_np": np.tile(w2e[:3, :3], (n, 1, 1)), "T_k_cam_np": np.tile(w2e[:3, 3:4], (n, 1, 1)),
-              "intrinsics": np.asarray(ego.K, np.float64), "dist8": np.zeros(8), "R0": np.eye(3), "T0": np.zeros(3),
+              "intrinsics": np.asarray(ego.K, np.float64), "dist8": np.asarray(ego_dist8, np.float64),
+              "R0": np.eye(3), "T0": np.zeros(3),
               "ego_markers.ref": np.zeros((len(EGO_MARKERS), 3)), "ego_markers.label": list(EGO_MARKERS)}
     np.save(raw / f"{seq_name}.egocam.dist.npy", egocam)
     if write_template:
@@ -130,13 +224,24 @@ def write_sequence(data: Path, sid: str, seq_name: str, obj_name: str, seq: Synt
                 sub = faces[keep[faces].all(axis=1)]
                 (tdir / f"{label}.obj").write_text(_obj_text(verts[keep] * 1000.0, remap[sub]))
     for view, cam in enumerate(seq.cameras):
-        folder = data / "images" / sid / seq_name / str(view)
-        folder.mkdir(parents=True, exist_ok=True)
-        for number in range(max(0, ioi_offset - images_before), n + ioi_offset):
-            row = number - ioi_offset
-            (folder / f"{number:05d}.jpg").write_bytes(_jpeg(cam, max(row, 0)))
+        jpegs: dict[int, bytes] = {}  # frame -> the raw JPEG, made once
+        maps = distortion_maps(cam.K, ego_dist8, cam.width, cam.height) if view == 0 and np.any(ego_dist8) else None
+
+        def raw_jpeg(f: int) -> bytes:
+            if f not in jpegs:
+                jpegs[f] = _jpeg(cam, f) if maps is None else distort_jpeg(_jpeg(cam, f), maps)
+            return jpegs[f]
+
+        numbers = [(number, max(number - ioi_offset, 0))
+                   for number in range(max(0, ioi_offset - images_before), n + ioi_offset)]
         if image_beyond and view == 0:
-            (folder / f"{n + ioi_offset:05d}.jpg").write_bytes(_jpeg(cam, n - 1))
+            numbers.append((n + ioi_offset, n - 1))
+        for kind in ("images", "cropped_images") if cropped_images else ("images",):
+            folder = data / kind / sid / seq_name / str(view)
+            folder.mkdir(parents=True, exist_ok=True)
+            for number, f in numbers:
+                jpeg = raw_jpeg(f)
+                (folder / f"{number:05d}.jpg").write_bytes(jpeg if kind == "images" else _crop_jpeg(jpeg, view))
 
 
 def allocentric_cameras(seq: SynthSequence) -> dict:
@@ -167,9 +272,10 @@ def _same_rig(cams: dict, subject: dict, views: int) -> bool:
 
 def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None, ioi_offset: int = 3, images_before: int = 2,
           shape_per_frame: bool = False, missing_object_model: bool = False, truncated_mano: bool = False,
-          image_beyond_annotations: bool = False) -> list[dict]:
+          image_beyond_annotations: bool = False, ego_dist8=EGO_DIST8, cropped_images: bool = False) -> list[dict]:
     """Write sequence i as subject SUBJECTS[subject_index(i)] with object OBJECTS[object_index(i)];
-    returns one record per sequence."""
+    returns one record per sequence. ``ego_dist8``: the head camera's lens (zeros: a pinhole camera,
+    images as rendered); ``cropped_images``: also write ARCTIC's cropped_images/ tree."""
     from hope_data.synth.world import standin_dir
 
     mano_dir = Path(mano_dir) if mano_dir is not None else standin_dir()
@@ -208,7 +314,8 @@ def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None, ioi_offset:
         write_sequence(data, sid, seq_name, obj_name, seq, mano_dir, ioi_offset=ioi_offset,
                        images_before=images_before, shape_per_frame=shape_per_frame,
                        write_template=case != "missing_object_model", truncate_mano=case == "truncated_mano",
-                       image_beyond=case == "image_beyond_annotations")
+                       image_beyond=case == "image_beyond_annotations", ego_dist8=ego_dist8,
+                       cropped_images=cropped_images)
         if sid not in misc:  # allocentric cameras are per subject; unused views get copies of view 1's
             w2c = (cams["world2cam"] or [np.eye(4)])
             K = (cams["K"] or [np.asarray(seq.cameras[0].K, np.float64)])
