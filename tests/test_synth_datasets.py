@@ -100,6 +100,7 @@ def world_hands_in_cameras(seqs):
 @pytest.mark.parametrize("source", list(SIZES))
 def test_each_source_converts_with_the_printed_commands(tmp_path, mano_dir, source):
     from hope_data.cli import main
+    from hope_data.mano import left_model_of
     from hope_data.render import posed_vertices
     from hope_data.store import open_store
 
@@ -129,8 +130,22 @@ def test_each_source_converts_with_the_printed_commands(tmp_path, mano_dir, sour
         att = {k: g[f"estimates/{ds.estimates_name}/{k}"][:] for k in fields}
         seen = att["mano_valid"]
         assert seen.sum() > 0 and np.array_equal(seen, gt["mano_valid"] & seen)
-        for k in fields[:4]:
+        for k in fields[:3]:
             np.testing.assert_allclose(att[k][seen], gt[k][seen], atol=2e-5)
+        # the estimates are for the "fixed" left model: a left hand the source fitted with the file as released
+        # keeps its root joint, so its translation moves by J0(as released) - J0(fixed) (zero for right hands)
+        from hope_data.mano import load_mano_arrays, rest_wrist_joint
+
+        shift = np.zeros_like(gt["mano_transl"])
+        if left_model_of(store.attrs) == "as-released":
+            left = np.zeros(store.num_frames, bool)
+            for t in store.tracks:
+                left[t.start:t.start + t.length] = t.side == "left"
+            b = gt["mano_betas"][left].astype(np.float64)
+            shift[left] = (rest_wrist_joint(load_mano_arrays(mano_dir, "left", "as-released"), b)
+                           - rest_wrist_joint(load_mano_arrays(mano_dir, "left", "fixed"), b))
+            assert np.abs(shift[left & seen]).max() > 1e-5  # a left hand is there: the check can fail
+        np.testing.assert_allclose(att["mano_transl"][seen], (gt["mano_transl"] + shift)[seen], atol=2e-5)
         if source == "arctic":  # the hand the world lacks is never detected; the present ones always
             n_hands = sum(1 + len(s.other_hands) for s in seqs)
             assert seen.sum() == n_hands * 2 * 4
@@ -145,7 +160,7 @@ def test_each_source_converts_with_the_printed_commands(tmp_path, mano_dir, sour
         ok = fr["mano_valid"] & seen[t.start:t.start + t.length]  # ARCTIC's parked hand is no world hand
         if not ok.any():
             continue
-        v = posed_vertices(mano_dir, t.side, fr)[ok]
+        v = posed_vertices(mano_dir, t.side, fr, left_model_of(store.attrs))[ok]
         best = min(np.abs(v - c[:t.length][ok]).max() for c in candidates if len(c) >= t.length)
         assert best < 1e-4, (t.track_id, best)
 

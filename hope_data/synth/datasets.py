@@ -136,7 +136,26 @@ def write_dataset(source: str, raw, sequences: list, mano_dir, *, estimates: str
 # per source: write the raw layout and its splits; list the videos that get estimates
 
 
-def _camera_hand(hand, world_to_cam, mano_dir) -> est.CameraHand:
+def _left_model(source: str) -> str:
+    from hope_data.synth.world import SOURCE_PLANS
+
+    return SOURCE_PLANS[source].get("left_model", "fixed")
+
+
+def _camera_hand(hand, world_to_cam, mano_dir, left_model: str = "fixed") -> est.CameraHand:
+    """A reconstructor's view of a world hand: its parameters in the camera frame, for the "fixed" left
+    model that HaMeR, WiLoR and HaWoR fit. A left hand the source posed with the file as released is
+    re-expressed with the root joint where it is (the shapes of the two left models differ; no betas
+    give one the other's mesh): transl + J0(as released) - J0(fixed)."""
+    if hand.side == "left" and left_model == "as-released":
+        from dataclasses import replace
+
+        from hope_data.mano import load_mano_arrays, rest_wrist_joint
+
+        betas = np.asarray(hand.betas, np.float64)
+        shift = (rest_wrist_joint(load_mano_arrays(mano_dir, "left", "as-released"), betas)
+                 - rest_wrist_joint(load_mano_arrays(mano_dir, "left", "fixed"), betas))
+        hand = replace(hand, transl=np.asarray(hand.transl, np.float64) + shift)
     return est.hand_in_camera(hand, np.asarray(world_to_cam, np.float64), mano_dir)
 
 
@@ -219,7 +238,7 @@ def _dexycb(raw, seqs, splits, mano_dir, flags):
             serial = writer.SERIALS[c]
             intr = yaml.safe_load((raw / "calibration" / "intrinsics" / f"{serial}_640x480.yml").read_text())["color"]
             K = np.array([[intr["fx"], 0, intr["ppx"]], [0, intr["fy"], intr["ppy"]], [0, 0, 1.0]])
-            videos.append(Video(f"{r['unit']}/camera_{serial}", _camera_hand(seq.hand, cam.world_to_cam, mano_dir), K,
+            videos.append(Video(f"{r['unit']}/camera_{serial}", _camera_hand(seq.hand, cam.world_to_cam, mano_dir, _left_model("dexycb")), K,
                                 (writer.WIDTH, writer.HEIGHT)))
     notes = []
     if list(got) != list(splits):
@@ -253,10 +272,10 @@ def _arctic(raw, seqs, splits, mano_dir, flags):
             for side in ("right", "left"):
                 h = hands.get(side)
                 if h is None:  # parked far away by the writer: an estimator never detects it
-                    ch = _camera_hand(seq.hand, w2c, mano_dir)
+                    ch = _camera_hand(seq.hand, w2c, mano_dir, _left_model("arctic"))
                     ch = replace(ch, side=side, present=np.zeros_like(ch.present), vertices=None)
                 else:
-                    ch = _camera_hand(h, w2c, mano_dir)
+                    ch = _camera_hand(h, w2c, mano_dir, _left_model("arctic"))
                 videos.append(Video(f"{r['unit']}/{view}/{side}", ch, np.asarray(K, np.float64), (cam.width, cam.height)))
     return SynthDataset("arctic", raw, mano_dir, {s: len(v) for s, v in lists.items()},
                         ["arctic", raw, "STORE", "--mano-dir", mano_dir], records=records), videos
