@@ -5,6 +5,9 @@ frame-aligned with the store. Each track's estimates file is found under ESTIMAT
 sequence and camera: `<sequence>/camera_<camera>.npz` (or `camera_<camera>/` for HaWoR), else
 `<track_id>.npz`. The manifest is removed while the arrays are written and rewritten with new
 checksums afterwards (hope_data.store.republish), so an interrupted attach never looks complete.
+The group's attributes (`hope_estimates`) record the left MANO model the betas belong to
+(`mano_left_model`, "fixed" for every reconstructor format): pose a left track's estimates with it,
+not with the store's own (DexYCB's ground truth, for one, is "as-released").
 """
 from __future__ import annotations
 
@@ -34,7 +37,7 @@ def attach_mano(out: str | Path, estimates: str | Path, fmt: str, name: str, *, 
     """Load every track's estimates, then write them all; returns the new manifest."""
     import re
 
-    from converters.estimates import load_estimates
+    from converters.estimates import LEFT_MODEL, load_estimates
     from hope_data.store import open_store, republish
 
     if not re.fullmatch(r"[a-z0-9_]+", name):
@@ -49,21 +52,28 @@ def attach_mano(out: str | Path, estimates: str | Path, fmt: str, name: str, *, 
     arrays = {k: np.zeros((n, w), np.float32) for k, _, w in FIELDS}
     valid = np.zeros(n, bool)
     notes = []
+    left_model = None  # the left MANO model of the set's betas (one per set)
     camera_K = store.read("camera_K")
     for info in store.tracks:  # everything is read before anything is written
-        est = load_estimates(_track_file(root, info, fmt), fmt, side=info.side, num_frames=info.length,
-                             mano_dir=mano_dir)
+        path = _track_file(root, info, fmt)
+        est = load_estimates(path, fmt, side=info.side, num_frames=info.length, mano_dir=mano_dir)
+        if left_model not in (None, est.left_model):  # today's readers all give "fixed"
+            raise HopeError(f"{path}: estimates for the {est.left_model!r} left MANO model, earlier tracks' for "
+                            f"{left_model!r}; attach them under two names")
+        left_model = est.left_model
         if est.camera_K is not None:
             from hope_data.mano import load_mano_arrays, rest_wrist_joint
 
             K = camera_K[info.start]
-            wrist = rest_wrist_joint(load_mano_arrays(mano_dir, info.side), est.betas) if mano_dir else None
+            wrist = (rest_wrist_joint(load_mano_arrays(mano_dir, info.side, left_model=est.left_model), est.betas)
+                     if mano_dir else None)
             est = est.in_camera(K, wrist)
         sl = slice(info.start, info.start + info.length)
         for key, attr, _ in FIELDS:
             arrays[key][sl] = getattr(est, attr)
         valid[sl] = est.valid
         notes.extend(est.notes)
+    left_model = left_model or LEFT_MODEL  # a store without tracks: the readers' model
 
     def update(group, manifest):
         from zarr.codecs import BloscCodec
@@ -78,9 +88,9 @@ def attach_mano(out: str | Path, estimates: str | Path, fmt: str, name: str, *, 
             sub.create_array(key, shape=arr.shape, chunks=(min(max(n, 1), 4096), *arr.shape[1:]), dtype=arr.dtype,
                              dimension_names=dims, compressors=comp, overwrite=True)[:] = arr
         sub.attrs["hope_estimates"] = {"format": fmt, "source": str(root), "frames_valid": int(valid.sum()),
-                                       "notes": notes[:200]}
+                                       "mano_left_model": left_model, "notes": notes[:200]}
         attached = dict(manifest.get("estimates", {}))
-        attached[name] = {"format": fmt, "frames_valid": int(valid.sum()), "frames": n}
+        attached[name] = {"format": fmt, "frames_valid": int(valid.sum()), "frames": n, "mano_left_model": left_model}
         return {"estimates": attached, "change": f"attach-mano {name} ({fmt})"}
 
     return republish(out, update)

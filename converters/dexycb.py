@@ -5,6 +5,7 @@ are posed in the label file's camera frame; each hand vertex is in contact when 
 to the object surface is below the threshold (HACO protocol). One track per camera serial; the
 labels of a frame are computed once and shared by every camera that annotates the hand (from the
 first camera whose hand and object poses pass hope_data.checks; a NaN pose is masked, never posed).
+Left hands are posed with the left MANO model the annotations were fitted with (`LEFT_MODEL`).
 Layout and conventions: ../shared/formats/dexycb.md.
 """
 from __future__ import annotations
@@ -56,6 +57,10 @@ SETUPS = ("s0", "s1", "s2", "s3")
 SEQUENCES_PER_SUBJECT = 100
 FPS = 30.0  # RealSense capture rate (inference; only used for timestamp_ns)
 META_KEYS = ("serials", "num_frames", "ycb_ids", "ycb_grasp_ind", "mano_sides", "mano_calib", "extrinsics")
+# DexYCB's left-hand annotations were fitted with manopth's left model, which does not apply the
+# left shapedirs fix (dex-ycb-toolkit issue 28; hope_data.mano.LEFT_MODELS): every MANO posing of
+# this converter uses it, and the store records it.
+LEFT_MODEL = "as-released"
 _SEQUENCE_RE = re.compile(r"^\d{8}_\d{6}$")
 _SUBJECT_RE = re.compile(r"^\d{8}-subject-\d{2}$")
 
@@ -204,7 +209,7 @@ class DexYCBConverter(Converter):
         files = {}
         for side in ("right", "left"):
             try:
-                files[f"MANO_{side.upper()}.pkl"] = load_mano_arrays(self.mano_dir, side).sha256
+                files[f"MANO_{side.upper()}.pkl"] = load_mano_arrays(self.mano_dir, side, LEFT_MODEL).sha256
             except HopeError:
                 pass
         rule = DistanceLabeller([], threshold_mm=self.threshold_mm, clamp_mm=self.clamp_mm).rule(
@@ -217,12 +222,15 @@ class DexYCBConverter(Converter):
             "mano_origin": "ground_truth",
             "image_mode": "full",
             "mano_files": files,
+            "mano_left_model": LEFT_MODEL,
             "licence": {"name": "DexYCB terms of use (CC BY-NC 4.0)", "url": "https://dex-ycb.github.io/",
                         "redistribution": "unknown",
                         "note": "non-commercial research use; check the DexYCB terms before sharing a store"},
             "assumptions": [
                 f"split setup {self.setup}; sequence index = sorted position within the subject folder",
                 "pose_m[3:48] are 45 PCA coefficients relative to the MANO mean pose (flat_hand_mean=False)",
+                f"left hands posed with the {LEFT_MODEL!r} left MANO model (manopth, no shapedirs fix; "
+                "dex-ycb-toolkit issue 28): pose a left track's betas with it",
                 "pressure is never valid (DexYCB has no pressure); contact from distance only",
                 f"timestamp_ns = frame / {FPS:g} fps (inferred capture rate)",
                 "a NaN/absurd pose_m or pose_y masks that camera's frame (labels then come from another camera, "
@@ -276,7 +284,7 @@ class DexYCBConverter(Converter):
                     skipped[f"{subject}/{sequence}/{serial}"] = f"{cam_dir / f'color_{f:06d}.jpg'}: {why}"
                     break
 
-        arrays = load_mano_arrays(self.mano_dir, side)
+        arrays = load_mano_arrays(self.mano_dir, side, LEFT_MODEL)
         # all-zero pose_m is the no-hand sentinel; a NaN or absurd one is masked (and reported)
         present = np.any(pose_m != 0, axis=-1)  # (C, F)
         finite_m = np.isfinite(pose_m).all(-1)
@@ -299,7 +307,7 @@ class DexYCBConverter(Converter):
         frames_idx = np.arange(n_frames)
 
         ref_pose_m = pose_m[ref, frames_idx]
-        ref_verts = mano_vertices(get_layer(self.mano_dir, side), ref_pose_m[:, 0:3],
+        ref_verts = mano_vertices(get_layer(self.mano_dir, side, left_model=LEFT_MODEL), ref_pose_m[:, 0:3],
                                   hand_pose_all[ref, frames_idx], betas, ref_pose_m[:, 48:51])
         part_poses = []
         for o in object_rows:

@@ -4,7 +4,9 @@ Reads `data/<split>/<participant>/<sequence>/` (metadata.json, camera_<c>/<t:05d
 force/<t:05d>.pkl) and one estimates file per camera video, laid out as
 `ESTIMATES/<participant>/<sequence>/camera_<c>.npz` (hope, hamer, wilor) or
 `ESTIMATES/<participant>/<sequence>/camera_<c>/` (a HaWoR video folder). One track per
-(sequence, camera).
+(sequence, camera). The hand is the side the sequence folder's name gives, else the side its path
+gives (`sequence_side`, PV's rule); left hands are posed with the estimates' left MANO model
+(`LEFT_MODEL`, "fixed").
 
 Views (`--views`): `fused` (default, the paper's multi-view refinement) moves every camera's
 estimate of a frame into the pad's world frame with the calibrated extrinsics and fuses them
@@ -38,6 +40,7 @@ from typing import Annotated, Optional
 import numpy as np
 import typer
 
+from converters.estimates import LEFT_MODEL as ESTIMATES_LEFT_MODEL
 from hope_data.cli_common import (Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with,
                                   run_cli)
 from hope_data.convert import Converter
@@ -46,6 +49,9 @@ from hope_data.pad import (PAD_ARRAY, PAD_COLS, PAD_PLANE_Y, PAD_ROWS, PadCamera
                            world_pad_coords)
 from hope_data.store import Track
 
+# PVDB ships no hand pose: its MANO is a reconstructor's estimate set, whose betas belong to the
+# reconstructors' left model (converters.estimates.LEFT_MODEL, "fixed"); every posing here uses it.
+LEFT_MODEL = ESTIMATES_LEFT_MODEL
 COUNTS_PER_NEWTON = 1736.0
 SENSEL_PITCH_M = 0.00125
 IMAGE_SIZE = (1920, 1080)  # PV's reader assumes it instead of reading it
@@ -93,16 +99,34 @@ def counts_to_kpa(counts: np.ndarray) -> np.ndarray:
     return np.asarray(counts, dtype=np.float64) / COUNTS_PER_NEWTON / SENSEL_PITCH_M ** 2 / 1000.0
 
 
-def sequence_side(name: str) -> str | None:
-    """The hand a PV sequence name gives, or None (no side, or both hands)."""
+def sequence_side(relative: str, where: str | Path | None = None) -> str:
+    """The one hand of a PVDB sequence, from its path relative to the data root
+    (`<split>/<participant>/<sequence>`; a bare sequence name works too).
+
+    Searched as PV's `sequence_to_handedness` searches (substrings, case as written): the sequence
+    folder's name first (PV's special cases, then 'left' / 'right'), then, when the name has
+    neither, the whole relative path (the side may sit in a parent folder's name). Unlike PV, which
+    takes 'left' whenever both appear, a name (or, for a name without a side, a path) holding both
+    is refused, and so is a two-hand special case. HopeError naming `where` (default: the path).
+    """
+    parts = [p for p in str(relative).replace("\\", "/").split("/") if p]
+    name, path = (parts[-1] if parts else ""), "/".join(parts)
+    label = where if where is not None else path
     if name in SPECIAL_SIDES:
         left, right = SPECIAL_SIDES[name]
-        return None if left == right else ("left" if left else "right")
-    if "left" in name:
-        return "left"
-    if "right" in name:
-        return "right"
-    return None
+        if left and right:
+            raise HopeError(f"{label}: sequence folder name {name!r} is a two-hand sequence in PV's special cases; "
+                            "tracks hold one hand; skipped")
+        return "left" if left else "right"
+    for scope, text in (("sequence folder name", name), ("path", path)):
+        found = [side for side in ("left", "right") if side in text]
+        if len(found) == 2:
+            raise HopeError(f"{label}: {scope} {text!r} holds both 'left' and 'right'; the hand side is ambiguous; "
+                            "skipped")
+        if found:
+            return found[0]
+    raise HopeError(f"{label}: no hand side in the sequence folder name {name!r} nor in its path {path!r} (PV names "
+                    "contain 'left' or 'right'); skipped")
 
 
 # -- PVDB's camera calibration
@@ -474,16 +498,29 @@ class PVDBConverter(Converter):
     def units(self) -> list[str]:
         return list(self._units)
 
-    def store_attrs(self) -> dict:
-        from hope_data.mano import load_mano_arrays
+    def _mano(self, side: str):
+        """(layer, palmar vertex ids, faces, arrays) of `side` (hope_data.pad.mano_for: the pad-facing palmar
+        vertices hope-eval projects with), refused unless posed with LEFT_MODEL."""
+        layer, palmar, faces, arrays = mano_for(self.mano_dir, side)
+        if side == "left" and arrays.left_model != LEFT_MODEL:
+            raise HopeError(f"{arrays.path}: loaded as the {arrays.left_model!r} left MANO model; PVDB's estimates "
+                            f"are for {LEFT_MODEL!r}")
+        return layer, palmar, faces, arrays
 
-        files = {f"MANO_{s.upper()}.pkl": load_mano_arrays(self.mano_dir, s).sha256 for s in ("right", "left")}
+    def store_attrs(self) -> dict:
+        from hope_data.mano import palm_side
+
+        arrays = {s: self._mano(s)[3] for s in ("right", "left")}
+        files = {f"MANO_{s.upper()}.pkl": a.sha256 for s, a in arrays.items()}
         lift = {"sample": "bilinear kPa at each palmar vertex's orthogonal foot on the pad (PV's route)",
                 "fit": "least-squares per-vertex kPa whose splat onto the pad reproduces the measured map "
                        "(negatives clipped to 0)"}[self.lift]
         return {"source_release": "PressureVisionDB (facebookresearch/PressureVision)", "pressure_unit": "kPa",
                 "contact_rule": {"kind": "force", "threshold": CONTACT_KPA, "unit": "kPa"}, "mano_origin": self.fmt,
                 "image_mode": "full", "licence": LICENCE, "mano_files": files,
+                "mano_left_model": LEFT_MODEL,
+                # pressure is lifted onto these palm-side vertices (those over the pad)
+                "palm_side": {s: palm_side(a).record() for s, a in arrays.items()},
                 "pad_lift": {"mode": self.lift, "method": lift},
                 "views": {"mode": self.views, "outlier_mm": self.outlier_mm,
                           "method": "medoid view, views within outlier_mm of it averaged (quaternion mean of "
@@ -499,7 +536,10 @@ class PVDBConverter(Converter):
                 "assumptions": [
                     "kPa = counts / 1736 / 0.00125^2 / 1000 (PV's conversion); negative counts clipped to 0 for labels",
                     "pad rectangle and sensel coordinates from PV's homography corners (index = coordinate)",
-                    "pressure labels only on palmar vertices over the pad; lens distortion ignored as PV does",
+                    "pressure labels only on palmar vertices over the pad (palm_side); lens distortion ignored as PV does",
+                    f"MANO from a reconstructor: left hands posed with the {LEFT_MODEL!r} left model its betas "
+                    "belong to",
+                    "hand side from the sequence folder name, else from its path (PV's sequence_to_handedness)",
                     f"timestamp_ns = frame index at {self.fps:g} fps (metadata timesteps have unknown units)",
                     "an estimate frame that is NaN or implausible (raw_value_checks) counts as no estimate",
                     "a frame whose JPEG fails the check keeps no image bytes, no MANO and no labels in that camera"]}
@@ -546,6 +586,9 @@ class PVDBConverter(Converter):
 
         path = estimates_path(self.estimates, participant, sequence, c, self.fmt)
         est = load_estimates(path, self.fmt, side=side, num_frames=n, mano_dir=self.mano_dir)
+        if side == "left" and est.left_model != LEFT_MODEL:
+            raise HopeError(f"{path}: estimates for the {est.left_model!r} left MANO model, posed here with "
+                            f"{LEFT_MODEL!r}")
         if est.camera_K is not None:
             est = est.in_camera(cam.K, rest_wrist_joint(arrays, est.betas))
         bad = implausible_frames(est, arrays)
@@ -612,10 +655,7 @@ class PVDBConverter(Converter):
         expected = FOLD_OF_PARTICIPANT.get(participant)
         if expected is not None and expected != fold:
             raise HopeError(f"{seq_dir}: participant {participant} belongs to {expected} in PVDB's split, found in {fold}")
-        side = sequence_side(sequence)
-        if side is None:
-            raise HopeError(f"{seq_dir}: sequence name {sequence!r} gives no single hand side "
-                            "(PV names contain 'left' or 'right'); skipped")
+        side = sequence_side(unit, seq_dir)
         meta = read_metadata(seq_dir)
         n = meta["num_frames"]
         meta_path = seq_dir / "metadata.json"
@@ -631,7 +671,7 @@ class PVDBConverter(Converter):
         kpa_measured = counts_to_kpa(counts).astype(np.float32)
         kpa_label = np.maximum(kpa_measured, 0)
         kpa_padded = pad_maps_padded(kpa_label)
-        layer, palmar, faces, arrays = mano_for(self.mano_dir, side)
+        layer, palmar, faces, arrays = self._mano(side)
         rest_wrist = lambda b: rest_wrist_joint(arrays, b)  # noqa: E731
 
         cams = list(cameras)

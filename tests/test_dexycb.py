@@ -1,5 +1,5 @@
-"""DexYCB converter: labels against brute force on the world's meshes, PCA pose, sentinels, left hand,
-splits, bad input skipped and reported."""
+"""DexYCB converter: labels against brute force on the world's meshes, PCA pose, sentinels, left hand
+(posed with DexYCB's own left MANO model), splits, bad input skipped and reported."""
 from __future__ import annotations
 
 import json
@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from converters import dexycb as dx
 from hope_data.convert import run_conversion
 from hope_data.store import open_store
-from hope_data.synth.world import make_sequence
+from hope_data.synth.world import SOURCE_PLANS, make_sequence
 from hope_data.synth.writers import dexycb as writer
 
 SENTINEL = 2
@@ -22,7 +22,7 @@ SENTINEL = 2
 def world(tmp_path_factory, mano_dir):
     seqs = [make_sequence("box", "wrap", 6, 0, mano_dir, num_cameras=2, render=False, camera_fovs=writer.CAMERA_FOVS_DEG),
             make_sequence("cylinder", "pinch", 6, 1, mano_dir, side="left", num_cameras=2, render=False,
-                          camera_fovs=writer.CAMERA_FOVS_DEG)]
+                          camera_fovs=writer.CAMERA_FOVS_DEG, left_model=writer.left_model())]
     root = tmp_path_factory.mktemp("dexycb")
     records = writer.write(root, seqs, mano_dir=mano_dir, sentinel_frames=(SENTINEL,), missing_object_model=True,
                            no_mano_sides=True, truncated_npz=True, fewer_images=True)
@@ -96,12 +96,50 @@ def test_left_hand_sequence_keeps_its_side_and_its_own_model(world, mano_dir):
     assert t.side == "left" and seqs[1].hand.side == "left"
     fr = t.frames
     f = 0
-    layer = get_layer(mano_dir, "left")
+    layer = get_layer(mano_dir, "left", left_model="as-released")
     as_t = lambda a: torch.as_tensor(np.asarray(a, np.float64)[None])  # noqa: E731
     verts = layer(as_t(fr["mano_global_orient"][f]), as_t(fr["mano_hand_pose"][f]), as_t(fr["mano_betas"][f]),
                   as_t(fr["mano_transl"][f])).vertices[0].double().numpy()
     W = np.asarray(seqs[1].cameras[0].world_to_cam)
     np.testing.assert_allclose(verts, seqs[1].hand.vertices[f] @ W[:3, :3].T + W[:3, 3], atol=2e-5)
+
+
+LEFT_FRAMES = 14  # dex-ycb-toolkit issue 28 measured 438 of 10,892 (14 x 778) vertex-frames
+
+
+@pytest.fixture(scope="module")
+def left_world(tmp_path_factory, mano_dir):
+    """A left-handed DexYCB sequence posed as DexYCB's annotations are (the world's DexYCB plan)."""
+    seq = make_sequence("cylinder", "wrap", LEFT_FRAMES, 3, mano_dir, side="left", num_cameras=2, render=False,
+                        camera_fovs=writer.CAMERA_FOVS_DEG, left_model=SOURCE_PLANS["dexycb"]["left_model"])
+    root = tmp_path_factory.mktemp("dexycb_left")
+    unit = writer.write(root, [seq], mano_dir=mano_dir)[0]["unit"]
+    return seq, root, unit
+
+
+def test_left_model_is_the_one_dexycb_was_fitted_with():
+    # dex-ycb-toolkit issue 28: manopth's left model, without the shapedirs fix
+    assert dx.LEFT_MODEL == "as-released" == SOURCE_PLANS["dexycb"]["left_model"] == writer.left_model()
+
+
+def test_left_hand_labels_equal_the_worlds_and_the_fixed_model_disagrees(left_world, mano_dir, monkeypatch):
+    """The converter's contact on a left hand equals the world's own labels (its distances to the
+    object, computed when it built the sequence); posing the same annotations with the fixed left
+    model moves vertices by millimetres and changes labels."""
+    seq, root, unit = left_world
+    assert seq.hand.side == "left"
+    shown = np.asarray(seq.hand.present, bool)
+    assert shown.sum() >= LEFT_FRAMES - 2 and seq.contact[shown].any()
+    tracks = dx.DexYCBConverter(root, mano_dir).convert_unit(unit)
+    for t in tracks:
+        assert t.side == "left"
+        np.testing.assert_array_equal(t.frames["contact_valid"], np.repeat(shown[:, None], 778, 1))
+        np.testing.assert_array_equal(t.frames["contact"][shown], seq.contact[shown])
+    monkeypatch.setattr(dx, "LEFT_MODEL", "fixed")
+    fixed = dx.DexYCBConverter(root, mano_dir).convert_unit(unit)[0].frames["contact"]
+    differ = int((fixed[shown] != seq.contact[shown]).sum())
+    print(f"fixed left model: {differ} of {shown.sum() * 778} vertex-frames disagree with the world's labels")
+    assert differ > 0
 
 
 def test_track_fields_camera_and_frames(world, mano_dir):
@@ -152,6 +190,7 @@ def test_bad_sequences_are_skipped_and_reported(world, tmp_path):
     store = open_store(tmp_path / "store")
     assert len(store.tracks) == 4 and store.attrs["contact_rule"]["threshold_mm"] == 10.0
     assert store.attrs["pressure_unit"] == "kPa" and store.attrs["mano_origin"] == "ground_truth"
+    assert store.attrs["mano_left_model"] == "as-released"
     json.dumps(store.attrs)
 
 

@@ -45,6 +45,7 @@ def test_hope_npz_roundtrip_and_flags(tmp_path, side):
     est = load_estimates(p, "hope", side=side, num_frames=6)
     valid = np.array([1, 1, 0, 1, 0, 1], bool)
     check_roundtrip(est, h, valid)
+    assert est.left_model == "fixed"  # reconstructors' betas: the left model with the shapedirs fix
     assert any("NaN" in n and "4" in n for n in est.notes)
     with pytest.raises(HopeError, match="'side' is"):
         load_estimates(p, "hope", side="left" if side == "right" else "right")
@@ -60,7 +61,7 @@ def test_hamer_wilor_roundtrip(tmp_path, mano_dir, side, fmt):
     h = known_hand(side)
     p = w.write_hamer(tmp_path / "e.npz", h, K_REAL, (1920, 1080), mano_dir, missing=(1,), other_hand=True)
     est = load_estimates(p, fmt, side=side, num_frames=6)
-    assert est.source == fmt and est.side == side
+    assert est.source == fmt and est.side == side and est.left_model == "fixed"
     f = 5000 / 256 * 1920
     assert np.allclose(est.camera_K, [[f, 0, 960], [0, f, 540], [0, 0, 1]])
     # left: the file holds mirrored-right matrices; independently, M R M (M = diag(-1,1,1)) is the left rotation
@@ -76,7 +77,7 @@ def test_hamer_wilor_roundtrip(tmp_path, mano_dir, side, fmt):
     uvw = np.array([[f, 0, 960], [0, f, 540], [0, 0, 1]]) @ est.transl[0]
     assert np.allclose(uvw[:2] / uvw[2], raw["box_center"][row] + np.array([tx, ty]) * raw["box_size"][row] * s / 2)
     # re-expressed for the real camera, the known pose comes back
-    back = est.in_camera(K_REAL, rest_wrist_joint(load_mano_arrays(mano_dir, side), est.betas))
+    back = est.in_camera(K_REAL, rest_wrist_joint(load_mano_arrays(mano_dir, side, left_model="fixed"), est.betas))
     check_roundtrip(back, h, np.array([1, 0, 1, 1, 1, 1], bool))
 
 
@@ -103,8 +104,10 @@ def test_hamer_cam_t_and_sides_checked(tmp_path, mano_dir):
 
 
 @pytest.mark.parametrize("side", ["right", "left"])
-def test_hawor_world_result_to_camera(tmp_path, mano_dir, side):
-    """Posing MANO in the SLAM world and moving vertices by the inverse camera pose equals posing in camera."""
+def test_hawor_world_result_to_camera(tmp_path, mano_dir, side, monkeypatch):
+    """Posing MANO in the SLAM world and moving vertices by the inverse camera pose equals posing in camera,
+    with the fixed left model HaWoR fits (run_mano_left(fix_shapedirs=True)); the as-released one would not."""
+    from converters.estimates import hawor
     from hope_data.mano import get_layer, load_mano_arrays, rest_wrist_joint
 
     h = known_hand(side, n=8)
@@ -120,21 +123,30 @@ def test_hawor_world_result_to_camera(tmp_path, mano_dir, side):
     slam = np.load(next((folder / "SLAM").glob("*.npz")))
     Rc2w = Rotation.from_quat(slam["traj"][:, 3:]).as_matrix()
     tc2w = slam["traj"][:, :3] * slam["scale"]
-    layer = get_layer(mano_dir, side)
+    layer = get_layer(mano_dir, side, left_model="fixed")
     v = np.flatnonzero(valid)
+    pose_cam = lambda e: layer(*(torch.tensor(getattr(e, k)[v]) for k in  # noqa: E731
+                                 ("global_orient", "hand_pose", "betas", "transl"))).vertices.numpy()
     with torch.no_grad():
         vw = layer(rot[hi][v].double(), pose[hi][v].double(), betas[hi][v].double(), trans[hi][v].double()).vertices.numpy()
-        vc = layer(*(torch.tensor(getattr(est, k)[v]) for k in ("global_orient", "hand_pose", "betas", "transl"))).vertices.numpy()
+        vc = pose_cam(est)
     expect = np.einsum("nji,nvj->nvi", Rc2w[v], vw - tc2w[v][:, None])
-    assert np.abs(vc - expect).max() < 1e-5
+    assert np.abs(vc - expect).max() < 1e-5 and est.left_model == "fixed"
+    if side == "left":  # the wrist of the as-released left model is millimetres off: so is the moved hand
+        monkeypatch.setattr(hawor, "LEFT_MODEL", "as-released")
+        with torch.no_grad():
+            off = pose_cam(load_estimates(folder, "hawor", side=side, num_frames=8, mano_dir=mano_dir))
+        assert np.abs(off - expect).max() > 5e-5  # 0.16 mm here, against 1e-5 for the right model
+        monkeypatch.undo()
     # and the known camera-frame pose comes back once re-expressed for the real camera
-    back = est.in_camera(K_REAL, rest_wrist_joint(load_mano_arrays(mano_dir, side), est.betas))
+    back = est.in_camera(K_REAL, rest_wrist_joint(load_mano_arrays(mano_dir, side, left_model="fixed"), est.betas))
     assert np.allclose(back.transl[v], h.transl[v], atol=1e-5)
     assert same_rotations(back.global_orient[v], h.global_orient[v])
     # without the SLAM file the camera-space chunks give the same pose on observed frames
     for f in (folder / "SLAM").glob("*.npz"):
         f.unlink()
-    chunks = load_estimates(folder, "hawor", side=side, num_frames=8).in_camera(K_REAL, rest_wrist_joint(load_mano_arrays(mano_dir, side), h.betas))
+    chunks = load_estimates(folder, "hawor", side=side, num_frames=8).in_camera(
+        K_REAL, rest_wrist_joint(load_mano_arrays(mano_dir, side, left_model="fixed"), h.betas))
     ok = valid & chunks.valid
     assert np.allclose(chunks.transl[ok], h.transl[ok], atol=1e-5)
     with pytest.raises(HopeError, match="the video has 9"):

@@ -71,7 +71,7 @@ def test_units_split_and_reports(converted):
     failed = report.failed
     assert any("metadata.json missing" in v for k, v in failed.items() if k.endswith("_nometa"))
     assert any("(185, 105)" in v and "00001.pkl" in v for k, v in failed.items() if k.endswith("_badforce"))
-    assert any("no single hand side" in v for k, v in failed.items() if "noside" in k)
+    assert any("no hand side in the sequence folder name" in v for k, v in failed.items() if "noside" in k)
     assert any("00001.pkl" in v and "not finite" in v for k, v in failed.items() if k.endswith("_nanforce"))
     store = open_store(out)
     assert not any(x in t.sequence for t in store.tracks for x in ("nometa", "badforce", "nanforce"))  # nothing half-published
@@ -80,6 +80,35 @@ def test_units_split_and_reports(converted):
     assert len(store.tracks) == 4 * 4  # flat, tilt, retake, badjpeg x 4 cameras
     assert store.attrs["contact_rule"] == {"kind": "force", "threshold": 1.0, "unit": "kPa"}
     assert store.attrs["pressure_unit"] == "kPa" and store.attrs["mano_origin"] == "hope"
+    # PVDB's MANO is an estimate set: the reconstructors' left model
+    assert store.attrs["mano_left_model"] == "fixed" == pvdb.LEFT_MODEL
+
+
+def test_palm_side_is_recorded_and_bounds_the_labels(converted, mano_dir):
+    """The store records, per side, the palm side its pressure is lifted onto; the recorded normal is
+    the joints' cross product (computed here from J_regressor and the template), and every vertex
+    with a pressure label is one of the recorded number of palm-side vertices."""
+    from hope_data.mano import load_mano_arrays
+
+    raw, seqs, records, out, report, conv = converted
+    store = open_store(out)
+    recorded = store.attrs["palm_side"]
+    assert set(recorded) == {"right", "left"}
+    labelled = {"right": np.zeros(778, bool), "left": np.zeros(778, bool)}
+    for info in store.tracks:
+        labelled[info.side] |= store.track_frames(info.index)["pressure_valid"].any(0)
+    for side, rec in recorded.items():
+        arrays = load_mano_arrays(mano_dir, side, left_model="fixed")
+        J = np.asarray(arrays.J_regressor) @ arrays.v_template
+        n = np.cross(J[1] - J[0], J[7] - J[0]) * (1 if side == "right" else -1)  # index / little MCP about the wrist
+        np.testing.assert_allclose(rec["normal"], n / np.linalg.norm(n), atol=1e-6)
+        assert rec["side"] == side and "joints" in rec["rule"]
+        _, palmar, _, _ = pad_geometry.mano_for(str(mano_dir), side)
+        assert rec["palmar_vertices"] == len(palmar) and 0 < len(palmar) < 778
+        assert labelled[side].any() and not labelled[side][np.setdiff1d(np.arange(778), palmar)].any()
+        # palm side: the recorded normal points from the hand's centre towards the palmar vertices
+        centre = arrays.v_template.mean(0)
+        assert (arrays.v_template[palmar] - centre).mean(0) @ rec["normal"] > 0
 
 
 def test_flat_hand_values_match_pv_route(converted, mano_dir):
@@ -202,10 +231,55 @@ def test_force_pickle_with_other_class_is_refused(tmp_path):
 
 
 def test_sequence_side_rules():
-    assert pvdb.sequence_side("press_index_right") == "right"
-    assert pvdb.sequence_side("press_index_left_retake") == "left"
-    assert pvdb.sequence_side("type_ipad_5x_both") == "left" and pvdb.sequence_side("type_ipad_5x_both(2)") == "right"
-    assert pvdb.sequence_side("type_sentence_5x_both") is None and pvdb.sequence_side("pinch_noside") is None
+    side = pvdb.sequence_side
+    assert side("test/9099_test_person/press_index_right") == "right"
+    assert side("press_index_left_retake") == "left"
+    assert side("test/9099_test_person/type_ipad_5x_both") == "left" and side("type_ipad_5x_both(2)") == "right"
+    # the name has none: the whole relative path, as PV's sequence_to_handedness falls back to
+    assert side("test/9098_lefty_lou/pinch_noside") == "left"
+    assert side("right_hand/9099_test_person/pinch_noside") == "right"
+    assert side("test/9097_wright_amy/press_index_left") == "left"  # the name comes first
+    with pytest.raises(HopeError, match=r"^/x/seq: no hand side in the sequence folder name 'pinch_noside' nor in its "
+                                        r"path 'test/9099_test_person/pinch_noside'"):
+        side("test/9099_test_person/pinch_noside", "/x/seq")
+    with pytest.raises(HopeError, match="sequence folder name 'left_then_right' holds both 'left' and 'right'"):
+        side("test/9099_test_person/left_then_right")  # PV would take 'left'
+    with pytest.raises(HopeError, match="path 'test/9097_wright_lefty/pinch' holds both"):
+        side("test/9097_wright_lefty/pinch")
+    with pytest.raises(HopeError, match="two-hand sequence"):
+        side("test/9099_test_person/type_sentence_5x_both")
+
+
+def test_side_only_in_a_parent_folder(converted, mano_dir, tmp_path):
+    """A sequence folder whose name has no side converts with the side its participant folder's name
+    gives, with the labels of the same left sequence under a side-bearing name."""
+    raw, seqs, records, out, report, conv = converted
+    root = tmp_path / "raw"
+    participant = "9098_lefty_lou"  # not one of PVDB's 36: its fold is not checked
+    written = writer.write(root, [seqs[1]], split="test", participant=participant, no_side_name=True)
+    noside = next(r for r in written if r["case"] == "no_side")
+    assert "left" not in noside["name"] and "right" not in noside["name"]
+    est_writer.write(root / "estimates", [seqs[1]] * len(written), fmt="hope", mano_dir=mano_dir,
+                     names=[r["name"] for r in written], participant=participant, missing_frames=(1,))
+    c = pvdb.PVDBConverter(root, {"estimates": str(root / "estimates"), "estimates_format": "hope",
+                                  "mano_dir": str(mano_dir)})
+    got = list(c.convert_unit(noside["unit"]))
+    ref = list(conv.convert_unit(records[1]["unit"]))
+    assert [t.side for t in got] == ["left"] * 4 and [t.side for t in ref] == ["left"] * 4
+    for g, r in zip(got, ref):
+        assert g.frames["pressure_valid"].any()
+        for k in ("pressure", "pressure_valid", "contact", "mano_valid", "mano_transl"):
+            np.testing.assert_array_equal(g.frames[k], r.frames[k])
+    # the same folder under a participant whose name has no side either is refused, naming it
+    bare = tmp_path / "bare"
+    written = writer.write(bare, [seqs[1]], split="test", no_side_name=True)
+    unit = next(r for r in written if r["case"] == "no_side")["unit"]
+    est_writer.write(bare / "estimates", [seqs[1]] * len(written), fmt="hope", mano_dir=mano_dir,
+                     names=[r["name"] for r in written])
+    c = pvdb.PVDBConverter(bare, {"estimates": str(bare / "estimates"), "estimates_format": "hope",
+                                  "mano_dir": str(mano_dir)})
+    with pytest.raises(HopeError, match=f"^{bare / 'data' / unit}: no hand side"):
+        list(c.convert_unit(unit))
 
 
 def test_estimates_of_wrong_length_fail_the_sequence(converted, mano_dir, tmp_path):
@@ -251,6 +325,8 @@ def test_attach_mano_adds_estimates_and_checksums(converted, mano_dir, tmp_path)
     assert np.array_equal(g["mano_valid"][:] & keep, keep) and (g["mano_valid"][:] & ~keep).sum() == 1
     assert np.allclose(g["mano_transl"][:][keep], store.read("mano_transl")[keep], atol=1e-5)
     assert manifest["estimates"]["copy"]["format"] == "hope"
+    # reconstructor betas: the fixed left model, recorded with the set
+    assert g.attrs["hope_estimates"]["mano_left_model"] == "fixed" == manifest["estimates"]["copy"]["mano_left_model"]
     assert manifest["files"] == file_checksums(store_dir, "frames.zarr") | {"README.md": manifest["files"]["README.md"]}
     with pytest.raises(HopeError, match="exists"):
         attach_mano(store_dir, raw / "estimates", "hope", "copy", mano_dir=mano_dir)

@@ -49,7 +49,7 @@ def _dexycb(root, mano_dir):
 
     seqs = [make_sequence("box", "wrap", 4, 0, mano_dir, num_cameras=2, render=False, camera_fovs=writer.CAMERA_FOVS_DEG),
             make_sequence("cylinder", "pinch", 4, 1, mano_dir, side="left", num_cameras=2, render=False,
-                          camera_fovs=writer.CAMERA_FOVS_DEG)]
+                          camera_fovs=writer.CAMERA_FOVS_DEG, left_model="as-released")]
     writer.write(root, seqs, mano_dir=mano_dir)
     return DexYCBConverter(root, mano_dir)
 
@@ -60,7 +60,7 @@ def _arctic(root, mano_dir):
     from hope_data.synth.writers import arctic as writer
 
     seq = make_sequence("articulated_box", "palm_press", 4, 4, mano_dir, num_cameras=2, camera_style="ego+orbit",
-                        two_hands=True, width=64, height=48)
+                        two_hands=True, width=64, height=48, left_model="as-released")
     writer.write(root, [seq], mano_dir=mano_dir)
     return ArcticConverter(root, mano_dir)
 

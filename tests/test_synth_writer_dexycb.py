@@ -1,6 +1,8 @@
 """The DexYCB fixture writer produces the released layout with the real conventions."""
 from __future__ import annotations
 
+import warnings
+
 import cv2
 import numpy as np
 import pytest
@@ -96,3 +98,36 @@ def test_intrinsics_are_per_serial(tmp_path, mano_dir):
         assert color["fx"] == pytest.approx(writer.WIDTH / 2 / np.tan(np.radians(writer.CAMERA_FOVS_DEG[c]) / 2), rel=1e-3)
     with pytest.raises(ValueError, match="serial 836212060125's are"):
         writer.write(tmp_path / "bad", [a, make(2, (40.0, 41.0))], mano_dir=mano_dir)
+
+
+def test_left_hands_are_written_for_dexycbs_left_model(tmp_path, mano_dir):
+    """A left hand made with DexYCB's left model (manopth's, without the shapedirs fix) is written so
+    that the labels' pose_m, expanded and posed with that model, is the world's hand in the camera;
+    a left hand made with the fixed model is written with a warning."""
+    import torch
+
+    from hope_data.mano import get_layer, load_mano_arrays
+
+    model = writer.left_model()
+    assert model == "as-released"
+    seq = make_sequence("cylinder", "wrap", 3, 5, mano_dir, side="left", num_cameras=2, render=False, left_model=model)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        records = writer.write(tmp_path / "ok", [seq], mano_dir=mano_dir)
+    seq_dir = tmp_path / "ok" / records[0]["unit"]
+    arrays = load_mano_arrays(mano_dir, "left", model)
+    layer = get_layer(mano_dir, "left", left_model=model)
+    betas = yaml.safe_load(next((tmp_path / "ok" / "calibration").glob("mano_*/mano.yml")).read_text())["betas"]
+    for c, serial in enumerate(writer.SERIALS[:2]):
+        W = np.asarray(seq.cameras[c].world_to_cam)
+        with np.load(seq_dir / serial / "labels_000001.npz") as z:
+            pm = z["pose_m"][0].astype(np.float64)
+        t = lambda a: torch.as_tensor(np.asarray(a, np.float64)[None])  # noqa: E731
+        with torch.no_grad():
+            verts = layer(t(pm[:3]), t(arrays.hands_mean + pm[3:48] @ arrays.hands_components), t(betas),
+                          t(pm[48:51])).vertices[0].double().numpy()
+        np.testing.assert_allclose(verts, seq.hand.vertices[1] @ W[:3, :3].T + W[:3, 3], atol=2e-5)
+    fixed = make_sequence("cylinder", "wrap", 3, 5, mano_dir, side="left", num_cameras=2, render=False,
+                          left_model="fixed")
+    with pytest.warns(UserWarning, match="not posed with DexYCB's 'as-released' left MANO model"):
+        writer.write(tmp_path / "fixed", [fixed], mano_dir=mano_dir)

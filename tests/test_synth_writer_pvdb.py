@@ -39,12 +39,12 @@ def rect_map(shape_frames: int, rows, cols, value: float) -> np.ndarray:
 def pad_sequence(mano_dir, *, side="right", frames=3, tilt_deg=0.0, lift_m=0.0, pressure=None, seq_id="s0",
                  n_cams=4) -> SynthSequence:
     """A flat hand lying palm-down over the pad centre, optionally tilted about the pad's x axis."""
-    from hope_data.geometry import estimate_palm_normal
-    from hope_data.mano import get_layer, load_mano_arrays, rest_wrist_joint
+    from hope_data.mano import get_layer, load_mano_arrays, palm_side, rest_wrist_joint
 
-    arrays = load_mano_arrays(mano_dir, side)
-    layer = get_layer(mano_dir, side)
-    normal = estimate_palm_normal(arrays.v_template, arrays.faces)
+    # PVDB's hands are reconstructor estimates: the "fixed" left model (converters.pvdb.LEFT_MODEL)
+    arrays = load_mano_arrays(mano_dir, side, left_model="fixed")
+    layer = get_layer(mano_dir, side, left_model="fixed")
+    normal = palm_side(arrays).normal
     # Palm normal -> pad -z, then tilt about pad x.
     align, _ = Rotation.align_vectors([[0, 0, -1.0]], [normal])
     R_pad = Rotation.from_euler("x", tilt_deg, degrees=True) * align

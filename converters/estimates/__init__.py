@@ -4,6 +4,9 @@ Every importer returns an `Estimates`: one hand over one video, dense over its f
 axis-angle rotations, absolute (flat-hand-mean) finger pose, translation in metres in the camera
 frame of the video, and a `valid` mask. Left hands are in true left-MANO convention (the mirrored
 right-hand parameters HaMeR/WiLoR emit are converted by negating y and z of every axis-angle).
+Their betas belong to the "fixed" left MANO model (`LEFT_MODEL`, hope_data.mano.LEFT_MODELS): HaMeR,
+WiLoR and HaWoR build their left layer with the left shapedirs fix, so whatever poses these betas
+(the rest wrist joint of a frame change, the vertices) loads MANO with ``left_model=est.left_model``.
 
 Formats (`FORMATS`): `hawor` (a HaWoR video folder), `hamer` / `wilor` (the npz of stacked output
 dictionaries described in `converters/estimates/hamer.py`), `hope` (the plain npz described in
@@ -19,6 +22,8 @@ import numpy as np
 from hope_data.errors import HopeError
 
 FORMATS = ("hawor", "hamer", "wilor", "hope")
+# the left MANO model every format's betas are fitted for (the hope npz follows the reconstructors)
+LEFT_MODEL = "fixed"
 
 
 @dataclass
@@ -36,6 +41,7 @@ class Estimates:
     # None when it is the video's real camera.
     camera_K: np.ndarray | None = None
     notes: list[str] = field(default_factory=list)
+    left_model: str = LEFT_MODEL  # hope_data.mano.LEFT_MODELS entry the betas belong to (left hands)
 
     @property
     def num_frames(self) -> int:

@@ -4,7 +4,8 @@
 betas (2,N,10), valid (2,N)]` in DROID-SLAM's world frame (hand 0 = left, 1 = right, left already
 in left-MANO convention); `<video>/SLAM/hawor_slam_w_scale_<s>_<e>.npz` holds the camera-to-world
 trajectory (`traj` (N,7) = translation and an x,y,z,w quaternion, times `scale`). HaWoR moved the
-hand to the world by rotating about the MANO wrist joint, so going back needs the MANO file.
+hand to the world by rotating about the MANO wrist joint, so going back needs the MANO file (its
+left model with the shapedirs fix, `run_mano_left(fix_shapedirs=True)`: LEFT_MODEL).
 Without a SLAM file the per-chunk camera-space results `<video>/cam_space/<0|1>/<a>_<b>.json` are
 read instead (observed frames only). HaWoR's camera: focal `img_focal` (else `est_focal.txt`, else
 600), principal point at the image centre.
@@ -18,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from converters.estimates import Estimates
+from converters.estimates import LEFT_MODEL, Estimates
 from converters.estimates.hamer import rotmats_to_axis_angle
 from hope_data.errors import HopeError
 from hope_data.safe_pickle import load_plain_npz, restricted_joblib_load
@@ -119,7 +120,7 @@ def _load_world(world: Path, slam_path: Path, side, num_frames, mano_dir) -> Est
     b = betas[h].astype(np.float64)
     finite = np.isfinite(b).all(1)
     j0 = np.zeros((n, 3))
-    j0[finite] = rest_wrist_joint(load_mano_arrays(mano_dir, side), b[finite])
+    j0[finite] = rest_wrist_joint(load_mano_arrays(mano_dir, side, left_model=LEFT_MODEL), b[finite])
     R_w2c = R_c2w.transpose(0, 2, 1)
     go, transl = transform_mano_to_frame(rot[h], trans[h], R_w2c, -np.einsum("nij,nj->ni", R_w2c, t_c2w), j0)
     notes = [f"{world}: world-space result moved to the camera frame with {slam_path.name}"]

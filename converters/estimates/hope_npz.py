@@ -9,6 +9,7 @@ Keys (N = frames of the video, frame t at row t):
   side          ()      str, "right" or "left"
   frame         (N,)    int, optional: frame numbers (default 0..N-1)
   camera_K      (3, 3)  optional: the camera the translation refers to, when not the video's own
+Left-hand betas are read as the reconstructors' "fixed" left MANO model (converters.estimates.LEFT_MODEL).
 """
 from __future__ import annotations
 

@@ -5,11 +5,16 @@ Root: subject folders (real names) with sequence folders ``<YYYYMMDD>_<HHMMSS>``
 ``labels_XXXXXX.npz`` (seg, pose_y, pose_m, joint_3d, joint_2d, in that camera's frame);
 ``calibration/`` (intrinsics per serial, extrinsics, MANO betas) and ``models/<class>/textured_simple.obj``.
 The MANO pose is written the DexYCB way: 45 PCA coefficients relative to the mean pose, obtained by
-projecting the ground-truth absolute pose onto the full basis (exact). Awkward cases are extra
-copies of the first sequence.
+projecting the ground-truth absolute pose onto the full basis (exact). Left hands are written for
+the left MANO model that the synthetic world's DexYCB plan names (`left_model()`, DexYCB's own:
+its annotations were fitted without the left shapedirs fix): make them with
+``make_sequence(..., left_model=left_model())`` (``make_sequences("dexycb", ...)`` does); a left
+hand posed with another model is written with a warning (its labels then do not match the hand the
+converter poses). Awkward cases are extra copies of the first sequence.
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import cv2
@@ -17,7 +22,6 @@ import numpy as np
 import yaml
 
 from hope_data.synth.sequence import SynthSequence
-from hope_data.synth.writers.estimates import hand_in_camera
 
 MAX_SEQUENCES = 19  # one grasped YCB class per sequence folder
 SUBJECTS = ["20200709-subject-01", "20200813-subject-02", "20200820-subject-03"]
@@ -74,6 +78,40 @@ def _image(cam, f: int, K_used: np.ndarray) -> bytes:
     return cv2.imencode(".jpg", img)[1].tobytes()
 
 
+def left_model() -> str:
+    """The left MANO model DexYCB's hands are posed with (hope_data.mano.LEFT_MODELS), as the world plans it."""
+    from hope_data.synth.world import SOURCE_PLANS
+
+    return SOURCE_PLANS["dexycb"].get("left_model", "fixed")
+
+
+def camera_pose(hand, world_to_cam: np.ndarray, arrays) -> tuple[np.ndarray, np.ndarray]:
+    """(global_orient, transl) of a world-frame SynthHand in a camera's frame, rotating about the rest
+    wrist joint of ``arrays`` (the model the hand is posed with: for a left hand, left_model()'s)."""
+    from hope_data.mano import rest_wrist_joint, transform_mano_to_frame
+
+    betas = np.repeat(np.asarray(hand.betas, np.float64)[None], len(hand.transl), 0)
+    return transform_mano_to_frame(hand.global_orient, hand.transl, world_to_cam[:3, :3], world_to_cam[:3, 3],
+                                   rest_wrist_joint(arrays, betas))
+
+
+def _warn_other_left_model(seq: SynthSequence, mano_dir) -> None:
+    """Warn when a left hand's vertices are not left_model()'s posing of its parameters."""
+    from hope_data.mano import get_layer, mano_vertices
+
+    hand, model = seq.hand, left_model()
+    f = np.flatnonzero(np.asarray(hand.present, bool))[:1]
+    if hand.side != "left" or not f.size:
+        return
+    verts = mano_vertices(get_layer(mano_dir, "left", left_model=model), hand.global_orient[f], hand.hand_pose[f],
+                          hand.betas, hand.transl[f])
+    err = float(np.abs(verts - hand.vertices[f]).max())
+    if err > 1e-4:  # the two left models differ by millimetres; float32 rounding by microns
+        warnings.warn(f"{seq.sequence_id}: the left hand is not posed with DexYCB's {model!r} left MANO model "
+                      f"({err * 1000:.2f} mm off); make it with make_sequence(..., left_model={model!r}) or "
+                      "its labels will not match the converted hand", stacklevel=4)
+
+
 def _intrinsics_for(cam) -> np.ndarray:
     K = np.asarray(cam.K, np.float64).copy()
     K[0] *= WIDTH / cam.width
@@ -91,7 +129,8 @@ def write_sequence(root: Path, subject: str, name: str, seq: SynthSequence, clas
     if len(seq.cameras) > len(SERIALS):
         raise ValueError(f"{seq.sequence_id}: {len(seq.cameras)} cameras, DexYCB has {len(SERIALS)}")
     part, hand, n = seq.parts[0], seq.hand, seq.num_frames
-    arrays = load_mano_arrays(mano_dir, hand.side)
+    arrays = load_mano_arrays(mano_dir, hand.side, left_model())
+    _warn_other_left_model(seq, mano_dir)
     seq_dir = root / subject / name
     seq_dir.mkdir(parents=True, exist_ok=True)
     serials = SERIALS[: len(seq.cameras)]
@@ -129,8 +168,8 @@ def write_sequence(root: Path, subject: str, name: str, seq: SynthSequence, clas
             raise ValueError(f"{seq.sequence_id}: camera {c} has intrinsics {fx_fy_cx(_intrinsics_for(cam))}, serial "
                              f"{serial}'s are {fx_fy_cx(K)} (one file per serial); make every sequence with "
                              f"camera_fovs=CAMERA_FOVS_DEG")
-        ch = hand_in_camera(hand, w2c[c], mano_dir)
-        pose_m = np.concatenate([ch.global_orient, pca_coefficients(ch.hand_pose, arrays), ch.transl], axis=1)
+        go_c, transl_c = camera_pose(hand, w2c[c], arrays)
+        pose_m = np.concatenate([go_c, pca_coefficients(hand.hand_pose, arrays), transl_c], axis=1)
         joints = hand.joints @ w2c[c][:3, :3].T + w2c[c][:3, 3]
         verts = hand.vertices @ w2c[c][:3, :3].T + w2c[c][:3, 3]
         obj_cam = w2c[c][None] @ np.asarray(part.part_to_world, np.float64)
