@@ -337,6 +337,30 @@ def estimates_path(root: Path, participant: str, sequence: str, camera: str, fmt
     return base if fmt == "hawor" else base.with_suffix(".npz")
 
 
+def check_estimates_layout(root: Path, fmt: str, probe: int = 2000) -> None:
+    """Before any work: the --estimates folder holds files in FMT's layout (camera_<c>.npz, or camera_<c>/
+    for HaWoR); a folder of the other layout names what it found and the format that reads it."""
+    folders, files, other, seen = 0, 0, [], 0
+    for path in sorted(root.glob("*/*/camera_*")):
+        seen += 1
+        if path.is_dir():
+            folders += 1
+        elif path.suffix == ".npz":
+            files += 1
+        else:
+            other.append(path.name)
+        if seen >= probe:
+            break
+    want, have = (folders, files) if fmt == "hawor" else (files, folders)
+    if want or not seen:
+        return  # the layout is right (a sequence without its file fails alone, and says so), or nothing to judge
+    layout = "<participant>/<sequence>/camera_<c>/ (HaWoR)" if fmt == "hawor" else "<participant>/<sequence>/camera_<c>.npz"
+    found = (f"{have} camera_<c>/ folder(s) (HaWoR's layout: --estimates-format hawor)" if fmt != "hawor" and have else
+             f"{have} camera_<c>.npz file(s) (--estimates-format hope, hamer or wilor)" if have else
+             f"only {', '.join(sorted(set(other))[:5])}")
+    raise HopeError(f"{root}: --estimates-format {fmt} reads {layout}, and the folder holds none; it holds {found}")
+
+
 # -- multi-view fusion ---------------------------------------------------------------------------
 def mesh_distance_mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Mean per-vertex distance between two (..., 778, 3) meshes, in millimetres: (...,)."""
@@ -462,6 +486,7 @@ class PVDBConverter(Converter):
         self.estimates = Path(a["estimates"])
         if not self.estimates.is_dir():
             raise HopeError(f"{self.estimates}: --estimates folder not found")
+        check_estimates_layout(self.estimates, self.fmt)
         self.mano_dir = str(resolve_mano_dir(a.get("mano_dir")))
         self.max_height_m = None if a.get("max_height_mm") is None else float(a["max_height_mm"]) / 1000.0
         self.fps = float(a.get("fps") or 15.0)

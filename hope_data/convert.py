@@ -11,6 +11,7 @@ import contextlib
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import threading
@@ -28,7 +29,7 @@ from hope_data.errors import HopeError
 from hope_data.lock import exclusive_lock
 from hope_data.progress import progress as progress_bar
 from hope_data.schema import SCHEMA_VERSION
-from hope_data.store import (MANIFEST, PreparedUnit, StoreWriteError, StoreWriter, Track, _resume_key,
+from hope_data.store import (MANIFEST, STAGING, PreparedUnit, StoreWriteError, StoreWriter, Track, _resume_key,
                              discard_prepared, prepare_unit)
 
 TOOLKIT_VERSION = "0.1.0"
@@ -277,16 +278,20 @@ def run_conversion(converter: Converter, out: str | Path, *, workers: int = 1, l
             report = ConversionReport(out=out, units_total=len(units))
             with _StopOnSignal(writer, report) as stop:
                 _convert_units(converter, writer, units, report, workers, progress, stop)
-            if not writer.track_meta:
-                raise HopeError(f"{converter.raw}: none of {len(units)} {converter.name} sequences converted; first "
-                                f"error: {next(iter(report.failed.values()), 'none')}")
-            extra = {"failed_units": report.failed, "units_total": len(units), "part": part, **converter.extra_manifest()}
-            extra.update(converter.before_publish(writer) or {})
-            report.manifest = writer.publish(extra)
-            if pack:
-                from hope_data.shards import pack_store
+            nothing = not writer.track_meta
+            if not nothing:
+                extra = {"failed_units": report.failed, "units_total": len(units), "part": part,
+                         **converter.extra_manifest()}
+                extra.update(converter.before_publish(writer) or {})
+                report.manifest = writer.publish(extra)
+        if nothing:  # no unit in this run or an earlier one: nothing to resume, so no staging is left behind
+            shutil.rmtree(out / STAGING, ignore_errors=True)
+            raise HopeError(f"{converter.raw}: none of {len(units)} {converter.name} sequences converted; first "
+                            f"error: {next(iter(report.failed.values()), 'none')}")
+        if pack:
+            from hope_data.shards import pack_store
 
-                pack_store(out, **pack)
+            pack_store(out, **pack)
     return report
 
 

@@ -112,6 +112,17 @@ def test_broken_unit_is_reported_and_others_convert(tmp_path):
     assert validate_store(tmp_path / "out") == []
 
 
+def test_no_unit_converting_leaves_no_staging(tmp_path):
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    for name in ("bad_a", "bad_b"):
+        np.save(raw / f"{name}.npy", np.zeros((3, 5)))
+    out = tmp_path / "out"
+    with pytest.raises(HopeError, match=r"none of 2 toy sequences converted; first error: .*bad_a.npy: field 'pressure'"):
+        run_conversion(ToyConverter(raw), out, progress=False)
+    assert not (out / STAGING).exists() and not (out / MANIFEST).exists()
+
+
 def test_crash_leaves_no_complete_store_and_resume_finishes(tmp_path):
     raw = _raw(tmp_path, bad=False)
     out = tmp_path / "out"

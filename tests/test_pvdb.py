@@ -403,3 +403,21 @@ def test_nan_force_skips_the_sequence(converted):
     bad = next(r for r in records if r["case"] == "nan_force")
     assert report.failed[bad["unit"]].endswith("force/00001.pkl: force array is not finite numbers (dtype float32)")
     assert not any(t.sequence.endswith(bad["name"]) for t in open_store(out).tracks)
+
+
+@pytest.mark.parametrize("fmt, found", [("hawor", "holds 2 camera_<c>.npz file(s) (--estimates-format hope, hamer or wilor)"),
+                                        ("hope", "holds 2 camera_<c>/ folder(s) (HaWoR's layout: --estimates-format hawor)")])
+def test_wrong_estimates_format_names_what_the_folder_holds(tmp_path, mano_dir, fmt, found):
+    est = tmp_path / "estimates" / "9099_p" / "seq"
+    est.mkdir(parents=True)
+    for c in range(2):
+        if fmt == "hawor":
+            (est / f"camera_{c}.npz").write_bytes(b"")
+        else:
+            (est / f"camera_{c}").mkdir()
+    (tmp_path / "data").mkdir()
+    with pytest.raises(HopeError) as e:
+        pvdb.PVDBConverter(tmp_path, {"estimates": str(tmp_path / "estimates"), "estimates_format": fmt,
+                                      "mano_dir": str(mano_dir)})
+    assert str(e.value).startswith(f"{tmp_path / 'estimates'}: --estimates-format {fmt} reads ")
+    assert str(e.value).endswith(found)

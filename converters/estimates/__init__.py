@@ -139,7 +139,10 @@ def load_estimates(path: str | Path, fmt: str, *, side: str | None = None, num_f
     if side is not None and side not in ("right", "left"):
         raise HopeError(f"{path}: side {side!r}, expected right or left")
     if not path.exists():
-        raise HopeError(f"{path}: estimates file not found")
+        near = sorted(p.name + ("/" if p.is_dir() else "") for p in path.parent.glob("*")) if path.parent.is_dir() else []
+        raise HopeError(f"{path}: estimates file not found (--estimates-format {fmt}; "
+                        + (f"its folder holds {', '.join(near[:8])}{' ...' if len(near) > 8 else ''})" if near
+                           else "its folder does not exist)"))
     if fmt == "hawor":
         from converters.estimates.hawor import load_hawor
 
