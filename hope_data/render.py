@@ -330,6 +330,7 @@ def force_figure(path, series: dict[str, tuple[np.ndarray, np.ndarray]], *, ylab
     ax = fig.subplots()
     for label, (t, f) in series.items():
         ax.plot(t, f, label=label, linewidth=1.5)
+    _from_zero(ax, np.concatenate([np.asarray(f, np.float64).ravel() for _, f in series.values()]))
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
@@ -448,6 +449,14 @@ class TrackLabels:
     faces: np.ndarray  # of the track's hand side
     overlay_ok: np.ndarray  # (F,) frames with MANO, an image and a known camera_K
     overlay_skipped: str | None  # why no frame can be overlaid, or None
+    read_image: object = None  # i -> RGB frame i, for frames not held as JPEG bytes (hope-predict's video)
+    title: str | None = None  # what the pictures call it (default "<source> track <index>")
+
+    def name(self) -> str:
+        return self.title or f"{self.source} track {self.index}"
+
+    def rgb(self, i: int, where: str) -> np.ndarray:
+        return self.read_image(i) if self.read_image is not None else decode_rgb(self.frames["images"][i], where)
 
 
 def load_track(store_path, track: int, mano_dir) -> TrackLabels:
@@ -491,7 +500,7 @@ def _overlay_frame(t: TrackLabels, i: int, where: str, *, height: int, around_ha
     if not t.overlay_ok[i]:
         return None
     frame = {k: t.frames[k][i] for k in ("contact", "contact_valid", "pressure", "pressure_valid")}
-    rgb = decode_rgb(t.frames["images"][i], where)
+    rgb = t.rgb(i, where)
     h, w = rgb.shape[:2]
     K = np.asarray(t.frames["camera_K"][i], np.float64)
     box = hand_box(t.posed[i], K, w, h) if around_hand else None
@@ -499,7 +508,21 @@ def _overlay_frame(t: TrackLabels, i: int, where: str, *, height: int, around_ha
         rgb, K = resample_view(rgb, K, box, height, height)
     else:
         rgb, K = resample_view(rgb, K, (0, 0, w, h), _even_width(rgb, height), height)
-    return overlay_mesh(rgb, t.posed[i], t.faces, vertex_colors_for(frame, t.unit, t.vmax), K), box is not None
+    colors = vertex_colors_for(frame, t.unit, t.vmax)
+    return overlay_mesh(rgb, t.posed[i], t.faces, colors, K), box is not None, far_side(t.posed[i], t.faces, colors, K,
+                                                                                      rgb.shape[1], rgb.shape[0])
+
+
+def far_side(verts_cam: np.ndarray, faces: np.ndarray, colors: np.ndarray, K: np.ndarray, width: int,
+             height: int) -> np.ndarray:
+    """The posed mesh alone seen from the other side (the camera turned 180 degrees about the image's vertical
+    axis through the hand's centre): the side that touches a pad or an object, hidden in the frame itself."""
+    c = verts_cam.mean(0)
+    turn = np.diag([-1.0, 1.0, -1.0])  # a rotation (det +1): the view from behind, not a mirror image
+    w2c = np.eye(4)
+    w2c[:3, :3], w2c[:3, 3] = turn, c - turn @ c
+    return render_colored_mesh(verts_cam, faces, colors, View("far side", np.asarray(K, np.float64), w2c, width, height),
+                               background=235)
 
 
 def _times(t: TrackLabels) -> np.ndarray:
@@ -548,7 +571,7 @@ def render_track(store_path, track: int, out, *, mano_dir=None, overlay_frames: 
     values, ylabel, word = _curve(t)
     name = "force" if t.has_pressure and t.posed is not None else "contact_count"
     written.append(force_figure(out / f"{stem}_{name}.png", {"ground truth": (_times(t), values)}, ylabel=ylabel,
-                                title=f"{source} track {track}: {word}"))
+                                title=f"{t.name()}: {word}"))
     if t.has_pressure and t.posed is None:
         notes.append(f"force curve skipped: no MANO for track {track}, so no vertex areas; showing contact instead")
 
@@ -560,11 +583,14 @@ def render_track(store_path, track: int, out, *, mano_dir=None, overlay_frames: 
         picks = np.unique(np.append(picks[:-1], peak if peak in ok else picks[-1]))
         images, titles = [], []
         for i in picks:
-            img, cropped = _overlay_frame(t, int(i), f"{store_path} track {track} frame {i}", height=360, around_hand=True)
-            images.append(img)
-            titles.append(f"frame {i}" + (" (around the hand)" if cropped else " (hand outside the image)"))
-        written.append(image_grid_figure(out / f"{stem}_overlay.png", images, titles,
-                                         title=f"{source} track {track}: labels on the MANO mesh projected into the frames",
+            img, cropped, behind = _overlay_frame(t, int(i), f"{store_path} track {track} frame {i}", height=360,
+                                                  around_hand=True)
+            images.append(np.concatenate([img, behind], axis=1))
+            titles.append(f"frame {i}" + (" (around the hand)" if cropped else " (hand outside the image)")
+                          + " | its far side")
+        written.append(image_grid_figure(out / f"{stem}_overlay.png", images, titles, columns=2,
+                                         title=f"{t.name()}: labels on the MANO mesh projected into the frames, and "
+                                               "the mesh seen from behind (the side that touches)",
                                          legend="pressure" if t.has_pressure else "contact", pressure_unit=t.unit,
                                          vmax=t.vmax))
     written.append(coverage_figure(out / f"{source}_coverage.png", verts_t, faces, {source: store_coverage(t.store)},
@@ -596,6 +622,13 @@ def _figure_rgb(fig) -> np.ndarray:
     return np.asarray(fig.canvas.buffer_rgba())[:, :, :3].copy()
 
 
+def _from_zero(ax, values) -> None:
+    """A force or a count starts at zero: flat noise must not look like a curve."""
+    finite = np.asarray(values, np.float64)[np.isfinite(values)]
+    top = float(finite.max()) if finite.size else 0.0
+    ax.set_ylim(min(0.0, float(finite.min()) if finite.size else 0.0), top * 1.08 if top > 0 else 1.0)
+
+
 def _curve_strip(t: TrackLabels, width: int, height: int):
     """The curve (and the colour key) as an RGB strip, and a function time -> cursor column."""
     times = _times(t)
@@ -604,9 +637,10 @@ def _curve_strip(t: TrackLabels, width: int, height: int):
     ax = fig.add_axes([0.07, 0.2, 0.62 if t.has_pressure else 0.7, 0.68])
     ax.plot(times, values, color="tab:blue", linewidth=1.5)
     ax.set_xlim(times[0], max(times[-1], times[0] + 1e-3))
+    _from_zero(ax, values)
     ax.set_xlabel("time (s)", fontsize=8)
     ax.set_ylabel(ylabel, fontsize=8)
-    ax.set_title(f"{t.source} track {t.index}: {word}", fontsize=9)
+    ax.set_title(f"{t.name()}: {word}", fontsize=9)
     ax.tick_params(labelsize=7)
     ax.grid(alpha=0.3)
     from matplotlib.patches import Patch
@@ -656,13 +690,14 @@ def render_video(track: TrackLabels, path, mano_dir, *, panel: int = 320, fps: f
     if fps is None:
         steps = np.diff(times)
         fps = float(1.0 / np.median(steps)) if steps.size and np.median(steps) > 0 else 30.0
-    with_image = {i for i in range(n) if fr["images"] and fr["images"][i]}
-    first = decode_rgb(fr["images"][min(with_image)], f"{t.store.path} track {t.index}") if with_image \
+    with_image = set(range(n)) if t.read_image is not None else {i for i in range(n) if fr["images"] and fr["images"][i]}
+    first = t.rgb(min(with_image), f"{t.store.path} track {t.index}") if with_image \
         else np.full((panel, panel * 4 // 3, 3), 40, np.uint8)
     blank = np.full_like(first, 40)
     frame_w = _fit_height(first, panel).shape[1]
     width = frame_w + 2 * panel
     strip, column, (row0, row1) = _curve_strip(t, width, 200)
+    values, ylabel, _ = _curve(t)
     path = Path(path)
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, panel + strip.shape[0]))
     if not writer.isOpened():
@@ -674,11 +709,12 @@ def render_video(track: TrackLabels, path, mano_dir, *, panel: int = 320, fps: f
             drawn = _overlay_frame(t, i, where, height=panel)
             if drawn is None:
                 missing += 1
-                image = _fit_height(decode_rgb(fr["images"][i], where) if i in with_image else blank, panel)
+                image = _fit_height(t.rgb(i, where) if i in with_image else blank, panel)
                 _label(image, f"frame {i}: no MANO or camera, no overlay")
             else:
                 image = drawn[0]
-                _label(image, f"frame {i}  t = {times[i]:.2f} s")
+                value = f"  {ylabel} {values[i]:.3g}" if np.isfinite(values[i]) else ""
+                _label(image, f"frame {i}  t = {times[i]:.2f} s{value}")
             frame = {k: fr[k][i] for k in ("contact", "contact_valid", "pressure", "pressure_valid")}
             colors = vertex_colors_for(frame, t.unit, t.vmax)
             meshes = [render_colored_mesh(verts_t, faces_t, colors, v) for v in views]

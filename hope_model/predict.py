@@ -3,8 +3,9 @@ pressure on the 778 MANO vertices for every frame of a video, from a hand recons
 estimates (and the frozen backbone's patch tokens when the checkpoint uses images).
 
 Writes into OUT: `predictions.npz` (per-frame per-vertex contact probability, contact, pressure,
-the aggregate normal force), `force.csv`, `force.png` (force over time) and `overlay.mp4` (the
-hand mesh coloured by the prediction, projected onto the frames).
+the aggregate normal force), `force.csv`, `force.png` (force over time, from zero) and `overlay.mp4` (each frame with the hand
+mesh coloured by the prediction, the template hand from the palm and the back, the force curve
+with a cursor, the time and the colour key). VIDEO is a video file or a folder of frames.
 
 Clips of T frames (the checkpoint's clip length) tile the video without overlap; the last clip
 is shifted back to end at the last frame and only its new frames are kept, so every frame is
@@ -143,34 +144,55 @@ def run_model(model, cfg, est, poser, backbone, images: np.ndarray | None, *, ba
     return prob, pressure
 
 
-def write_overlay_video(video: VideoInfo, out_path: Path, verts_cam: np.ndarray, faces: np.ndarray, valid: np.ndarray,
-                        contact: np.ndarray, pressure: np.ndarray, K: np.ndarray, pressure_unit: str | None) -> Path:
-    """Second pass over the video: each frame with the predicted labels on the projected mesh."""
-    from hope_data.render import overlay_mesh, vertex_colors_for
+class VideoFrames:
+    """Frame i of a video as RGB, read in order (the overlay pass asks for 0, 1, 2, ...); seeks otherwise."""
 
+    def __init__(self, path: Path):
+        self.path, self.cap, self.next = Path(path), cv2.VideoCapture(str(path)), 0
+
+    def __call__(self, i: int) -> np.ndarray:
+        if i != self.next:
+            self.cap.set(cv2.CAP_PROP_POS_FRAMES, i)
+        ok, bgr = self.cap.read()
+        if not ok:
+            raise HopeError(f"{self.path}: frame {i} could not be decoded on the second pass")
+        self.next = i + 1
+        return np.ascontiguousarray(bgr[:, :, ::-1])
+
+    def close(self) -> None:
+        self.cap.release()
+
+
+def write_overlay_video(video: VideoInfo, out_path: Path, verts_cam: np.ndarray, faces: np.ndarray, valid: np.ndarray,
+                        contact: np.ndarray, pressure: np.ndarray, K: np.ndarray, pressure_unit: str | None,
+                        mano_dir, side: str) -> Path:
+    """Second pass over the video, drawn as `hope-convert render --video` draws a track: each frame with the
+    predicted labels on the projected mesh, the template hand coloured by them from the palm and the back
+    (the touching side is often hidden in the frame), the force curve with a cursor, the time, the force and
+    the colour key."""
+    from types import SimpleNamespace
+
+    from hope_data.render import TrackLabels, render_video
+
+    n = video.num_frames
     has_pressure = pressure_unit is not None
+    unit = pressure_unit or "relative"
     vmax = float(max(np.percentile(pressure[valid], 99.9) if valid.any() else 0.0, 1e-6))
-    cap = cv2.VideoCapture(str(video.path))
-    writer = cv2.VideoWriter(str(out_path), cv2.VideoWriter_fourcc(*"mp4v"), video.fps, (video.width, video.height))
-    if not writer.isOpened():
-        cap.release()
-        raise HopeError(f"{out_path}: OpenCV cannot write an mp4v video here")
-    all_true = np.ones(778, bool)
+    all_true = np.ones((n, 778), bool)
+    frames = {"contact": contact, "contact_valid": all_true, "pressure": pressure,
+              "pressure_valid": all_true if has_pressure else ~all_true, "mano_valid": valid,
+              "camera_K": np.repeat(np.asarray(K, np.float32)[None], n, 0),
+              "timestamp_ns": np.round(np.arange(n) / video.fps * 1e9).astype(np.int64)}
+    load = np.where(valid, pressure.sum(1) if has_pressure else contact.sum(1), -1.0)
+    reader = VideoFrames(video.path)
+    track = TrackLabels(SimpleNamespace(path=video.path), 0, SimpleNamespace(length=n, track_id=video.path.stem, side=side),
+                        frames, "prediction", unit, has_pressure, int(np.argmax(load)), vmax,
+                        np.where(valid[:, None, None], verts_cam, 0.0), faces, valid, None, read_image=reader,
+                        title=f"{video.path.name} (predicted)")
     try:
-        for i in range(video.num_frames):
-            ok, bgr = cap.read()
-            if not ok:
-                break
-            if valid[i]:
-                frame = {"contact": contact[i], "contact_valid": all_true, "pressure": pressure[i],
-                         "pressure_valid": all_true if has_pressure else ~all_true}
-                rgb = overlay_mesh(bgr[:, :, ::-1], verts_cam[i], faces, vertex_colors_for(frame, pressure_unit or "", vmax), K)
-                bgr = np.ascontiguousarray(rgb[:, :, ::-1])
-            writer.write(bgr)
+        return render_video(track, out_path, mano_dir, fps=video.fps)
     finally:
-        cap.release()
-        writer.release()
-    return out_path
+        reader.close()
 
 
 def predict_video(video_path, estimates_path, estimates_format: str, checkpoint, *, mano_dir=None,
@@ -241,7 +263,7 @@ def predict_video(video_path, estimates_path, estimates_format: str, checkpoint,
               "frames": video.num_frames, "valid_frames": int(valid.sum()), "camera": k_note, "notes": list(est.notes)}
     if write_video:
         result["overlay_video"] = write_overlay_video(video, out / "overlay.mp4", verts, faces, valid, contact, pressure,
-                                                      K, unit)
+                                                      K, unit, mano_dir, est.side)
     return result
 
 

@@ -104,11 +104,25 @@ def test_predictions_force_and_video(setup, tmp_path, mano_dir):
     assert pred["force"][ok].min() > 0
 
     cap = cv2.VideoCapture(str(out / "overlay.mp4"))
-    n = 0
-    while cap.read()[0]:
-        n += 1
+    frames = []
+    while True:
+        ok_read, bgr = cap.read()
+        if not ok_read:
+            break
+        frames.append(bgr[:, :, ::-1])
     cap.release()
-    assert n == N_FRAMES
+    assert len(frames) == N_FRAMES
+    # as `render --video` lays a track out: the frame at 320 rows, the palmar and dorsal template hands, the
+    # force curve below; the red cursor in the curve moves right with time
+    panel, frame_w = 320, int(round(W * 320 / H / 2)) * 2
+    assert frames[0].shape == (panel + 200, frame_w + 2 * panel, 3)
+
+    def cursor(img):
+        strip = img[panel:].astype(int)
+        red = (strip[..., 0] > 170) & (strip[..., 1] < 90) & (strip[..., 2] < 90)
+        return np.flatnonzero(red.sum(0) >= 20).mean()
+    xs = [cursor(f) for f in frames]
+    assert all(b > a for a, b in zip(xs, xs[1:]))
     assert (out / "force.png").stat().st_size > 1000
     rows = (out / "force.csv").read_text().splitlines()
     assert len(rows) == N_FRAMES + 1 and rows[0].startswith("frame,time_s,force_N")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial.transform import Rotation
 
 from hope_data import geometry
 from hope_data import render as R
@@ -325,3 +326,38 @@ def test_rerun_without_the_sdk_says_what_to_install(tmp_path, mano_dir, monkeypa
     assert exc.value.code == 1 and err == ["error: --rerun needs the optional Rerun SDK: pip install "
                                            "'hope-toolkit[viewer]' (or pip install rerun-sdk)"]
     assert not (tmp_path / "pics").exists()  # refused before anything was written
+
+
+def test_force_axis_starts_at_zero():
+    """Flat noise (1.564-1.585 N) stays a flat line near the top of an axis from zero, not a curve."""
+    from matplotlib.figure import Figure
+
+    ax = Figure().subplots()
+    R._from_zero(ax, np.array([1.564, 1.585, 1.57, np.nan]))
+    assert ax.get_ylim() == pytest.approx((0.0, 1.585 * 1.08))
+    R._from_zero(ax, np.full(4, np.nan))  # nothing finite: a unit axis
+    assert ax.get_ylim() == (0.0, 1.0)
+
+
+def test_far_side_shows_the_side_the_camera_does_not_see(template):
+    """A red patch on the palm, the palm turned away from the camera: hidden in the frame's overlay, seen in the
+    far-side view at the mirrored column."""
+    verts, faces, joints = template
+    patch = interior(palm_patch(verts, faces, joints), faces)
+    normal = geometry.palm_normal_from_joints(joints[0], joints[5], joints[17])
+    # the palm faces +z (away from a camera at the origin looking along +z), the hand 0.4 m in front
+    rot, _ = Rotation.align_vectors([[0, 0, 1.0]], [normal])
+    cam = (verts - verts.mean(0)) @ rot.as_matrix().T + [0, 0, 0.4]
+    K = np.array([[300.0, 0, 120], [0, 300.0, 90], [0, 0, 1]])
+    colours = R.contact_colors(patch)
+    front = R.overlay_mesh(np.full((180, 240, 3), 40, np.uint8), cam, faces, colours, K, alpha=1.0, shade=False,
+                           outline=None)
+    back = R.far_side(cam, faces, colours, K, 240, 180)
+
+    def red(img):
+        img = img.astype(int)
+        return (img[..., 0] > 150) & (img[..., 1] < 90) & (img[..., 2] < 90)
+    assert red(front).sum() == 0 and red(back).sum() > 200
+    uv = cam[patch] @ K.T
+    col = (uv[:, 0] / uv[:, 2]).mean()
+    assert abs(np.flatnonzero(red(back).any(0)).mean() - (239 - col)) < 12  # turned about the vertical axis

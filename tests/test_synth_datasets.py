@@ -244,3 +244,14 @@ def test_fixed_image_sizes_are_kept_at_their_aspect(tmp_path, mano_dir):
     assert res.exit_code == 0, res.output
     jpg = next((tmp_path / "pv").rglob("camera_0/*.jpg"))
     assert cv2.imread(str(jpg)).shape == (1080, 1920, 3)
+    # RAW/example: that camera's frames as a video and a copy of its estimates, and the command that predicts them
+    example = tmp_path / "pv" / "example"
+    cap = cv2.VideoCapture(str(example / "video.mp4"))
+    ok, first = cap.read()
+    assert ok and first.shape == (1080, 1920, 3) and not cap.read()[0]  # the one frame written
+    cap.release()
+    assert np.abs(first.astype(int) - cv2.imread(str(jpg)).astype(int)).mean() < 6  # mp4 re-encodes; the same image
+    est = next((tmp_path / "pv" / "estimates").rglob("camera_0.npz"))
+    assert (example / "estimates.npz").read_bytes() == est.read_bytes()
+    assert f"  hope-predict {example / 'video.mp4'} --estimates {example / 'estimates.npz'} --estimates-format hope " \
+           "--checkpoint CHECKPOINT" in res.output

@@ -177,6 +177,13 @@ def synth(
         typer.echo("convert it with:")
         for line in ds.shell_lines(store if store is not None else Path(f"{out}-store")):
             typer.echo(f"  {line}")
+        example = out / datasets.EXAMPLE
+        if ds.example is not None and fmt is not None:
+            est_file = next(p for p in sorted(example.iterdir()) if p.name.startswith("estimates"))
+            typer.echo(f"try hope-predict on a held-out video once a model is trained ({example}: the video and its "
+                       "estimates):")
+            typer.echo(f"  hope-predict {example / 'video.mp4'} --estimates {est_file} --estimates-format {fmt} "
+                       f"--checkpoint CHECKPOINT --mano-dir {mano_dir} --out predict_out")
     except HopeError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(1) from None

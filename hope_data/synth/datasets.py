@@ -63,6 +63,7 @@ class SynthDataset:
     estimates_name: str | None = None  # attach-mano --name, for sources with ground-truth MANO
     notes: list[str] = field(default_factory=list)
     records: object = None  # what the source's writer returned
+    example: tuple[Path, int, float] | None = None  # (frames folder, index into the videos, fps): hope-predict's try-out
 
     def commands(self, store) -> list[list[str]]:
         """hope-convert argument lists, in order: the conversion, then attach-mano when needed."""
@@ -112,9 +113,10 @@ def write_dataset(source: str, raw, sequences: list, mano_dir, *, estimates: str
     ds, videos = WRITERS[source](raw, list(sequences), splits, mano_dir, flags)
     if estimates is not None:
         root = raw / "estimates"
-        for k, v in enumerate(videos):
-            est.write_video(root / v.base, estimates, v.hand, v.K, v.image_size, mano_dir, noise=noise,
-                            seed=seed * 100_003 + k)
+        written = [est.write_video(root / v.base, estimates, v.hand, v.K, v.image_size, mano_dir, noise=noise,
+                                   seed=seed * 100_003 + k) for k, v in enumerate(videos)]
+        if ds.example is not None:
+            write_example(raw / EXAMPLE, ds.example, written[ds.example[1]])
         ds.estimates, ds.estimates_format = root, estimates
         if source in ("pvdb", "opentouch"):  # the converter reads them as its MANO input
             ds.convert_args += ["--estimates", str(root), "--estimates-format", estimates]
@@ -130,6 +132,34 @@ def write_dataset(source: str, raw, sequences: list, mano_dir, *, estimates: str
         ds.convert_args += ["--fit-keypoints"]
         ds.notes.append("no estimates written: the command fits MANO to the release's 21 landmarks instead")
     return ds
+
+
+EXAMPLE = "example"  # RAW/example/: one video and its estimates, to try hope-predict on
+
+
+def write_example(folder: Path, example: tuple[Path, int, float], estimates_path: Path) -> None:
+    """folder/video.mp4 from one camera's frames, and a copy of that video's estimates (estimates.npz, or the
+    estimates/ folder for HaWoR): hope-predict's input as a user has it, a video file and its estimates."""
+    import shutil
+
+    import cv2
+
+    frames, _, fps = example
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = sorted(frames.glob("*.jpg"))
+    first = cv2.imread(str(paths[0]))
+    video = cv2.VideoWriter(str(folder / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), float(fps),
+                            (first.shape[1], first.shape[0]))
+    if not video.isOpened():
+        raise HopeError(f"{folder / 'video.mp4'}: OpenCV cannot write an mp4 here (no mp4v encoder)")
+    try:
+        for p in paths:
+            video.write(cv2.imread(str(p)))
+    finally:
+        video.release()
+    target = folder / ("estimates" if estimates_path.is_dir() else f"estimates{estimates_path.suffix}")
+    shutil.rmtree(target, ignore_errors=True) if target.is_dir() else None
+    (shutil.copytree if estimates_path.is_dir() else shutil.copyfile)(estimates_path, target)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -170,6 +200,7 @@ def _pvdb(raw, seqs, splits, mano_dir, flags):
         groups = [(PVDB_FOLDS[s], FOLD_PARTICIPANTS[PVDB_FOLDS[s]].split()[0], [i for i, x in enumerate(splits) if x == s])
                   for s in SPLITS]
     videos, records, counts = [], [], {s: 0 for s in SPLITS}
+    example, example_split = None, None
     for fold, participant, idx in groups:
         if not idx:
             continue
@@ -179,6 +210,8 @@ def _pvdb(raw, seqs, splits, mano_dir, flags):
         counts[split] = counts.get(split, 0) + len(idx)
         for r in recs:
             seq = seqs[idx[r["index"]]]
+            if example is None or (split == "test" and example_split != "test"):  # a held-out video if there is one
+                example, example_split = (raw / "data" / r["unit"] / "camera_0", len(videos), float(seq.fps)), split
             for c, cam in enumerate(seq.cameras):
                 videos.append(Video(f"{participant}/{r['name']}/camera_{c}", _camera_hand(seq.hand, cam.world_to_cam, mano_dir),
                                     writer.camera_intrinsics_out(cam), writer.IMAGE_SIZE))
@@ -189,7 +222,7 @@ def _pvdb(raw, seqs, splits, mano_dir, flags):
     if len(rates) != 1:
         raise HopeError(f"{raw}: PVDB's converter takes one frame rate (--fps); the sequences have {rates}")
     args += ["--fps", f"{rates[0]:g}"]
-    return SynthDataset("pvdb", raw, mano_dir, counts, args, records=records), videos
+    return SynthDataset("pvdb", raw, mano_dir, counts, args, records=records, example=example), videos
 
 
 def _opentouch(raw, seqs, splits, mano_dir, flags):
