@@ -195,7 +195,12 @@ class DexYCBConverter(Converter):
         subjects = sorted(p.name for p in self.raw.iterdir() if p.is_dir() and _is_subject_dir(p.name))
         units = []
         for s in subjects:
-            for i, q in enumerate(self._sequences(s)):
+            found = self._sequences(s)
+            if len(found) != SEQUENCES_PER_SUBJECT and s not in _WARNED_SUBJECTS:
+                _WARNED_SUBJECTS.add(s)  # once per subject, before the workers start (not once per worker)
+                print(f"warning: {self.raw / s}: {len(found)} sequences, expected {SEQUENCES_PER_SUBJECT}; "
+                      "s0/s3 split indices assume the folder is complete", file=sys.stderr)
+            for i, q in enumerate(found):
                 # s0, s1 and s3 do not depend on the camera: drop whole sequences outside --split
                 if (self.split is not None and self.setup != "s2" and s in SUBJECTS and i < SEQUENCES_PER_SUBJECT
                         and dexycb_split(self.setup, SUBJECTS.index(s), 0, i) != self.split):
@@ -254,11 +259,7 @@ class DexYCBConverter(Converter):
         subject_index = SUBJECTS.index(subject) if subject in SUBJECTS else None
         if subject_index is None:
             raise HopeError(f"{seq_dir.parent}: subject folder name is not one of the 10 DexYCB subjects")
-        split_reliable = len(sequences) == SEQUENCES_PER_SUBJECT
-        if not split_reliable and subject not in _WARNED_SUBJECTS:
-            _WARNED_SUBJECTS.add(subject)  # once per subject and process, not once per sequence
-            print(f"warning: {seq_dir.parent}: {len(sequences)} sequences, expected {SEQUENCES_PER_SUBJECT}; "
-                  "s0/s3 split indices assume the folder is complete", file=sys.stderr)
+        split_reliable = len(sequences) == SEQUENCES_PER_SUBJECT  # said once by `units`, in the main process
         seq_index = sequences.index(sequence)
 
         serials = meta["serials"]

@@ -284,3 +284,16 @@ def test_stored_distances_reproduce_the_stored_contact(world):
             ok = t.frames["contact_valid"]
             d = t.frames["object_distance_mm"].astype(np.float64)
             np.testing.assert_array_equal(d[ok] < 10.0, t.frames["contact"][ok])
+
+
+def test_incomplete_subject_is_warned_once_before_the_workers(world, tmp_path, mano_dir, capfd, monkeypatch):
+    from hope_data.convert import run_conversion
+
+    _, root, records, _, _ = world
+    monkeypatch.setattr(dx, "_WARNED_SUBJECTS", set())
+    run_conversion(dx.DexYCBConverter(root, mano_dir), tmp_path / "out", workers=2, progress=False)
+    err = capfd.readouterr().err
+    subjects = {r["unit"].split("/")[0] for r in records}
+    lines = [line for line in err.splitlines() if "s0/s3 split indices assume the folder is complete" in line]
+    assert len(lines) == len(subjects)  # one per subject, from the main process, not one per worker or sequence
+    assert all(f"sequences, expected {dx.SEQUENCES_PER_SUBJECT}" in line for line in lines)
