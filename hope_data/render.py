@@ -807,6 +807,6 @@ def render_command(
     notes: list[str] = []
     for path in render_track(store, track, out, mano_dir=mano_dir, overlay_frames=overlay_frames, video=video,
                              rerun=rerun, notes=notes):
-        typer.echo(f"wrote {path}")
+        typer.echo(f"wrote {path}" + (f" (open it with: rerun {path})" if Path(path).suffix == ".rrd" else ""))
     for note in notes:
         typer.echo(f"note: {note}", err=True)
