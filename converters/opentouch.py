@@ -1,8 +1,10 @@
 """OpenTouch (tactile glove + Aria RGB): per-vertex relative pressure on MANO from the 16x16 glove grid.
 
-Reads the public release (one `<scene>.hdf5` per scene, `final_annotations/*.csv`) as described in
+Reads the public release (one `<scene>.hdf5` per scene, the annotation tables: every .csv / .tsv
+under `final_annotations/`, as the official reader finds them) as described in
 `shared/formats/opentouch.md`. One unit of work is one clip `scene::clip`; a clip gives one track
-per instrumented hand (`right_*`, and optional `left_*` datasets). Taxels are lifted onto the 778
+per instrumented hand (`right_*`, and optional `left_*` datasets; a left grid finds its layout keys
+by `--left-grid`, recorded, since the official exporters disagree). Taxels are lifted onto the 778
 MANO vertices through the layout JSON and its subdivided mesh (see converters/opentouch_lift.py):
 by default the paper's rules, a vertex is the uniform mean of the live taxels covering it (eq. 1),
 smoothed geodesically, and `pressure_valid` is the palmar vertices a live taxel covers. Raw 0 is
@@ -29,8 +31,8 @@ from typing import Annotated, Optional
 import numpy as np
 import typer
 
-from converters.opentouch_lift import (GRID, LiftingOperator, bridge_weights, left_grid_as_right, load_layout,
-                                       load_subdiv_vertices)
+from converters.opentouch_lift import (DEFAULT_LEFT_GRID, GRID, LEFT_GRIDS, LiftingOperator, bridge_statistics,
+                                       bridge_weights, left_grid_as_right, load_layout, load_subdiv_vertices)
 from hope_data.checks import check_jpeg, finite_mano_mask, mask_mano, unit_tracks
 from hope_data.cli_common import (Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with,
                                   run_cli)
@@ -47,7 +49,15 @@ LICENCE = {"name": "unknown", "url": "https://github.com/OpenTouch-MIT/opentouch
                    "derived stores. The layout JSON / subdivided OBJ are user-supplied, never shipped."}
 CITATION = ("Y. R. Song et al., OPENTOUCH: Bringing Full-Hand Touch to Real-World Interaction, "
             "arXiv 2512.16842 (2025)")
-CSV_KEY = "clip_id"
+# Annotation tables as the official reader finds them (build_label_data.py): every *.csv / *.tsv under
+# the folder, recursively, tab-separated by the .tsv extension; the key column is the first of these
+# that the header holds.
+ANNOTATION_SUFFIXES = {".csv": ",", ".tsv": "\t"}
+KEY_COLUMNS = ("key", "scene_clip", "clip_id", "clip", "clip_name")
+# The left MANO model of every hand input this converter stores: keypoint fits go through our layer
+# with it, and the reconstructors (HaWoR, WiLoR, HaMeR) fit the same fixed left model
+# (hope_data.mano.LEFT_MODELS; converters.estimates.LEFT_MODEL).
+LEFT_MODEL = "fixed"
 # Raw 0 is full-scale pressure, so "reads 0" cannot mean dead on its own. Tracks carry the rule's
 # name, the store attributes its text.
 DEAD_TAXEL_RULE_NAME = "erased-or-constant-over-recording"
@@ -112,18 +122,45 @@ def jpeg_bytes(element, where: str) -> bytes:
 
 # ---------------------------------------------------------------------------------------------- annotations
 
+def annotation_files(path: Path) -> list[Path]:
+    """The annotation tables under `path` (a folder, searched recursively, or one file), in the
+    official reader's order (sorted paths; a later file's row wins a key)."""
+    path = Path(path)
+    if path.is_file():
+        return [path]
+    return sorted(p for p in path.rglob("*") if p.suffix.lower() in ANNOTATION_SUFFIXES and p.is_file())
+
+
 def read_annotations(folder: Path | None) -> dict[str, dict]:
-    """All rows of every CSV in `folder`, keyed by `clip_id` ("scene::clip")."""
+    """All rows of every annotation table under `folder` (csv or tsv, recursively), keyed by the value
+    of each file's key column (the first of KEY_COLUMNS in its header); rows with an empty key are
+    skipped, as the official reader does. The key is "scene::clip", "scene_clip" or a bare clip id
+    (see `_join_labels`)."""
     rows: dict[str, dict] = {}
     if folder is None:
         return rows
-    for path in sorted(folder.glob("*.csv")):
-        with open(path, newline="", encoding="utf-8") as f:
-            reader = csv.DictReader(f)
-            if reader.fieldnames is None or CSV_KEY not in reader.fieldnames:
-                raise HopeError(f"{path}: field '{CSV_KEY}' missing from the header")
-            for row in reader:
-                rows[row[CSV_KEY].strip()] = {**row, "_file": path.name}
+    if not Path(folder).exists():
+        raise HopeError(f"{folder}: annotation folder or table not found (--annotations)")
+    for path in annotation_files(folder):
+        delimiter = ANNOTATION_SUFFIXES.get(path.suffix.lower(), ",")
+        try:
+            with open(path, newline="", encoding="utf-8-sig") as f:
+                reader = csv.DictReader(f, delimiter=delimiter)
+                header = [h.strip() for h in reader.fieldnames or []]
+                key = next((k for k in KEY_COLUMNS if k in header), None)
+                if key is None:
+                    kind = "tab-separated" if delimiter == "\t" else "comma-separated"
+                    raise HopeError(f"{path}: no key column in the {kind} header (expected one of "
+                                    f"{', '.join(KEY_COLUMNS)}; found {', '.join(header[:8]) or 'nothing'})")
+                reader.fieldnames = header
+                for row in reader:
+                    value = (row.get(key) or "").strip()
+                    if value:
+                        rows[value] = {**{k: (v.strip() if isinstance(v, str) else v) for k, v in row.items()},
+                                       "_file": str(path.relative_to(folder)) if path != Path(folder) else path.name,
+                                       "_key_column": key}
+        except (OSError, UnicodeDecodeError, csv.Error) as e:
+            raise HopeError(f"{path}: cannot read the annotation table ({type(e).__name__}: {e})") from None
     return rows
 
 
@@ -217,12 +254,12 @@ class OpenTouchConverter(Converter):
                  estimates_format: str | None = None, split_file: Path | None = None, annotations: Path | None = None,
                  only_split: str | None = None, sigma: float = 0.005, iterations: int = 2,
                  taxel_weighting: str = "uniform", pressure_valid: str = "palmar-covered", crop_size: int = 224,
-                 left_grid: str = "anti-transpose",
+                 left_grid: str = DEFAULT_LEFT_GRID,
                  max_fit_error_mm: float = 15.0, fit_iterations: int = 300, support_min_weight: float = 0.0,
                  arguments: dict | None = None):
         super().__init__(raw, arguments)
-        from hope_data.geometry import gaussian_smoothing_operator, palmar_vertex_mask
-        from hope_data.mano import load_mano_arrays, resolve_mano_dir
+        from hope_data.geometry import gaussian_smoothing_operator
+        from hope_data.mano import load_mano_arrays, palm_side, resolve_mano_dir
 
         if image_mode not in ("full", "crop"):
             raise HopeError(f"--image-mode: expected full or crop, got {image_mode!r}")
@@ -232,8 +269,8 @@ class OpenTouchConverter(Converter):
             raise HopeError(f"--baseline-percentile: expected 0 < q <= 100, got {baseline_percentile}")
         if kpa_scale is not None and not kpa_scale > 0:
             raise HopeError(f"--kpa-scale: expected a positive number, got {kpa_scale}")
-        if left_grid not in ("anti-transpose", "identity"):
-            raise HopeError(f"--left-grid: expected anti-transpose or identity, got {left_grid!r}")
+        if left_grid not in LEFT_GRIDS:
+            raise HopeError(f"--left-grid: expected one of {', '.join(LEFT_GRIDS)}, got {left_grid!r}")
         if (estimates is None) != (estimates_format is None):
             raise HopeError("--estimates and --estimates-format go together")
         if not self.raw.exists():
@@ -262,15 +299,22 @@ class OpenTouchConverter(Converter):
         w = bridge_weights(self.layout, subdiv, arrays.v_template, arrays.faces, mesh_label=str(mesh_path),
                            template_label=f"MANO template of {self.mano_dir}")
         smoothing = gaussian_smoothing_operator(arrays.v_template, arrays.faces, sigma=sigma, iterations=iterations)
-        palmar = palmar_vertex_mask(arrays.v_template, arrays.faces)
+        self.palm = palm_side(arrays)
+        palmar = self.palm.palmar
         self.lifter = LiftingOperator(w, smoothing, weighting=taxel_weighting, validity=pressure_valid, palmar=palmar,
                                       support_min_weight=support_min_weight)
         used = np.unique(np.concatenate([v for v in self.layout.vertex_ids if len(v)]))
         covered = np.asarray(w.sum(0)).ravel() > 0
+        # patch sizes and overlaps on MANO and on the subdivided mesh (the paper's 38 / 73.7 % are the latter)
         self.bridge_stats = {"live_taxels": int(self.layout.live.sum()), "subdiv_vertices_used": int(used.size),
                              "mano_vertices_covered": int(np.count_nonzero(covered)),
-                             "covered_vertices_not_palmar": int(np.count_nonzero(covered & ~palmar))}
+                             "covered_vertices_not_palmar": int(np.count_nonzero(covered & ~palmar)),
+                             **bridge_statistics(self.layout, w, palmar)}
         self.files_sha = {layout_path.name: _sha256(layout_path), mesh_path.name: _sha256(mesh_path)}
+        self.mano_files = {"MANO_RIGHT.pkl": self.mano_sha256}
+        left_file = self.mano_dir / "MANO_LEFT.pkl"
+        if (self.fit_keypoints or self.estimates is not None) and left_file.is_file():  # left gloves' hands
+            self.mano_files["MANO_LEFT.pkl"] = load_mano_arrays(self.mano_dir, "left", LEFT_MODEL).sha256
         self.sigma, self.iterations, self.taxel_weighting = float(sigma), int(iterations), taxel_weighting
 
         # Listings (cheap): clips per scene file; a broken file is one unit that fails with its reason.
@@ -294,16 +338,34 @@ class OpenTouchConverter(Converter):
 
     # ------------------------------------------------------------------ labels
     def _join_labels(self, rows: dict[str, dict]) -> tuple[dict[str, dict], dict[str, str]]:
-        """Join CSV rows by `scene::clip`; unmatched clips fall back to ts_start/ts_end overlap with
-        the rows whose key names no clip (e.g. merged scenes)."""
-        by_norm = {_normal_key(k): k for k in rows}
+        """Join annotation rows by key: "scene::clip", "scene_clip" (the official --label-key forms) or
+        a bare clip id that names one clip of one scene; unmatched clips fall back to ts_start/ts_end
+        overlap with the rows whose key names no clip (e.g. merged scenes)."""
+        by_norm = {_normal_key(k): k for k in self.clips}
+        by_name: dict[str, list[str]] = {}
+        by_number: dict[int | str, list[str]] = {}
+        for k in self.clips:
+            by_name.setdefault(k.partition("::")[2], []).append(k)
+            by_number.setdefault(_normal_key(k)[1], []).append(k)
+        scenes = sorted(self.files, key=len, reverse=True)  # the longest scene name that prefixes a key
+
+        def resolve(row_key: str) -> tuple[str | None, str]:
+            if "::" in row_key:
+                return by_norm.get(_normal_key(row_key)), "scene::clip"
+            scene = next((sc for sc in scenes if row_key.startswith(sc + "_")), None)
+            if scene is not None:
+                return by_norm.get(_normal_key(_clip_key(scene, row_key[len(scene) + 1:]))), "scene_clip"
+            # a bare clip id joins only the one clip it can name: by exact name, else by number
+            hits = by_name.get(row_key) or by_number.get(_normal_key(_clip_key("", row_key))[1], [])
+            return (hits[0], "clip id") if len(hits) == 1 else (None, "")
+
         labels, how = {}, {}
         taken = set()
-        for key in self.clips:
-            hit = by_norm.get(_normal_key(key))
-            if hit is not None:
-                labels[key], how[key] = rows[hit], "scene::clip"
-                taken.add(hit)
+        for row_key in rows:
+            key, form = resolve(row_key)
+            if key is not None:
+                labels[key], how[key] = rows[row_key], form
+                taken.add(row_key)
         orphans = [(k, _ts_range(r)) for k, r in rows.items() if k not in taken and _ts_range(r)]
         if orphans:
             import h5py
@@ -335,8 +397,8 @@ class OpenTouchConverter(Converter):
     # ------------------------------------------------------------------ Converter API
     def store_attrs(self) -> dict:
         assumptions = ["timestamps are int64 nanoseconds on the Aria clock (inferred, not documented)",
-                       "left-glove cells map to right-layout keys by anti-transpose (inferred)"
-                       if self.left_grid == "anti-transpose" else "left-glove cells read the right layout as is"]
+                       f"left glove (--left-grid {self.left_grid}): {LEFT_GRIDS[self.left_grid]}; the official "
+                       f"exporters disagree and the release has no left-glove data to settle it"]
         if self.kpa_scale is not None:
             assumptions.insert(0, f"pressure_kPa = {self.kpa_scale} x relative pressure: a user-supplied scale, "
                                   "the glove has no kPa calibration")
@@ -351,7 +413,12 @@ class OpenTouchConverter(Converter):
             "licence": LICENCE,
             "citation": CITATION,
             "assumptions": assumptions,
-            "mano_files": {"MANO_RIGHT.pkl": self.mano_sha256},
+            "mano_files": self.mano_files,
+            "mano_left_model": LEFT_MODEL,
+            # Both gloves' labels index the right template's vertices (vertex v is the same anatomical
+            # vertex on either side): its palm side, recorded per hand side as validate reads it.
+            "palm_side": {"right": self.palm.record(),
+                          "left": {**self.palm.record(), "note": "left tracks use the right template's palmar ids"}},
             "opentouch": {
                 "lifting": ("vertex = uniform mean of the live taxels covering it (eq. 1)" if self.taxel_weighting ==
                             "uniform" else "vertex = coverage-weighted mean of the live taxels covering it (eq. 1 "
@@ -370,6 +437,7 @@ class OpenTouchConverter(Converter):
                 f"per-taxel p{self.baseline_percentile:g} of the recording (scene file)",
                 "relative_pressure": "clip((b - raw) / b, 0, 1), b = 3072 (fixed) or the per-taxel percentile",
                 "layout_files": self.files_sha, "bridge": self.bridge_stats,
+                "left_grid": {"convention": self.left_grid, "rule": LEFT_GRIDS[self.left_grid]},
                 "split": self.split_source, "crop_size": self.crop_size if self.image_mode == "crop" else None,
             },
         }
@@ -439,7 +507,8 @@ class OpenTouchConverter(Converter):
         rule and the percentile baseline: {"lo", "hi"[, "baseline"]} (256,) each. Cached per process
         (every clip of a scene needs the same numbers); clips whose grid is unreadable are left out."""
         st = path.stat()
-        key = (str(path), st.st_mtime_ns, st.st_size, side, self.left_grid, self.baseline, self.baseline_percentile)
+        key = (str(path), st.st_mtime_ns, st.st_size, side, self.left_grid, self.baseline, self.baseline_percentile,
+               np.packbits(self.layout.live).tobytes(), np.packbits(self.layout.erased).tobytes())
         if key in _RECORDINGS:
             _RECORDINGS.move_to_end(key)
             return _RECORDINGS[key]
@@ -453,13 +522,13 @@ class OpenTouchConverter(Converter):
                 grid = _as_grid(np.asarray(ds[()]), dict(ds.attrs), name)
             except HopeError:
                 continue
-            if side == "left" and self.left_grid == "anti-transpose":
-                grid = left_grid_as_right(grid)
+            if side == "left":
+                grid = left_grid_as_right(grid, self.left_grid)
             flat = grid.reshape(grid.shape[0], GRID * GRID).astype(np.float64)
             flat = flat[np.isfinite(flat[:, live]).all(1)]
             # a clip that its own conversion refuses does not speak for the recording
             if flat.size and 0 <= flat[:, live].min() and flat[:, live].max() <= RAW_MAX + 0.5 \
-                    and self._erased_problem(flat) is None:
+                    and self._erased_problem(flat, side) is None:
                 rows.append(flat)
         allrows = np.concatenate(rows) if rows else np.zeros((0, GRID * GRID))
         stats = {"lo": allrows.min(0) if len(allrows) else np.full(GRID * GRID, np.nan),
@@ -480,10 +549,10 @@ class OpenTouchConverter(Converter):
         frames["source_frame"] = np.arange(n, dtype=np.int64)
         field = f"{side}_pressure"
         grid = _as_grid(raw, attrs, f"{where} field '{field}'")
-        if side == "left" and self.left_grid == "anti-transpose":
-            grid = left_grid_as_right(grid)
+        if side == "left":
+            grid = left_grid_as_right(grid, self.left_grid)
         pressure, valid, taxel_meta = self.taxel_pressure(grid.reshape(n, GRID * GRID), f"{where} field '{field}'",
-                                                          recording)
+                                                          recording, side=side)
         lifted, support = self.lifter.lift(pressure, taxel_meta.pop("_mask"))
         pv = support[None, :] & valid[:, None]
         p = np.where(pv, np.maximum(lifted, 0.0), 0.0).astype(np.float32)
@@ -530,7 +599,7 @@ class OpenTouchConverter(Converter):
         return Track(track_id=f"{scene}:{clip}:{side}", split=self.splits.get(unit, "unassigned"), side=side,
                      camera=CAMERA_ID, sequence=f"{scene}/{clip}", frames=frames, images=out_images, meta=meta)
 
-    def taxel_pressure(self, raw: np.ndarray, where: str, recording: dict | None = None
+    def taxel_pressure(self, raw: np.ndarray, where: str, recording: dict | None = None, side: str = "right"
                        ) -> tuple[np.ndarray, np.ndarray, dict]:
         """(T, 256) raw readings -> (T, 256) pressure in the store's unit, (T,) frame validity, metadata
         (with the live-taxel mask under '_mask').
@@ -545,7 +614,7 @@ class OpenTouchConverter(Converter):
         if rl.size and (rl.min() < 0 or rl.max() > RAW_MAX + 0.5):
             raise HopeError(f"{where}: values span {rl.min():g}..{rl.max():g}, expected raw glove readings in "
                             f"0..{RAW_MAX:g} (3072 = unloaded)")
-        problem = self._erased_problem(raw[finite])
+        problem = self._erased_problem(raw[finite], side)
         if problem:
             raise HopeError(f"{where}: {problem}")
         if recording is None:
@@ -580,7 +649,7 @@ class OpenTouchConverter(Converter):
                 else None}
         return rel, finite, meta
 
-    def _erased_problem(self, raw: np.ndarray) -> str | None:
+    def _erased_problem(self, raw: np.ndarray, side: str = "right") -> str | None:
         """Why finite frames (T, 256) disagree with the layout's erased list, or None: an erased cell
         carries no sensor and reads about 0."""
         erased = self.layout.erased
@@ -592,7 +661,9 @@ class OpenTouchConverter(Converter):
             return None
         return (f"{loud.size} cell(s) that the layout's erasedNodes lists read like live taxels (cell "
                 f"{loud[0] // GRID}-{loud[0] % GRID}: median {np.median(raw[:, loud[0]]):g}; erased cells read about "
-                f"0): the layout {self.layout.path.name} does not match this glove's data")
+                f"0): the layout {self.layout.path.name} does not match this glove's data" +
+                (f" (read with --left-grid {self.left_grid}; the other convention is "
+                 f"{next(k for k in LEFT_GRIDS if k != self.left_grid)})" if side == "left" else ""))
 
     # ------------------------------------------------------------------ images
     def _crop(self, images, lm_cam, lm_ok, K, image_size, where):
@@ -632,7 +703,8 @@ class OpenTouchConverter(Converter):
         from converters.keypoint_fit import fit_keypoints
         from hope_data.mano import get_layer
 
-        fit = fit_keypoints(get_layer(self.mano_dir, side), lm_cam, lm_ok, iterations=self.fit_iterations)
+        fit = fit_keypoints(get_layer(self.mano_dir, side, left_model=LEFT_MODEL), lm_cam, lm_ok,
+                            iterations=self.fit_iterations)
         ok = lm_ok & (fit.error_m <= self.max_fit_error)
         for name, value in (("mano_global_orient", fit.global_orient), ("mano_hand_pose", fit.hand_pose),
                             ("mano_betas", fit.betas), ("mano_transl", fit.transl)):
@@ -657,10 +729,13 @@ class OpenTouchConverter(Converter):
             meta["mano_note"] = f"no estimates under {folder} for {clip}"
             return
         est = load_estimates(candidates[0], self.estimates_format, side=side, num_frames=None, mano_dir=self.mano_dir)
+        if side == "left" and est.left_model != LEFT_MODEL:
+            raise HopeError(f"{candidates[0]}: estimates for the {est.left_model!r} left MANO model; OpenTouch stores "
+                            f"hold the {LEFT_MODEL!r} one (mano_left_model)")
         if est.num_frames < n:
             raise HopeError(f"{candidates[0]}: estimates cover {est.num_frames} frames, clip {clip} has {n}")
         if est.camera_K is not None:
-            est = est.in_camera(K, rest_wrist_joint(get_layer(self.mano_dir, side), est.betas))  # as pvdb and attach-mano
+            est = est.in_camera(K, rest_wrist_joint(get_layer(self.mano_dir, side, left_model=LEFT_MODEL), est.betas))
         for name, value in (("mano_global_orient", est.global_orient), ("mano_hand_pose", est.hand_pose),
                             ("mano_betas", est.betas), ("mano_transl", est.transl)):
             frames[name] = np.asarray(value[:n], np.float32)
@@ -786,10 +861,16 @@ def command(
     estimates: Annotated[Optional[Path], typer.Option(help="Folder of reconstructor output: <scene>/<clip>[_side].*")] = None,
     estimates_format: Annotated[Optional[str], typer.Option(help="hawor | hamer | wilor | hope")] = None,
     split_file: Annotated[Optional[Path], typer.Option(help="JSON {split: ['scene::clip', ...]}.")] = None,
-    annotations: Annotated[Optional[Path], typer.Option(help="Folder of annotation CSVs (default RAW/final_annotations).")] = None,
+    annotations: Annotated[Optional[Path], typer.Option(help="Annotation folder (every .csv / .tsv in it, "
+                                                      "recursively) or one table (default RAW/final_annotations).")]
+    = None,
     sigma_mm: Annotated[float, typer.Option(help="Geodesic Gaussian smoothing sigma (mm).")] = 5.0,
     smoothing_iterations: Annotated[int, typer.Option(help="Smoothing passes K.")] = 2,
-    left_grid: Annotated[str, typer.Option(help="anti-transpose | identity: left-glove cell to layout key.")] = "anti-transpose",
+    left_grid: Annotated[str, typer.Option(help="How a left-glove cell (r, c) finds its layout key (recorded): "
+                                           "identity (key r-c, the right layout as is, as the official "
+                                           "export_tactile_mano renders left_pressure) | anti-transpose (key "
+                                           "(15-c)-(15-r), the mirror of the official collection preview).")]
+    = DEFAULT_LEFT_GRID,
     taxel_weighting: Annotated[str, typer.Option(help="uniform: a vertex is the plain mean of the taxels covering "
                                                  "it (the paper's eq. 1); coverage: weighted by each taxel's "
                                                  "barycentric coverage (recorded).")] = "uniform",

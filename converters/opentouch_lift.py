@@ -238,7 +238,51 @@ class LiftingOperator:
         return {**self.__dict__, "_cache": {}}
 
 
-def left_grid_as_right(grid: np.ndarray) -> np.ndarray:
-    """A left-glove grid [t, r, c] re-indexed onto the right layout's keys: cell [r, c] reads key
-    (15-c)-(15-r), an anti-transpose (inferred from the collection preview, not documented)."""
-    return np.ascontiguousarray(grid[:, ::-1, ::-1].transpose(0, 2, 1))
+# How a left-glove grid cell [r, c] finds its key in the (right-hand) layout. The official code
+# disagrees with itself: `export_tactile_mano` (preprocess/load_data.py), the one renderer that puts
+# the release's grids on the MANO mesh, reads `left_pressure` through the right layout as it is;
+# `export_tactile_voronoi`, the collection preview, indexes the left glove natively and the right one
+# through (y, x) -> (15 - x, 15 - y), so the right layout reads a left grid anti-transposed. The
+# release has no left-glove data to settle it (shared/formats/opentouch.md section 5).
+LEFT_GRIDS = {
+    "identity": "left cell [r, c] reads the right layout's key r-c, as the official export_tactile_mano does",
+    "anti-transpose": "left cell [r, c] reads the right layout's key (15-c)-(15-r), the mirror that the official "
+                      "export_tactile_voronoi (the collection preview) applies between the gloves",
+}
+DEFAULT_LEFT_GRID = "identity"
+
+
+def left_grid_as_right(grid: np.ndarray, convention: str = DEFAULT_LEFT_GRID) -> np.ndarray:
+    """A left-glove grid [t, r, c] re-indexed onto the right layout's keys (see LEFT_GRIDS):
+    "identity" returns it unchanged; "anti-transpose" puts cell [r, c] at key (15-c)-(15-r)."""
+    if convention == "identity":
+        return grid
+    if convention == "anti-transpose":
+        return np.ascontiguousarray(grid[:, ::-1, ::-1].transpose(0, 2, 1))
+    raise HopeError(f"--left-grid: expected one of {', '.join(LEFT_GRIDS)}, got {convention!r}")
+
+
+def bridge_statistics(layout: TaxelLayout, w: sp.csr_matrix, palmar: np.ndarray) -> dict:
+    """How the layout's live taxel patches overlap, on MANO (through the bridge W) and on the
+    subdivided mesh (the layout's own lists, which the official renderer averages per subdivided vertex).
+
+    - mano_vertices_per_taxel: mean over live taxels of the MANO vertices with W[t, v] > 0;
+    - palmar_vertices_in_several_taxels: of the palmar MANO vertices a live taxel covers, the
+      fraction that two or more live taxels cover;
+    - subdiv_vertices_per_taxel / subdiv_vertices_in_several_taxels: the same two on the subdivided
+      mesh (a taxel's listed ids; of the ids any live taxel lists, the fraction two or more list).
+    The paper's figures (38 vertices per patch, 73.7 % in several taxels) are the subdivided pair."""
+    live = layout.live
+    cover = (w[live] > 0).astype(np.int64).tocsr()
+    per_taxel = np.asarray(cover.sum(1)).ravel()
+    count = np.asarray(cover.sum(0)).ravel()
+    palmar_cov = palmar & (count > 0)
+    several = float((palmar_cov & (count >= 2)).sum() / max(palmar_cov.sum(), 1))
+    lists = [ids for ids, ok in zip(layout.vertex_ids, live) if ok]
+    listed = np.bincount(np.concatenate(lists)) if lists else np.zeros(0, np.int64)
+    return {
+        "mano_vertices_per_taxel": round(float(per_taxel.mean()), 3) if per_taxel.size else 0.0,
+        "palmar_vertices_in_several_taxels": round(several, 4),
+        "subdiv_vertices_per_taxel": round(float(np.mean([len(ids) for ids in lists])), 3) if lists else 0.0,
+        "subdiv_vertices_in_several_taxels": round(float((listed >= 2).sum() / max((listed > 0).sum(), 1)), 4),
+    }

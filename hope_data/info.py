@@ -51,6 +51,12 @@ def info_text(path) -> str:
     source = source if isinstance(source, dict) else {}
     if "pressure_valid" in source:
         lines.append(f"pressure_valid: {source['pressure_valid']}")
+    bridge = source.get("bridge") if isinstance(source.get("bridge"), dict) else {}
+    if "mano_vertices_per_taxel" in bridge:  # OpenTouch: how the taxel patches overlap (the paper: 38 and 73.7 %)
+        lines.append(f"taxel bridge: {bridge['subdiv_vertices_per_taxel']:g} subdivided vertices per taxel patch, "
+                     f"{100 * bridge['subdiv_vertices_in_several_taxels']:.1f} % of them in several taxels (the paper's "
+                     f"figures: 38 and 73.7 %); on MANO {bridge['mano_vertices_per_taxel']:g} vertices per patch, "
+                     f"{100 * bridge['palmar_vertices_in_several_taxels']:.1f} % of the covered palmar ones in several")
     lines += _track_notes(store.tracks, source)
     for note in a.get("assumptions", []):
         lines.append(f"assumption: {note}")

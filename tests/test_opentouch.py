@@ -59,11 +59,9 @@ def brute_force_smoothing(mano_dir, sigma=0.005, iterations=2) -> np.ndarray:
 
 
 def palmar_mask(mano_dir) -> np.ndarray:
-    from hope_data.geometry import palmar_vertex_mask
-    from hope_data.mano import load_mano_arrays
+    from hope_data.mano import load_mano_arrays, palm_side
 
-    a = load_mano_arrays(mano_dir, "right")
-    return palmar_vertex_mask(a.v_template, a.faces)
+    return palm_side(load_mano_arrays(mano_dir, "right")).palmar
 
 
 def taxel_index(key: str) -> int:
@@ -206,6 +204,144 @@ def test_labels_join_by_key_then_timestamp(world):
     assert conv.extra_manifest()["unlabelled_clips"] == ["office_ml_p1::demo_001"]
     (track, _) = list(conv.convert_unit("office_ml_p1::demo_001"))
     assert track.meta["labels"] is None  # unlabelled clips are kept
+
+
+def test_annotation_tables_found_as_the_official_reader_finds_them(world, mano_dir, tmp_path):
+    """Every .csv / .tsv under the folder, recursively; tabs by the .tsv extension; the key column is the
+    first of key, scene_clip, clip_id, clip, clip_name in the header; rows with an empty key are skipped."""
+    info, _, conv = world
+    # the fixture: the office table is a TSV in a subfolder keyed by scene_clip ("<scene>_<clip>")
+    assert conv.label_join["office_ml_p1::demo_000"] == "scene_clip"
+    row = conv.labels["office_ml_p1::demo_000"]
+    assert row["_file"] == "tsv/office_ml_p1_merged.tsv" and row["_key_column"] == "scene_clip"
+    assert row["description"].startswith("synthetic ") and "," in row["description"]  # a tab file keeps its commas
+    ann = tmp_path / "ann"
+    (ann / "deep" / "er").mkdir(parents=True)
+    # `clip` names another clip, but `scene_clip` comes first in the official order
+    (ann / "a.csv").write_text("clip,scene_clip,action\ndemo_000,fablab_ml_p1_demo_01,first\n,,\n")
+    (ann / "deep" / "er" / "b.tsv").write_text("clip_name\taction\ndemo_001\tbare, unique\ndemo_1\tambiguous\n")
+    (ann / "deep" / "c.TSV").write_text("key\taction\noffice_ml_p1::demo_0\tnumeric suffix\n")
+    (ann / "notes.txt").write_text("not a table\n")
+    rows = ot.read_annotations(ann)
+    assert sorted(rows) == ["demo_001", "demo_1", "fablab_ml_p1_demo_01", "office_ml_p1::demo_0"]  # no empty key
+    assert rows["fablab_ml_p1_demo_01"]["_key_column"] == "scene_clip"
+    assert rows["demo_001"]["action"] == "bare, unique" and rows["demo_001"]["_file"] == "deep/er/b.tsv"
+    joined = make_converter(info, mano_dir, annotations=ann)
+    assert joined.labels["fablab_ml_p1::demo_01"]["action"] == "first"
+    assert joined.label_join["fablab_ml_p1::demo_01"] == "scene_clip"
+    assert joined.labels["office_ml_p1::demo_001"]["action"] == "bare, unique"  # one scene has a demo_001
+    assert "ambiguous" not in [r["action"] for r in joined.labels.values()]  # demo_1: both scenes' clip 1
+    assert joined.label_join["office_ml_p1::demo_001"] == "clip id"
+    assert joined.labels["office_ml_p1::demo_000"]["action"] == "numeric suffix"  # demo_0 is demo_000
+    assert joined.label_join["fablab_ml_p1::demo_00"] == "unlabelled"
+    one = make_converter(info, mano_dir, annotations=ann / "a.csv")  # one table instead of a folder
+    assert one.label_join["fablab_ml_p1::demo_01"] == "scene_clip" and len(one.labels) == 1
+    with pytest.raises(HopeError, match=r"nope: annotation folder or table not found \(--annotations\)"):
+        make_converter(info, mano_dir, annotations=tmp_path / "nope")
+    (ann / "deep" / "bad.tsv").write_text("clip id\taction\nx\ty\n")
+    with pytest.raises(HopeError, match=r"deep/bad.tsv: no key column in the tab-separated header \(expected one of "
+                                        r"key, scene_clip, clip_id, clip, clip_name; found clip id, action\)"):
+        make_converter(info, mano_dir, annotations=ann)
+
+
+def test_left_glove_conventions_give_known_vertex_pressures(tmp_path, mano_dir):
+    """A known left grid under each --left-grid convention: cell [r, c] reads layout key r-c (identity, the
+    official export_tactile_mano) or (15-c)-(15-r) (anti-transpose); the expected vertex pressures are
+    eq. 1 + smoothing by loops on the key-space grid that a per-cell dictionary builds."""
+    info = writer.write(tmp_path / "raw", [toy_sequence(mano_dir, frames=6, seed=2)], mano_dir=mano_dir,
+                        scenes=("fablab_ml_p1",), left_hand=True, mismatched_lengths=False, dead_taxels=0,
+                        low_rest_taxel=False, nan_landmark_frames=False, stale_landmark_frames=False)
+    key_of = {"identity": lambda r, c: (r, c), "anti-transpose": lambda r, c: (15 - c, 15 - r)}
+    erased = {tuple(map(int, k.split("-"))) for k in writer.ERASED}
+    # cells that either convention reads as an erased key rest at 0 (erased cells carry no sensor)
+    silent = {(r, c) for r in range(16) for c in range(16) if any(key_of[k](r, c) in erased for k in key_of)}
+    n = 6
+    left = np.full((n, 16, 16), 3072.0, np.float32)
+    for r, c in silent:
+        left[:, r, c] = 0.0
+    live_both = [(r, c) for r in range(9, 16) for c in range(16) if (r, c) not in silent
+                 and key_of["identity"](r, c) != key_of["anti-transpose"](r, c)]
+    (p, q) = live_both[3], live_both[20]
+    left[:, p[0], p[1]] = [0.0, 1536.0, 3072.0, 768.0, 3072.0, 3072.0]  # presses of known depth
+    left[:, q[0], q[1]] = [3072.0, 0.0, 2304.0, 3072.0, 3072.0, 3072.0]
+    with h5py.File(info["raw"] / "data" / "fablab_ml_p1.hdf5", "r+") as f:
+        f["data/demo_00/left_pressure"][...] = left
+    w = expected_bridge(info, mano_dir)
+    s = brute_force_smoothing(mano_dir)
+    palmar = palmar_mask(mano_dir)
+    got = {}
+    for convention, key in key_of.items():
+        conv = make_converter(info, mano_dir, left_grid=convention)
+        right, track = conv.convert_unit("fablab_ml_p1::demo_00")
+        assert track.side == "left" and conv.store_attrs()["opentouch"]["left_grid"]["convention"] == convention
+        keyed = np.zeros((n, 16, 16))
+        for r in range(16):
+            for c in range(16):
+                keyed[(slice(None), *key(r, c))] = left[:, r, c]
+        # a live key that reads a silent cell is constant 0 through the recording: dead
+        dead = sorted(f"{kr}-{kc}" for kr, kc in (key(r, c) for r, c in silent) if (kr, kc) not in erased)
+        assert sorted(track.meta["dead_taxels"]) == dead
+        expect, support = expected_pressure(keyed, w, s, conv.layout.live, dead, palmar)
+        np.testing.assert_allclose(track.frames["pressure"], np.where(support, expect, 0), atol=1e-5)
+        assert np.array_equal(track.frames["pressure_valid"], np.repeat(support[None], n, 0))
+        got[convention] = track.frames["pressure"]
+        kp = key(*p)  # the pressed taxel's own vertices read its press in frame 0
+        own = (w[taxel_index(f"{kp[0]}-{kp[1]}")] > 0) & support
+        assert own.any() and track.frames["pressure"][0, own].min() > 0
+    assert np.abs(got["identity"] - got["anti-transpose"]).max() > 0.1  # the conventions put the press elsewhere
+    with pytest.raises(HopeError, match="--left-grid: expected one of identity, anti-transpose, got 'mirror'"):
+        make_converter(info, mano_dir, left_grid="mirror")
+
+
+def test_bridge_statistics_on_a_known_layout():
+    """Patch sizes and overlaps by hand: taxel 0 covers MANO {0, 1, 2} (subdivided ids 10-12), taxel 1
+    {2, 3} (12, 13), taxel 2 {3, 4, 5, 6} (13, 14); palmar = {0..5}; taxel 3 is erased."""
+    from pathlib import Path
+
+    from converters.opentouch_lift import TaxelLayout, bridge_statistics
+
+    ids = [np.zeros(0, np.int64)] * 256
+    ids[0], ids[1], ids[2] = np.array([10, 11, 12]), np.array([12, 13]), np.array([13, 14])
+    erased = np.zeros(256, bool)
+    erased[3] = True
+    layout = TaxelLayout(Path("toy.json"), erased, ids, np.zeros((256, 2)))
+    w = np.zeros((256, 778))
+    w[0, [0, 1, 2]] = [0.5, 0.3, 0.2]
+    w[1, [2, 3]] = [1.0, 0.4]
+    w[2, [3, 4, 5, 6]] = 0.25
+    w[3, [7, 8]] = 1.0  # an erased taxel counts nowhere
+    palmar = np.zeros(778, bool)
+    palmar[:6] = True
+    stats = bridge_statistics(layout, sp.csr_matrix(w), palmar)
+    assert stats == {"mano_vertices_per_taxel": 3.0,  # (3 + 2 + 4) / 3
+                     "palmar_vertices_in_several_taxels": round(2 / 6, 4),  # vertices 2 and 3 of 0..5
+                     "subdiv_vertices_per_taxel": round(7 / 3, 3),  # (3 + 2 + 2) / 3
+                     "subdiv_vertices_in_several_taxels": 0.4}  # 12 and 13 of 10..14
+
+
+def test_bridge_statistics_of_the_synthetic_layout(world, mano_dir):
+    """The converter's statistics against loops over the writer's provenance; the paper's figures (38
+    subdivided vertices per patch, 73.7 % in several taxels) are the subdivided-mesh pair."""
+    from collections import Counter
+
+    info, _, conv = world
+    w = expected_bridge(info, mano_dir)
+    palmar = palmar_mask(mano_dir)
+    live = [t for t in range(256) if conv.layout.live[t]]
+    per_taxel = [sum(1 for v in range(778) if w[t, v] > 0) for t in live]
+    cover = Counter(v for t in live for v in range(778) if w[t, v] > 0)
+    palmar_cov = [v for v in cover if palmar[v]]
+    listed = Counter(int(i) for t in live for i in info["ids_per_cell"][t])
+    stats = conv.bridge_stats
+    assert stats["mano_vertices_per_taxel"] == pytest.approx(np.mean(per_taxel), abs=1e-3)
+    assert stats["palmar_vertices_in_several_taxels"] == pytest.approx(
+        sum(cover[v] >= 2 for v in palmar_cov) / len(palmar_cov), abs=1e-4)
+    assert stats["subdiv_vertices_per_taxel"] == pytest.approx(np.mean([len(info["ids_per_cell"][t]) for t in live]),
+                                                               abs=1e-3)
+    assert stats["subdiv_vertices_in_several_taxels"] == pytest.approx(
+        sum(c >= 2 for c in listed.values()) / len(listed), abs=1e-4)
+    assert 36 <= stats["subdiv_vertices_per_taxel"] <= 40  # the real layout's regime: 38.1 ids per taxel
+    assert conv.store_attrs()["opentouch"]["bridge"] == stats
 
 
 def test_keypoint_fit_recovers_known_pose(mano_dir):
@@ -359,6 +495,13 @@ def test_bad_files_are_reported_and_strict_fails(tmp_path, mano_dir, capsys):
     assert sorted(store.manifest["failed_units"]) == sorted(["home_bedroom", empty, trunc])
     assert store.attrs["pressure_unit"] == "relative" and store.attrs["mano_origin"] == "none"
     assert store.attrs["opentouch"]["bridge"]["live_taxels"] == 169
+    conv = ot.OpenTouchConverter(info["raw"], mano_dir=mano_dir, layout=info["layout"], subdiv_mesh=info["subdiv_mesh"])
+    assert store.manifest["attrs"]["opentouch"]["bridge"] == conv.bridge_stats  # the statistics travel with the store
+    assert store.attrs["opentouch"]["left_grid"] == {"convention": "identity", "rule": ot.LEFT_GRIDS["identity"]}
+    assert store.attrs["mano_left_model"] == "fixed"
+    palmar = int(palmar_mask(mano_dir).sum())
+    assert all(store.attrs["palm_side"][side]["palmar_vertices"] == palmar for side in ("right", "left"))
+    assert all("joints" in store.attrs["palm_side"][side]["rule"] for side in ("right", "left"))
     first = store.tracks[0]
     p = store.read("pressure", first.start, first.start + first.length)
     track = next(iter(ot.OpenTouchConverter(info["raw"], mano_dir=mano_dir, layout=info["layout"],
@@ -367,6 +510,9 @@ def test_bad_files_are_reported_and_strict_fails(tmp_path, mano_dir, capsys):
     from hope_data.info import info_text
 
     text = info_text(tmp_path / "out")  # the dead list and its rule; a store without hand inputs says so
+    b = conv.bridge_stats
+    assert (f"taxel bridge: {b['subdiv_vertices_per_taxel']:g} subdivided vertices per taxel patch, "
+            f"{100 * b['subdiv_vertices_in_several_taxels']:.1f} % of them in several taxels") in text
     assert f"dead taxels (rule {ot.DEAD_TAXEL_RULE_NAME}: {ot.DEAD_TAXEL_RULE}):" in text
     assert f"  {', '.join(sorted(info['dead_taxels'], key=taxel_index))}: 2 track(s)" in text
     assert "pressure_valid: palmar vertices covered by a live taxel" in text
@@ -435,7 +581,8 @@ def test_full_press_through_a_clip_is_a_press_not_a_dead_taxel(world, mano_dir):
     assert under.any() and track.frames["pressure_valid"][:, under].all()
     np.testing.assert_allclose(track.frames["pressure"][:, under], expect[:, under], atol=1e-5)
     # the pressed region is stored as pressed: in contact on every vertex under the taxel, every frame
-    assert track.frames["contact"][:, under].all() and track.frames["pressure"][:, under].min() > 0.1
+    # (at the real density a vertex averages several taxels, so the press is diluted but above threshold)
+    assert track.frames["contact"][:, under].all() and track.frames["pressure"][:, under].min() > conv.threshold
     # the per-clip view alone would have called it dead: only the recording shows it is not
     _, _, clip_only = conv.taxel_pressure(raw[:n].reshape(n, 256), "x")
     assert press["taxel"] in clip_only["dead_taxels"]
@@ -530,13 +677,15 @@ def test_layout_disagreeing_with_one_glove_costs_that_track(world, mano_dir, tmp
     shutil.copytree(info["raw"] / "data", raw)
     with h5py.File(raw / "fablab_ml_p1.hdf5", "r+") as f:
         g = f["data/demo_01"]
-        g["left_pressure"][...] = g["right_pressure"][: g["left_pressure"].shape[0]]  # not anti-transposed
+        m = g["left_pressure"].shape[0]  # the mirrored wiring, read with the default identity convention
+        g["left_pressure"][...] = writer.left_glove_grid(g["right_pressure"][:m], "anti-transpose")
     other = ot.OpenTouchConverter(raw, mano_dir=mano_dir, layout=info["layout"], subdiv_mesh=info["subdiv_mesh"])
     tracks = other.convert_unit("fablab_ml_p1::demo_01")
     assert [t.side for t in tracks] == ["right"]
     why = tracks[0].meta["skipped_tracks"]["fablab_ml_p1:demo_01:left"]
     assert why.startswith("fablab_ml_p1.hdf5: clip demo_01 field 'left_pressure': ") and "erasedNodes" in why
-    assert "handLayoutNewest_meshid.json does not match this glove's data" in why
+    assert "handLayoutNewest_meshid.json does not match this glove's data (read with --left-grid identity; the " \
+           "other convention is anti-transpose)" in why
     assert "warning: fablab_ml_p1::demo_01: track fablab_ml_p1:demo_01:left skipped" in capsys.readouterr().err
     clean = conv.convert_unit("fablab_ml_p1::demo_01")[0]
     for k, v in clean.frames.items():

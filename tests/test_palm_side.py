@@ -116,7 +116,7 @@ def test_opentouch_pressure_lands_on_the_palm_of_a_dorsal_heavy_hand(variant_dir
     covered = np.asarray(conv.lifter.w.sum(0)).ravel() > 0
     assert valid.sum() >= 0.8 * covered.sum()  # almost every vertex under the glove keeps its label
     assert np.all(cos[valid] > -0.35) and np.mean(cos[valid] > 0) > 0.85 and cos[valid].mean() > 0.5
-    assert conv.store_attrs()["palm_side"]["palmar_vertices"] == mano.palm_side(arrays).palmar_count
+    assert conv.store_attrs()["palm_side"]["right"]["palmar_vertices"] == mano.palm_side(arrays).palmar_count
 
 
 @pytest.mark.parametrize("side", SIDES)

@@ -42,9 +42,9 @@ def test_hdf5_names_shapes_dtypes(written):
         raw = g["right_pressure"][()]
         assert np.all(raw == np.round(raw)) and raw.min() >= 0 and raw.max() <= 3072
         assert np.all(raw[:, ~writer.valid_cells().reshape(16, 16)] == 0)  # erased cells read 0
-        # left glove: the same readings through the anti-transposed wiring
+        # left glove: the same readings through the default wiring (the layout's key r-c at cell [r, c])
         left = g["left_pressure"][()]
-        assert np.array_equal(left[:, 3, 7], raw[:, 15 - 7, 15 - 3])
+        assert info["left_wiring"] == "identity" and np.array_equal(left, raw[: len(left)])
         assert sorted(f["data"].keys()) == ["demo_00", "demo_01", "demo_02"]  # demo_02: the empty clip
         assert f["data/demo_02/right_pressure"].shape == (0, 16, 16)
     with h5py.File(out / "data" / "office_ml_p1.hdf5") as f:
@@ -68,8 +68,8 @@ def test_opaque_jpeg_storage_reads_back(tmp_path, mano_dir):
 
 
 def test_layout_schema_and_mesh(written, mano_dir):
-    from hope_data.geometry import PointMeshDistance, palmar_vertex_mask
-    from hope_data.mano import load_mano_arrays
+    from hope_data.geometry import PointMeshDistance
+    from hope_data.mano import load_mano_arrays, palm_side
 
     out, _, info = written
     doc = json.loads(info["layout"].read_text())
@@ -86,9 +86,39 @@ def test_layout_schema_and_mesh(written, mano_dir):
     nearest = np.linalg.norm(sub[:, None] - arrays.v_template[None, :50], axis=2).argmin(0)
     assert not np.array_equal(nearest, np.arange(50))
     # every listed vertex is on the palmar side (all of its weight on palmar template vertices)
-    palmar = palmar_vertex_mask(arrays.v_template, arrays.faces)
+    palmar = palm_side(arrays).palmar
     listed = np.unique(np.concatenate([doc["positions"][k]["mano_vid"] for k in valid]))
     assert np.all((palmar[info["sub_src"][listed]] * info["sub_bary"][listed]).sum(1) > 0.99)
+
+
+def test_left_glove_wirings(tmp_path, mano_dir):
+    """anti-transpose: cell [r, c] of the left grid holds the right layout's key (15-c)-(15-r)."""
+    info = writer.write(tmp_path, [toy_sequence(mano_dir, frames=3)], mano_dir=mano_dir, scenes=("fablab_ml_p1",),
+                        left_hand=True, left_wiring="anti-transpose", mismatched_lengths=False)
+    with h5py.File(tmp_path / "data" / "fablab_ml_p1.hdf5") as f:
+        raw, left = f["data/demo_00/right_pressure"][()], f["data/demo_00/left_pressure"][()]
+    for r, c in ((0, 0), (3, 7), (12, 5), (15, 2)):
+        assert np.array_equal(left[:, r, c], raw[:, 15 - c, 15 - r])
+    assert info["left_wiring"] == "anti-transpose"
+    with pytest.raises(ValueError, match="left_wiring 'mirror'"):
+        writer.write(tmp_path / "x", [toy_sequence(mano_dir, frames=3)], mano_dir=mano_dir, left_hand=True,
+                     left_wiring="mirror")
+
+
+def test_layout_at_the_real_density(written):
+    """About the real file's 13,614 subdivided vertices and 38.1 listed ids per live taxel (22.7 on the
+    finger rows, 49.5 on the palm rows)."""
+    out, _, info = written
+    n_sub = sum(1 for line in info["subdiv_mesh"].read_text().splitlines() if line.startswith("v "))
+    assert 13_000 <= n_sub <= 14_200
+    doc = json.loads(info["layout"].read_text())
+    erased = set(doc["erasedNodes"])
+    sizes = {k: len(v["mano_vid"]) for k, v in doc["positions"].items() if k not in erased}
+    fingers = [n for k, n in sizes.items() if int(k.split("-")[0]) <= 8]
+    palm = [n for k, n in sizes.items() if int(k.split("-")[0]) >= 9]
+    assert (len(fingers), len(palm)) == (72, 97)  # the real footprint's row groups
+    assert set(fingers) == {writer.TAXEL_LIST_SIZES[0]} and set(palm) == {writer.TAXEL_LIST_SIZES[1]}
+    assert 36 <= np.mean(list(sizes.values())) <= 40
 
 
 def test_taxel_readings_from_truth_brute_force(written):
@@ -124,8 +154,13 @@ def test_csv_rows(written):
         rows = list(csv.DictReader(f))
     assert list(rows[0].keys()) == writer.CSV_COLUMNS
     assert [r["clip_id"] for r in rows] == ["fablab_ml_p1::demo_00"]  # demo_01 is labelled via a merged row
-    with open(ann / "office_ml_p1_merged.csv") as f:
-        assert [r["clip_id"] for r in csv.DictReader(f)] == ["office_ml_p1::demo_000"]  # demo_001 unlabelled
+    # the second scene's table: tab-separated, in a subfolder, keyed by scene_clip ("<scene>_<clip>")
+    tsv = ann / "tsv" / "office_ml_p1_merged.tsv"
+    assert info["annotations"]["office_ml_p1"] == {"path": tsv, "key_column": "scene_clip"}
+    lines = tsv.read_text().splitlines()
+    assert lines[0].split("\t") == ["scene_clip"] + writer.CSV_COLUMNS[1:]
+    assert [ln.split("\t")[0] for ln in lines[1:]] == ["office_ml_p1_demo_000"]  # demo_001 unlabelled
+    assert "," in lines[1] and len(lines[1].split("\t")) == len(writer.CSV_COLUMNS)  # commas stay inside fields
     assert sorted(p.name for p in ann.glob("*merged_by_ts*")) == ["fablab_ml_p1_p3_p4_merged_by_ts_merged.csv"]
     with open(ann / "fablab_ml_p1_p3_p4_merged_by_ts_merged.csv") as f:
         (row,) = list(csv.DictReader(f))

@@ -2,10 +2,14 @@
 
 Files written under OUT:
   data/<scene>.hdf5                          calibration/rgb, data/<clip>/..., transform_slam_to_rgb
-  data/final_annotations/<scene>_merged.csv  one row per clip (clip_id = "scene::clip")
+  data/final_annotations/<scene>_merged.csv  one row per clip (clip_id = "scene::clip"); the second
+                                             scene's table is TSV_SUBFOLDER/<scene>_merged.tsv, keyed
+                                             by a `scene_clip` column ("scene_clip" values), which the
+                                             official reader also finds (recursive, by extension)
   assets/handLayoutNewest_meshid.json        layout of the real schema, ids into the subdivided mesh
-  assets/mano_right_neutral_subdiv.obj       the flat zero-shape template subdivided (4 mm edges),
-                                             vertices shuffled so subdivided id != MANO id
+  assets/mano_right_neutral_subdiv.obj       the flat zero-shape template subdivided to the real file's
+                                             density (about 13.6k vertices), vertices shuffled so
+                                             subdivided id != MANO id
   assets/mano_right_neutral.obj              the template itself, MANO vertex order
 
 Taxel readings from the world's truth: each subdivided vertex carries the barycentric
@@ -20,7 +24,9 @@ over a taxel's listed vertices uses the same definition the converter reads.
 
 Each sequence becomes one clip; sequences go round-robin to the scenes. The hand is written as the
 right glove whatever its side (the release is right-handed); `left_hand=True` adds `left_*`
-datasets carrying the same readings through the left glove's anti-transposed wiring.
+datasets carrying the same readings through the left glove's wiring `left_wiring` (the converter's
+`--left-grid` conventions: "identity", the default, the layout's key r-c at cell [r, c]; or
+"anti-transpose", key (15-c)-(15-r) at cell [r, c]).
 """
 from __future__ import annotations
 
@@ -43,6 +49,9 @@ LOW_REST_TAXEL = "12-5"  # rests at 2900, to exercise the baseline
 LOW_REST = 2900.0
 GRASP_ACTION = {"fingertip_press": ("pressing", "Tip Pinch"), "pinch": ("pinching", "Prismatic 2 Finger"),
                 "wrap": ("grasping", "Medium Wrap"), "palm_press": ("pressing", "Palmar")}
+LEFT_WIRINGS = ("identity", "anti-transpose")
+TSV_SUBFOLDER = "tsv"
+TSV_KEY = "scene_clip"  # a key column other than clip_id, holding "<scene>_<clip>" keys
 CSV_COLUMNS = ["clip_id", "action", "grip_type", "object_name", "object_category", "environment", "description",
                "peak_idx", "onset_idx", "post_idx", "ts_start", "ts_end"]
 # A scene file holds one calibration of the head camera (calibration/rgb), so every clip of a scene
@@ -50,6 +59,12 @@ CSV_COLUMNS = ["clip_id", "action", "grip_type", "object_name", "object_category
 # i % len(SCENES), the writer's round-robin.
 SCENES = ("fablab_ml_p1", "office_ml_p1")
 SCENE_FOVS_DEG = (70.0, 66.0)
+# The real layout's density (handLayoutNewest_meshid.json with mano_right_neutral_subdiv.obj): 13,614
+# subdivided vertices; a live taxel lists 22.7 of them on average on the finger rows (<= 8) and 49.5
+# on the palm rows (>= 9), 38.1 over the 169 (the paper's "38 vertices per taxel"); 73.7 % of the
+# listed ids are listed by two or more taxels. The stand-in is subdivided to the same vertex count.
+SUBDIV_MAX_EDGE = 0.0028
+TAXEL_LIST_SIZES = (23, 50)  # ids a taxel lists: finger rows, palm rows
 LAYOUT_NAME = "handLayoutNewest_meshid.json"
 SUBDIV_NAME = "mano_right_neutral_subdiv.obj"
 
@@ -69,8 +84,7 @@ def press_sequence(mano_dir, frames: int = 12, seed: int = 0, seq_id: str = "toy
     a right hand 0.4 m in front of a camera, slowly curling, pressed by a moving palmar blob."""
     import torch
 
-    from hope_data.geometry import palmar_vertex_mask
-    from hope_data.mano import ManoLayer, load_mano_arrays
+    from hope_data.mano import ManoLayer, load_mano_arrays, palm_side
 
     arrays = load_mano_arrays(mano_dir, "right")
     layer = ManoLayer(arrays)
@@ -83,7 +97,7 @@ def press_sequence(mano_dir, frames: int = 12, seed: int = 0, seq_id: str = "toy
     with torch.no_grad():
         out = layer(torch.tensor(go, dtype=torch.float32), torch.tensor(pose, dtype=torch.float32),
                     torch.zeros(frames, 10), torch.tensor(transl, dtype=torch.float32))
-    palmar = palmar_vertex_mask(arrays.v_template, arrays.faces)
+    palmar = palm_side(arrays).palmar
     pal = np.flatnonzero(palmar)
     centre = arrays.v_template[pal[rng.integers(len(pal))]]
     d2 = ((arrays.v_template - centre) ** 2).sum(1)
@@ -100,8 +114,8 @@ def press_sequence(mano_dir, frames: int = 12, seed: int = 0, seq_id: str = "toy
 
 # ---------------------------------------------------------------------------------------------- mesh assets
 
-def subdivide_template(v_template: np.ndarray, faces: np.ndarray, *, max_edge: float = 0.004, seed: int = 0,
-                       duplicates: int = 40):
+def subdivide_template(v_template: np.ndarray, faces: np.ndarray, *, max_edge: float = SUBDIV_MAX_EDGE,
+                       seed: int = 0, duplicates: int = 40):
     """Subdivided template with shuffled vertex order and a few coincident duplicate vertices.
 
     Returns (vertices (S,3), faces (Fs,3), bary (S,3) weights on MANO vertex ids src (S,3)).
@@ -139,8 +153,8 @@ def make_layout(sub_verts: np.ndarray, sub_palmar: np.ndarray, *, seed: int = 0)
     """Layout JSON (real schema) with 169 live taxels on palmar subdivided vertices.
 
     Taxel centres: farthest-point samples of the palmar vertices, ordered along the hand's long
-    axis so rows advance along it; each taxel lists every palmar vertex within 4 mm (rows <= 8)
-    or 8 mm (rows >= 9) of its centre, as the real file was built.
+    axis so rows advance along it; each taxel lists its TAXEL_LIST_SIZES nearest palmar subdivided
+    vertices (finger rows <= 8, palm rows >= 9), the real file's mean list sizes per row group.
     """
     from scipy.spatial import cKDTree
 
@@ -160,9 +174,8 @@ def make_layout(sub_verts: np.ndarray, sub_palmar: np.ndarray, *, seed: int = 0)
     positions = {}
     ids_per_cell = [np.zeros(0, np.int64)] * (GRID * GRID)
     for cell, centre in zip(cells, centres):
-        radius = 0.004 if cell // GRID <= 8 else 0.008
-        ids = np.sort(pal[tree.query_ball_point(centre, radius)])
-        ids_per_cell[cell] = ids
+        k = min(TAXEL_LIST_SIZES[0] if cell // GRID <= 8 else TAXEL_LIST_SIZES[1], len(pal))
+        ids_per_cell[cell] = np.sort(pal[np.atleast_1d(tree.query(centre, k)[1])])
     for i in range(GRID * GRID):
         r, c = divmod(i, GRID)
         positions[f"{r}-{c}"] = {"x": 229.0 + c * (517 - 229) / 15, "y": 74.0 + r * (429 - 74) / 15,
@@ -264,15 +277,17 @@ def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None,
           p_max_kpa: float = 30.0, image_size: tuple[int, int] | None = None, nan_landmark_frames: bool = True,
           stale_landmark_frames: bool = True, mismatched_lengths: bool = True, dead_taxels: int = 2,
           low_rest_taxel: bool = True, unlabelled_clip: bool = True, timestamp_join_row: bool = True,
-          left_hand: bool = False, truncated_jpeg: bool = False, empty_clip: bool = False,
+          left_hand: bool = False, left_wiring: str = "identity", truncated_jpeg: bool = False,
+          empty_clip: bool = False,
           write_labels_record: bool = True, full_press_taxel: bool = False, seed: int = 0) -> dict:
     """Write the sequences as OpenTouch raw files under out_dir; returns what was written (paths,
     per-clip awkward cases, and the taxel readings) so tests can check the converter against it."""
     import h5py
 
-    from hope_data.geometry import palmar_vertex_mask
-    from hope_data.mano import load_mano_arrays, resolve_mano_dir
+    from hope_data.mano import load_mano_arrays, palm_side, resolve_mano_dir
 
+    if left_wiring not in LEFT_WIRINGS:
+        raise ValueError(f"left_wiring {left_wiring!r}: expected one of {', '.join(LEFT_WIRINGS)}")
     out = Path(out_dir)
     (out / "data" / "final_annotations").mkdir(parents=True, exist_ok=True)
     (out / "assets").mkdir(parents=True, exist_ok=True)
@@ -283,7 +298,7 @@ def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None,
     rng = np.random.default_rng(seed)
 
     sub_v, sub_f, sub_bary, sub_src = subdivide_template(v_t, faces, seed=seed)
-    palmar = palmar_vertex_mask(v_t, faces)
+    palmar = palm_side(arrays).palmar
     sub_palmar = (palmar[sub_src] * sub_bary).sum(1) > 0.99  # all weight on palmar corners
     layout, ids_per_cell = make_layout(sub_v, sub_palmar, seed=seed)
     layout_path, subdiv_path = out / "assets" / LAYOUT_NAME, out / "assets" / SUBDIV_NAME
@@ -316,7 +331,8 @@ def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None,
             "dead_taxels": [f"{i // GRID}-{i % GRID}" for i in np.flatnonzero(dead)],
             "full_press": None,
             "low_rest_taxel": LOW_REST_TAXEL if low_rest_taxel else None, "p_max_kpa": p_max_kpa,
-            "sub_bary": sub_bary, "sub_src": sub_src, "ids_per_cell": ids_per_cell}
+            "sub_bary": sub_bary, "sub_src": sub_src, "ids_per_cell": ids_per_cell, "annotations": {},
+            "left_wiring": left_wiring if left_hand else None}
     by_scene: dict[str, list[SynthSequence]] = {s: [] for s in scenes}
     for i, seq in enumerate(sequences):
         by_scene[scenes[i % len(scenes)]].append(seq)
@@ -399,7 +415,7 @@ def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None,
                     g.create_dataset("labels", data=rec)
                 if left_hand:
                     m = min(lengths["right_pressure"], lengths["right_hand_landmarks"])
-                    left = raw[:m, ::-1, ::-1].transpose(0, 2, 1)  # the left glove's wiring (anti-transpose)
+                    left = left_glove_grid(raw[:m], left_wiring)
                     mirror = lm[:m] * [-1, 1, 1]
                     g.create_dataset("left_pressure", data=np.ascontiguousarray(left))
                     g.create_dataset("left_hand_landmarks", data=mirror)
@@ -412,7 +428,7 @@ def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None,
                 action, grip = GRASP_ACTION.get(seq.grasp, ("touching", "Unknown"))
                 row = {"clip_id": key, "action": action, "grip_type": grip, "object_name": seq.kind,
                        "object_category": "synthetic", "environment": scene.split("_")[0],
-                       "description": f"synthetic {seq.grasp} on a {seq.kind}", "peak_idx": peak,
+                       "description": f"synthetic {seq.grasp}, on a {seq.kind}", "peak_idx": peak,
                        "onset_idx": max(peak - 5, 0), "post_idx": min(peak + 5, max(n - 1, 0)),
                        "ts_start": int(ts[0]) if ts.size else t0, "ts_end": int(ts[-1]) if ts.size else t0}
                 if unlabelled_clip and (scene, j) == last:
@@ -428,8 +444,19 @@ def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None,
             if empty_clip and si == 0:
                 _write_empty_clip(data.create_group(f"demo_{len(seqs):02d}"))
                 info["empty_clip"] = f"{scene}::demo_{len(seqs):02d}"
-        _write_csv(out / "data" / "final_annotations" / f"{scene}_merged.csv",
-                   [r for r in rows if r["clip_id"].startswith(scene + "::")])
+        own = [r for r in rows if r["clip_id"].startswith(scene + "::")]
+        ann = out / "data" / "final_annotations"
+        if si == 1:  # a tab-separated table in a subfolder, keyed by scene_clip ("<scene>_<clip>")
+            path = ann / TSV_SUBFOLDER / f"{scene}_merged.tsv"
+            path.parent.mkdir(exist_ok=True)
+            keyed = [{TSV_KEY: r["clip_id"].replace("::", "_"), **{k: v for k, v in r.items() if k != "clip_id"}}
+                     for r in own]
+            _write_csv(path, keyed, columns=[TSV_KEY, *CSV_COLUMNS[1:]], delimiter="\t")
+            info["annotations"][scene] = {"path": path, "key_column": TSV_KEY}
+        else:
+            path = ann / f"{scene}_merged.csv"
+            _write_csv(path, own)
+            info["annotations"][scene] = {"path": path, "key_column": "clip_id"}
         merged = [r for r in rows if not r["clip_id"].startswith(scene + "::")]
         if merged:
             _write_csv(out / "data" / "final_annotations" / f"{scene}_p3_p4_merged_by_ts_merged.csv", merged)
@@ -447,8 +474,20 @@ def _write_empty_clip(g) -> None:
     g.create_dataset("camera_poses", data=np.zeros((0, 4, 4)))
 
 
-def _write_csv(path: Path, rows: list[dict]) -> None:
+def left_glove_grid(right: np.ndarray, wiring: str) -> np.ndarray:
+    """(T, 16, 16) right-layout readings as the left glove would store them: "identity" puts the
+    layout's key r-c at cell [r, c]; "anti-transpose" puts key (15-c)-(15-r) at cell [r, c]."""
+    if wiring == "identity":
+        return np.ascontiguousarray(right)
+    out = np.empty_like(right)
+    for r in range(GRID):
+        for c in range(GRID):
+            out[:, r, c] = right[:, GRID - 1 - c, GRID - 1 - r]
+    return out
+
+
+def _write_csv(path: Path, rows: list[dict], columns: list[str] = CSV_COLUMNS, delimiter: str = ",") -> None:
     with open(path, "w", newline="", encoding="utf-8") as f:
-        w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+        w = csv.DictWriter(f, fieldnames=columns, delimiter=delimiter)
         w.writeheader()
         w.writerows(rows)
