@@ -136,17 +136,102 @@ def hf_features(pack: dict, meta_type) -> list[dict]:
     return cols
 
 
-def front_matter(manifest: dict, pack: dict | None, meta_type) -> str:
-    """The Hub's YAML metadata: licence, task, size, name, tags and, once packed, the shard configs."""
-    a = manifest["attrs"]
-    standin = bool(a.get("mano_standin"))
-    meta = {**hub_licence(a.get("licence", {})),
-            "pretty_name": f"HOPE {a['source']} ({a.get('source_release', '?')})"
+# -- the Parquet export for the Hub (written by hope_data.hub, `hope-convert export-hub`) --------------
+HUB_DIR = "hub"          # `hope-convert export-hub STORE` writes STORE/hub; an unpacked store's card points there
+HUB_FRAMES = "data"      # one row per frame: <HUB_FRAMES>/<split>.parquet, then <split>-00001.parquet, ...
+HUB_TRACKS = "tracks"    # one row per track (the episodes table): <HUB_TRACKS>/<split>.parquet
+HUB_FRAME_IDS = [
+    ("track_index", "int32", (), None, "row of this frame's track in the `tracks` config (the store's track index)"),
+    ("track_id", "string", (), None, "the track's id (one hand, one camera, one sequence)"),
+    ("sequence", "string", (), None, "the source sequence"),
+    ("split", "string", (), None, "the store's split name"),
+    ("side", "string", (), None, "hand side: right or left"),
+    ("camera", "string", (), None, "camera id"),
+    ("frame_index", "int32", (), None, "frame number within the track (0-based)"),
+    ("store_frame", "int64", (), None, "frame number in the store's frames.zarr (its frame axis)"),
+    ("image", "image", (), None,
+     "the frame's JPEG exactly as stored (never re-encoded); null where the frame has none"),
+]
+HUB_TRACK_COLUMNS = [
+    ("track_index", "int32", (), None, "the store's track index (`track_index` of the frames)"),
+    ("track_id", "string", (), None, "the track's id"),
+    ("sequence", "string", (), None, "the source sequence"),
+    ("split", "string", (), None, "the store's split name"),
+    ("side", "string", (), None, "hand side: right or left"),
+    ("camera", "string", (), None, "camera id"),
+    ("start", "int64", (), None, "the track's first frame in the store's frames.zarr (`store_frame` of frame 0)"),
+    ("length", "int64", (), None, "frames in the track (rows of the frames config with this track_index)"),
+    ("frames_with_image", "int64", (), None, "frames of the track that have an image"),
+    ("frames_with_mano", "int64", (), None, "frames of the track whose mano_valid is true"),
+    ("source_meta", "string", (), None, "the track's source metadata, as a JSON object"),
+]
+
+
+def hub_frame_columns(pressure_unit: str | None = None) -> list[tuple]:
+    """(name, dtype, fixed shape, unit, meaning) of every column of the frames table: ids, image, schema fields.
+
+    float16 store fields become float32 (exact: every float16 is a float32; NaN stays NaN)."""
+    from hope_data.schema import FRAME_FIELDS
+
+    cols = list(HUB_FRAME_IDS)
+    for name, spec in FRAME_FIELDS.items():
+        dtype = "float32" if spec.dtype == np.float16 else spec.dtype.name
+        unit = pressure_unit if name == "pressure" and pressure_unit else spec.unit
+        cols.append((name, dtype, tuple(spec.tail_shape), unit, spec.description))
+    return cols
+
+
+def hub_yaml_features(columns) -> list[dict]:
+    """The card's `dataset_info.features` of (name, dtype, shape, ...) columns: fixed-length lists, images."""
+    out = []
+    for name, dtype, shape, *_ in columns:
+        t: object = dtype
+        for n in reversed(shape[1:]):
+            t = {"sequence": t, "length": n}
+        out.append({"name": name, "dtype": dtype} if not shape else {"name": name, "sequence": t, "length": shape[0]})
+    return out
+
+
+def hub_json_features(columns) -> dict:
+    """The same types as `datasets` stores them in a Parquet file's `huggingface` schema metadata."""
+    out = {}
+    for name, dtype, shape, *_ in columns:
+        t = {"_type": "Image"} if dtype == "image" else {"dtype": dtype, "_type": "Value"}
+        for n in reversed(shape):
+            t = {"feature": t, "length": n, "_type": "Sequence"}
+        out[name] = t
+    return out
+
+
+def hub_configs(splits, base: str = "") -> list[dict]:
+    """`configs` of the export: frames per split (default) and the tracks table per split (`tracks`).
+
+    Each split names its first file literally (`data/<split>.parquet`) before the glob of the others
+    (`data/<split>-*.parquet`, which does not match it): `datasets` ignores a glob that matches nothing, but a
+    missing literal path stops it with "Unable to find '<path>'", so a store not exported yet says which
+    file is missing instead of "No (supported) data files found"."""
+    names = sorted({hub_split(s) for s in splits})
+    return [{"config_name": config, "data_files": [{"split": s, "path": [f"{base}{folder}/{s}.parquet",
+                                                                         f"{base}{folder}/{s}-*.parquet"]}
+                                                   for s in names]}
+            for config, folder in (("default", HUB_FRAMES), (HUB_TRACKS, HUB_TRACKS))]
+
+
+def _hub_meta(attrs: dict) -> dict:
+    """The Hub's licence, name and tags of a store or of its export."""
+    standin = bool(attrs.get("mano_standin"))
+    return {**hub_licence(attrs.get("licence", {})),
+            "pretty_name": f"HOPE {attrs['source']} ({attrs.get('source_release', '?')})"
                            + (" - STAND-IN HAND, NOT MANO" if standin else ""),
             "task_categories": ["image-to-3d", "robotics"],
             "tags": list(dict.fromkeys(["hope", "hand-object-interaction", "pressure-estimation", "contact-estimation",
-                                        "mano", a["source"], *(["stand-in-hand-not-mano", "synthetic"] if standin
-                                                               else [])]))}
+                                        "mano", attrs["source"], *(["stand-in-hand-not-mano", "synthetic"] if standin
+                                                                   else [])]))}
+
+
+def front_matter(manifest: dict, pack: dict | None, meta_type) -> str:
+    """The Hub's YAML metadata: licence, task, size, name, tags and, once packed, the shard configs."""
+    meta = _hub_meta(manifest["attrs"])
     packed = {name: s for name, s in (pack or {}).get("splits", {}).items() if s.get("samples")}
     # Before packing the examples are frames; afterwards, the clips the Hub's loader yields.
     meta["size_categories"] = [size_category(sum(s["samples"] for s in packed.values()) if pack is not None
@@ -160,6 +245,15 @@ def front_matter(manifest: dict, pack: dict | None, meta_type) -> str:
         if meta_type is not None:
             info = {"features": hf_features(pack, meta_type), **info}
         meta["dataset_info"] = info
+    else:
+        # zarr is nothing `datasets` can read: without configs it would list zarr.json files as rows. Point at
+        # the typed export instead (`hope-convert export-hub STORE` writes it into STORE/hub); until it exists,
+        # load_dataset(STORE) stops with "Unable to find 'STORE/hub/data/<split>.parquet'".
+        meta["configs"] = hub_configs(manifest["counts"]["splits"], f"{HUB_DIR}/")
+        meta["dataset_info"] = [
+            {"config_name": "default", "features": hub_yaml_features(hub_frame_columns(manifest["attrs"].get(
+                "pressure_unit")))},
+            {"config_name": HUB_TRACKS, "features": hub_yaml_features(HUB_TRACK_COLUMNS)}]
     return "---\n" + yaml.safe_dump(meta, sort_keys=False, allow_unicode=True, width=1000) + "---\n"
 
 
@@ -186,8 +280,24 @@ def _shard_lines(pack: dict) -> list[str]:
         "With stock `webdataset`: set `WDS_SECURE=1` (its default decoders would unpickle `.pyd`/`.pickle` members "
         "of an untrusted shard; these shards hold none) and run `hope-convert verify` first: it does not check "
         "digests.",
+        "- One typed row per frame instead of clips (columns that do not depend on `--clip-len`): "
+        "`hope-convert export-hub STORE OUT` writes Parquet that `datasets.load_dataset(\"OUT\")` reads.",
     ]
     return lines
+
+
+def _unpacked_hub_lines() -> list[str]:
+    return [
+        "## Loading with Hugging Face `datasets`", "",
+        "- The frames are zarr arrays, which `datasets` cannot read. **Run `hope-convert export-hub STORE` first**: "
+        f"it writes a typed Parquet export into `STORE/{HUB_DIR}/` (one row per frame, named columns, the JPEGs as "
+        "stored), which the `configs` above point at; then `datasets.load_dataset(\"STORE\")` gives the frames and "
+        "`load_dataset(\"STORE\", \"tracks\")` one row per track. Until then `load_dataset(\"STORE\")` stops with "
+        f"`Unable to find '.../{HUB_DIR}/{HUB_FRAMES}/<split>.parquet'`.",
+        "- `hope-convert export-hub STORE OUT` writes the export elsewhere (its own README.md says how to push it to "
+        "the Hub); `hope-convert pack STORE` writes webdataset shards of clips instead.",
+        "- With the toolkit: `hope_data.open_store(\"STORE\")` (`.clip`, `.tracks`, `.read`).",
+    ]
 
 
 def _fmt_rule(rule: dict) -> str:
@@ -286,6 +396,8 @@ def card_text(manifest: dict, pack: dict | None = None, meta_type=None) -> str:
               "- Per-vertex values: `hope-convert info` prints them; `manifest.json` holds them under `counts`."]
     if pack is not None:
         lines += ["", *_shard_lines(pack)]
+    if not any(s.get("samples") for s in (pack or {}).get("splits", {}).values()):
+        lines += ["", *_unpacked_hub_lines()]
     if manifest.get("failed_units"):
         lines += ["", "## Units that failed to convert", ""]
         lines += [f"- `{u}`: {why}" for u, why in sorted(manifest["failed_units"].items())]
@@ -321,3 +433,132 @@ def card_text(manifest: dict, pack: dict | None = None, meta_type=None) -> str:
 
 def write_card(out: Path, manifest: dict) -> None:
     Path(out, "README.md").write_text(card_text(manifest), encoding="utf-8")
+
+
+def _column_rows(columns) -> list[str]:
+    rows = ["| column | type | unit | meaning |", "|---|---|---|---|"]
+    for name, dtype, shape, unit, meaning in columns:
+        t = "Image (JPEG bytes)" if dtype == "image" else dtype + "".join(f"[{n}]" for n in shape)
+        rows.append(f"| `{name}` | {t} | {unit or ''} | {meaning} |")
+    return rows
+
+
+def hub_card_text(attrs: dict, record: dict) -> str:
+    """The README.md of a Parquet export (`record`: its export.json without `files`): the Hub's YAML
+    (configs for frames and tracks, declared features and split sizes) and how to load, push and check it."""
+    splits = record["splits"]
+    frame_cols = hub_frame_columns(attrs.get("pressure_unit"))
+
+    def info(config: str, columns, count: str) -> dict:
+        return {"config_name": config, "features": hub_yaml_features(columns),
+                "splits": [{"name": s["hub_split"], "num_bytes": s[f"{count}_bytes"], "num_examples": s[count]}
+                           for _, s in sorted(splits.items())]}
+
+    meta = {**_hub_meta(attrs), "size_categories": [size_category(sum(s["frames"] for s in splits.values()))],
+            "configs": hub_configs(splits),
+            "dataset_info": [info("default", frame_cols, "frames"), info(HUB_TRACKS, HUB_TRACK_COLUMNS, "tracks")]}
+    lic = attrs.get("licence", {})
+    redistribution = lic.get("redistribution", "unknown")
+    rule = attrs.get("contact_rule", {})
+    lines = [
+        "---\n" + yaml.safe_dump(meta, sort_keys=False, allow_unicode=True, width=1000) + "---\n",
+        f"# HOPE {attrs['source']} ({attrs.get('source_release', '?')}): frames and tracks as Parquet",
+        "",
+        *([STANDIN_WARNING, ""] if attrs.get("mano_standin") else []),
+        "Per-vertex hand pressure and contact labels on the 778 MANO vertices, one typed row per frame, exported "
+        f"by `hope-convert export-hub` from a HOPE store (schema v{record['schema_version']}, manifest sha256 "
+        f"`{record.get('store_manifest_sha256') or '?'}`). The store's own card (its README.md) has the full counts, "
+        "label coverage and provenance.",
+        "",
+        "## Licence and redistribution",
+        "",
+        f"- Source licence: {lic.get('name', 'unknown')} {lic.get('url', '')}".rstrip(),
+        f"- Redistribution of this derived data: **{redistribution}**: "
+        f"{REDISTRIBUTION.get(redistribution, REDISTRIBUTION['unknown'])}",
+        *([f"- {lic['note']}"] if lic.get("note") else []),
+        "- MANO: MANO *parameters* only, never MANO model data; posing them needs your own licensed MANO files "
+        "(https://mano.is.tue.mpg.de).",
+        "",
+        "## Loading",
+        "",
+        "```python",
+        "import datasets",
+        "frames = datasets.load_dataset(\"OUT\")            # one split per store split, one row per frame",
+        "tracks = datasets.load_dataset(\"OUT\", \"tracks\")  # one row per track (the episodes table)",
+        "raw = frames[\"train\"].cast_column(\"image\", datasets.Image(decode=False))  # JPEG bytes instead of PIL",
+        "```",
+        "",
+        "- Without this card the types travel in every file's schema metadata: "
+        "`datasets.load_dataset(\"parquet\", data_files={\"train\": [\"OUT/data/train.parquet\", "
+        "\"OUT/data/train-*.parquet\"]})` (a split's first file, then the rest of its files, if any); pandas, "
+        "polars, DuckDB and pyarrow read the files as they are.",
+        f"- Frames of one track are consecutive rows, in frame order; `track_index` joins them to `tracks`. "
+        f"Pressure unit: `{attrs.get('pressure_unit', '?')}`; contact rule: {_fmt_rule(rule)}; MANO origin: "
+        f"`{attrs.get('mano_origin', '?')}`{MANO_ORIGINS.get(attrs.get('mano_origin'), '')}.",
+        "- Validity: a label counts only where its mask (`pressure_valid`, `contact_valid`, `mano_valid`) is true; "
+        "elsewhere pressure is 0 and `object_distance_mm` is NaN (stored as float16 in the store, exported as the "
+        "same values in float32).",
+        "",
+        "### Frames (config `default`)",
+        "",
+        *_column_rows(frame_cols),
+        "",
+        "### Tracks (config `tracks`)",
+        "",
+        *_column_rows(HUB_TRACK_COLUMNS),
+        "",
+        "## Splits and files",
+        "",
+        "| split | tracks | frames | frames with an image | files |",
+        "|---|---|---|---|---|",
+        *[f"| {name} | {s['tracks']} | {s['frames']} | {s['frames_with_image']} | {len(s['files'])} |"
+          for name, s in sorted(splits.items())],
+        "",
+        f"- Row groups of at most {record['arguments']['rows_per_group']} frames, files of at most about "
+        f"{record['arguments']['max_file_mb']:g} MB, `{record['arguments']['compression']}` compression.",
+        "",
+        "## Pushing to the Hugging Face Hub",
+        "",
+    ]
+    if redistribution != "allowed":
+        lines += [f"> **Redistribution is `{redistribution}`: do not push this export to a public repository.** "
+                  "A private repository shared only with people who hold their own licence to the source is the "
+                  "most the terms may allow; check them first.", ""]
+    lines += [
+        "```python",
+        "from huggingface_hub import HfApi",
+        "api = HfApi()  # after `hf auth login` (or HF_TOKEN)",
+        "api.create_repo(\"ORG/NAME\", repo_type=\"dataset\", private=True, exist_ok=True)",
+        "api.upload_folder(folder_path=\"OUT\", repo_id=\"ORG/NAME\", repo_type=\"dataset\")",
+        "```",
+        "",
+        "- `upload_folder` keeps every file byte for byte: this card (its configs and features drive the Hub's "
+        "viewer and `load_dataset(\"ORG/NAME\")`), the Parquet files and export.json with their checksums.",
+        "- Or with `datasets`: `datasets.load_dataset(\"OUT\").push_to_hub(\"ORG/NAME\", private=True)` and "
+        "`datasets.load_dataset(\"OUT\", \"tracks\").push_to_hub(\"ORG/NAME\", config_name=\"tracks\", private=True)`; "
+        "it rewrites the Parquet files (same values and JPEG bytes) and the card, so export.json's checksums no "
+        "longer describe what was pushed: prefer `upload_folder` to share the export as written.",
+        "",
+        "## Checking what you received",
+        "",
+        "- `export.json` lists the size and sha256 of every file (this card included) and the split counts; "
+        "`hope_data.hub.export_defects(\"OUT\")` recomputes them (an empty list: intact).",
+        "",
+        "## Provenance",
+        "",
+        f"- Exported {record.get('created', '?')} from the store `{Path(str(record.get('store', '?'))).name}`; "
+        "arguments:",
+        "",
+        "```json",
+        json.dumps(record.get("arguments", {}), indent=1, sort_keys=True),
+        "```",
+        "",
+        "## How to cite",
+        "",
+        f"- The source: {attrs.get('citation') or 'cite the paper of ' + attrs['source'] + ' '}"
+        f"{'' if attrs.get('citation') else attrs.get('source_release', '')}",
+        "- The label format and lifting: Jeon, Kim, Joo, \"HOPE: Hand-Object Pressure Estimation from Monocular "
+        "Videos\".",
+        "",
+    ]
+    return "\n".join(lines)

@@ -1,6 +1,8 @@
 """Packed stores open with the ecosystem's own readers, and give the same clips as ClipStream:
 Hugging Face `datasets` (its webdataset builder, driven by the card's YAML), stock `webdataset`,
-the README's PyTorch DataLoader example, and a static HTTP server without Range support."""
+the README's PyTorch DataLoader example, and a static HTTP server without Range support; the Parquet
+export for the Hub (`hope-convert export-hub`, tests/test_hub.py) holds the same frames, read by
+`datasets` and by pandas."""
 from __future__ import annotations
 
 import glob
@@ -114,3 +116,33 @@ def test_a_static_server_without_range_support_serves_verify_and_streaming(packe
             _assert_same({f"{k}.npy": clip[k] for k in FRAME_FIELDS} | {"patch_tokens.dino-test.npy":
                                                                          clip["patch_tokens"]},
                          clip["images"], clip["meta"], local[key])
+
+
+def test_the_hub_export_holds_the_frames_of_every_clip(packed, tmp_path, monkeypatch):
+    """The Parquet export of the packed store, read by `datasets` and by pandas, gives each clip's frames."""
+    import datasets
+    import pandas as pd
+
+    from hope_data.hub import export_hub
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    record = export_hub(packed, tmp_path / "hub", progress=False)
+    ds = datasets.load_dataset(str(tmp_path / "hub"), cache_dir=str(tmp_path / "hf"))
+    for split in ds:
+        rows = ds[split].cast_column("image", datasets.Image(decode=False))
+        images = [b"" if im is None else im["bytes"] for im in rows["image"]]
+        cols = rows.remove_columns("image").with_format("numpy")[:]
+        frame = pd.concat([pd.read_parquet(tmp_path / "hub" / f) for f in record["splits"][split]["files"]],
+                          ignore_index=True)
+        assert list(frame.columns) == rows.column_names and len(frame) == len(images)
+        at = {(int(t), int(f)): i for i, (t, f) in enumerate(zip(cols["track_index"], cols["frame_index"]))}
+        clips = list(ClipStream([packed], split=split))
+        assert clips
+        for clip in clips:
+            t, s = clip["meta"]["track_index"], clip["meta"]["start"]
+            idx = [at[(t, s + k)] for k in range(CLIP)]
+            for name, spec in FRAME_FIELDS.items():
+                np.testing.assert_array_equal(np.asarray(cols[name][idx], spec.dtype), clip[name], err_msg=name)
+                by_pandas = np.array([np.array(frame[name][i].tolist()) for i in idx], dtype=spec.dtype)
+                np.testing.assert_array_equal(by_pandas, clip[name], err_msg=f"pandas: {name}")
+            assert [images[i] for i in idx] == clip["images"]

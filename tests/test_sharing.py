@@ -541,7 +541,9 @@ def test_packed_card_is_a_hub_dataset_card(tmp_path):
     write_store(tmp_path / "s", [21, 17, 3], ["train", "test", "val"], attrs=attrs)
     before = _front_matter((tmp_path / "s" / "README.md").read_text())
     assert before["license"] == "cc-by-nc-4.0" and before["size_categories"] == ["n<1K"]
-    assert before["task_categories"] == ["image-to-3d", "robotics"] and "configs" not in before
+    assert before["task_categories"] == ["image-to-3d", "robotics"]
+    # unpacked: the Hub's configs point at the typed export (hope-convert export-hub), never at zarr metadata
+    assert before["configs"][0]["data_files"][0]["path"] == ["hub/data/test.parquet", "hub/data/test-*.parquet"]
     index = pack_store(tmp_path / "s", clip_len=5, stride=4, max_samples=2)
     card = (tmp_path / "s" / "README.md").read_text()
     meta = _front_matter(card)
