@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.hope-installed
 
-.PHONY: setup test demo demo-ablation train ablations bench clean
+.PHONY: setup test fuzz demo demo-ablation train ablations bench clean
 
 setup: $(STAMP)
 
@@ -24,6 +24,12 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(PY) -m pytest tests
+
+# Every reader of foreign files under the property-based fuzzer at a large budget (CI runs it small):
+# a 4 GiB address-space limit and a 10 s alarm per input; new inputs each run. FUZZ_EXAMPLES per reader.
+FUZZ_EXAMPLES ?= 3000
+fuzz: $(STAMP)
+	$(PY) tests/test_fuzz_readers.py --examples $(FUZZ_EXAMPLES) --random --memory 4
 
 demo: $(STAMP)
 	$(PY) -m hope_model.demo --out demo_out

@@ -9,10 +9,17 @@ bad image costs its track, never a plausible zero:
   MANO and/or its labels to the schema's "absent" values and clear their masks, consistently.
 - `unit_tracks(unit, tracks, skipped)`: the tracks of a unit that could be made; the ones that could
   not are recorded in each survivor's meta (`skipped_tracks`) and on stderr.
+- `VALUE_RULES`: the one table of value rules for stored frames, used where data enters the store
+  (the writer, `hope_data.store.check_track_content`) and where it leaves it (`Store.clip`, the
+  shard reader and `verify`): `value_defects(frames)` lists the rules a block of frames breaks,
+  `check_values(frames, where)` raises the first. A digest proves a clip is what was packed, not
+  that it is sane; these rules do.
 """
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -27,6 +34,9 @@ END_WINDOW = 64  # bytes at the end of a JPEG searched for its end-of-image mark
 MAX_TRANSL_M = 10.0
 MAX_ROTVEC_RAD = 4 * np.pi
 MAX_ABS_BETA = 20.0
+MAX_PRESSURE = 1e6          # in the store's unit (kPa or relative): far above any hand (1 GPa)
+MAX_CAMERA_PX = 1e6         # focal length and principal point of camera_K, pixels
+MAX_ABS_TIMESTAMP_NS = 2 ** 62  # ~146 years from the epoch; INT64_MIN (a NaN cast to int64) is outside
 LABEL_FIELDS = ("pressure", "pressure_valid", "contact", "contact_valid", "object_distance_mm")
 MANO_PARAMS = ("mano_hand_pose", "mano_global_orient", "mano_transl", "mano_betas")
 
@@ -132,3 +142,141 @@ def unit_tracks(unit: str, tracks: list, skipped: dict[str, str]) -> list:
         for t in tracks:
             t.meta["skipped_tracks"] = dict(sorted(skipped.items()))
     return tracks
+
+
+# ---------------------------------------------------------------- the value rule table
+@dataclass(frozen=True)
+class ValueRule:
+    """One rule of stored values: `bad(frames)` gives (F,) True at the frames that break it."""
+
+    field: str                 # the field the message names
+    needs: tuple[str, ...]     # the fields it reads (a rule applies where all of them are present)
+    says: str                  # what must hold, for the message
+    bad: Callable[[dict], np.ndarray]
+
+
+def _per_frame(mask: np.ndarray) -> np.ndarray:
+    mask = np.asarray(mask, bool)
+    return mask.reshape(mask.shape[0], -1).any(1) if mask.ndim > 1 else mask
+
+
+def _pressure_bad(f: dict) -> np.ndarray:
+    p, pv = np.asarray(f["pressure"]), np.asarray(f["pressure_valid"], bool)
+    return _per_frame(pv & ~((p >= 0) & (p <= MAX_PRESSURE)))  # NaN fails both comparisons (no warning)
+
+
+def _distance_bad(f: dict) -> np.ndarray:
+    d = np.asarray(f["object_distance_mm"])
+    if d.dtype == np.float16:  # on the bits: float16 arithmetic is slow in numpy
+        bits = d.view(np.uint16)
+        mag = bits & 0x7FFF
+        negative = ((bits & 0x8000) != 0) & (mag != 0) & (mag <= 0x7C00)  # -0.0 is fine, -NaN is NaN
+        return _per_frame(negative | (bits == 0x7C00))  # and +inf
+    return _per_frame((d < 0) | np.isposinf(d))  # NaN is "not computed"
+
+
+def _camera_bad(f: dict) -> np.ndarray:
+    k = np.asarray(f["camera_K"])
+    k = k.reshape(k.shape[0], 9)
+    zero = ~k.any(1)
+    fx, fy, cx, cy = k[:, 0], k[:, 4], k[:, 2], k[:, 5]
+    ok = np.isfinite(k).all(1) & (fx > 0) & (fy > 0) & (fx <= MAX_CAMERA_PX) & (fy <= MAX_CAMERA_PX) \
+        & (np.abs(cx) <= MAX_CAMERA_PX) & (np.abs(cy) <= MAX_CAMERA_PX)
+    return ~(zero | ok)
+
+
+def _mano_bad(f: dict) -> np.ndarray:
+    valid = np.asarray(f["mano_valid"], bool)
+    if not valid.any():
+        return valid
+    # a fast float32 screen (NaN and inf fail every comparison), confirmed by finite_mano_mask (float64)
+    # on the frames it flags, so the readers and the writer agree exactly
+    go, hp = np.asarray(f["mano_global_orient"]), np.asarray(f["mano_hand_pose"])
+    be, tr = np.asarray(f["mano_betas"]), np.asarray(f["mano_transl"])
+    r2 = np.float32(MAX_ROTVEC_RAD * 0.999) ** 2
+    ok = (np.einsum("fi,fi->f", go, go) <= r2) & (np.abs(be).max(1) <= MAX_ABS_BETA * 0.999) \
+        & (np.einsum("fi,fi->f", tr, tr) <= np.float32(MAX_TRANSL_M * 0.999) ** 2)
+    h = hp.reshape(hp.shape[0], -1, 3)
+    ok &= np.einsum("fji,fji->fj", h, h).max(1) <= r2
+    suspect = valid & ~ok
+    if not suspect.any():
+        return suspect
+    idx = np.flatnonzero(suspect)
+    sub = {name: np.asarray(f[name])[idx] for name in MANO_PARAMS}
+    suspect[idx] = ~finite_mano_mask(sub)
+    return suspect
+
+
+VALUE_RULES: tuple[ValueRule, ...] = (
+    ValueRule("pressure", ("pressure", "pressure_valid"),
+              f"finite, >= 0 and <= {MAX_PRESSURE:g} where pressure_valid is true", _pressure_bad),
+    ValueRule("pressure", ("pressure", "pressure_valid"), "0 where pressure_valid is false",
+              lambda f: _per_frame(~np.asarray(f["pressure_valid"], bool) & (np.asarray(f["pressure"]) != 0))),
+    ValueRule("contact", ("contact", "contact_valid"), "false where contact_valid is false",
+              lambda f: _per_frame(np.asarray(f["contact"], bool) & ~np.asarray(f["contact_valid"], bool))),
+    ValueRule("object_distance_mm", ("object_distance_mm",), "NaN (not computed) or finite and >= 0", _distance_bad),
+    ValueRule("mano_valid", ("mano_valid", *MANO_PARAMS),
+              f"false where the MANO inputs are NaN or implausible (|transl| > {MAX_TRANSL_M:g} m, a rotation "
+              f"beyond {MAX_ROTVEC_RAD:.4g} rad, |beta| > {MAX_ABS_BETA:g})", _mano_bad),
+    ValueRule("camera_K", ("camera_K",),
+              f"all zero (no camera) or finite with 0 < fx, fy <= {MAX_CAMERA_PX:g} px and |cx|, |cy| <= "
+              f"{MAX_CAMERA_PX:g} px", _camera_bad),
+    ValueRule("timestamp_ns", ("timestamp_ns",), "within +-2**62 ns (a NaN time cast to int64 is -2**63)",
+              lambda f: np.abs(np.asarray(f["timestamp_ns"], np.int64).astype(np.float64)) > MAX_ABS_TIMESTAMP_NS),
+)
+
+
+def _all_good(f: dict) -> bool:
+    """A cheap screen of every rule at once (a few whole-array operations a field, for the readers' hot
+    path): True only if no rule of VALUE_RULES is broken; False sends value_defects to the rules themselves."""
+    if "pressure" in f and "pressure_valid" in f:
+        p, pv = np.asarray(f["pressure"]), np.asarray(f["pressure_valid"], bool)
+        if p.size:
+            q = np.where(pv, p, 0)  # NaN where valid stays NaN and fails the comparisons below
+            if not (np.array_equal(q, p) and q.min() >= 0 and q.max() <= MAX_PRESSURE):
+                return False
+    if "contact" in f and "contact_valid" in f:
+        if np.any(np.asarray(f["contact"], bool) > np.asarray(f["contact_valid"], bool)):
+            return False
+    if "object_distance_mm" in f:
+        d = np.asarray(f["object_distance_mm"])
+        if d.dtype == np.float16:
+            bits = d.view(np.uint16)
+            if np.any((bits > 0x8000) & (bits <= 0xFC00)) or np.any(bits == 0x7C00):
+                return False
+        elif _distance_bad(f).any():
+            return False
+    if "timestamp_ns" in f:
+        t = np.asarray(f["timestamp_ns"])
+        if t.size and not (t.min() >= -MAX_ABS_TIMESTAMP_NS and t.max() <= MAX_ABS_TIMESTAMP_NS):
+            return False
+    for rule in VALUE_RULES[4:6]:  # MANO and camera_K: per frame, small
+        if all(name in f for name in rule.needs) and rule.bad(f).any():
+            return False
+    return True
+
+
+def value_defects(frames: dict, first_frame: int = 0) -> list[str]:
+    """Each rule of VALUE_RULES the frames break, as "field 'X' at frame i (n frames) is not <rule>".
+
+    Rules whose fields are not all in `frames` are skipped (a reader may hold a subset);
+    `first_frame` numbers the frames in the message.
+    """
+    if _all_good(frames):
+        return []
+    out = []
+    for rule in VALUE_RULES:
+        if not all(name in frames for name in rule.needs):
+            continue
+        bad = np.flatnonzero(rule.bad(frames))
+        if bad.size:
+            out.append(f"field '{rule.field}' at frame {first_frame + int(bad[0])} ({bad.size} frame"
+                       f"{'s' if bad.size > 1 else ''}) is not {rule.says}")
+    return out
+
+
+def check_values(frames: dict, where: str, first_frame: int = 0) -> None:
+    """HopeError naming `where` and the first rule of VALUE_RULES the frames break."""
+    defects = value_defects(frames, first_frame)
+    if defects:
+        raise HopeError(f"{where}: {defects[0]}")

@@ -25,12 +25,18 @@ _HELD: dict[str, int] = {}
 
 
 def _holder_text(raw: str) -> str:
+    """The lock holder as the lock file says (at most 4096 bytes, depth-capped JSON; anything else: unknown)."""
+    from hope_data.bounded import parse_json
+
     try:
-        h = json.loads(raw)
-        return (f"{h.get('purpose', '?')} by pid {h.get('pid', '?')} on {h.get('host', '?')} since "
-                f"{h.get('since', '?')} ({h.get('command', '?')})")
-    except ValueError:
+        h = parse_json(raw, LOCK_FILE)
+    except HopeError:
+        h = None
+    if not isinstance(h, dict):
         return "another process (holder unknown)"
+    text = (f"{h.get('purpose', '?')} by pid {h.get('pid', '?')} on {h.get('host', '?')} since "
+            f"{h.get('since', '?')} ({h.get('command', '?')})")
+    return " ".join(text.split())[:600]
 
 
 @contextmanager

@@ -21,6 +21,13 @@ def _hms(seconds: float) -> str:
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
+def _env_interval() -> float:
+    """HOPE_PROGRESS_SECONDS (default 30): a number >= 0, else a one-line HopeError naming it."""
+    from hope_data.bounded import env_seconds
+
+    return env_seconds("HOPE_PROGRESS_SECONDS", 30.0, zero_ok=True)
+
+
 class LineProgress:
     """tqdm's interface, printing a plain line at most every `interval` seconds."""
 
@@ -29,7 +36,7 @@ class LineProgress:
         if total is None and iterable is not None and hasattr(iterable, "__len__"):
             total = len(iterable)
         self.total, self.desc, self.unit, self.n = total, desc, unit, initial
-        self.interval = float(os.environ.get("HOPE_PROGRESS_SECONDS", 30)) if interval is None else interval
+        self.interval = _env_interval() if interval is None else interval
         self.file = file or sys.stderr
         self.start = self.last = time.monotonic()
         self.postfix = ""

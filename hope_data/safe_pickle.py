@@ -68,6 +68,8 @@ _NUMERIC_KINDS = frozenset("biufc")
 MIN_ALLOCATION_BYTES = 256 * 2**20
 ALLOCATION_PER_FILE_BYTE = 64
 MAX_NDIM = 32
+MAX_PICKLE_BYTES = 2 << 30    # a pickle, joblib or npz file larger than this is refused unread
+LIST_ITEM_BYTES = 8           # what np.asarray makes of one number of a (nested) list: a float64
 
 
 def allocation_limit(file_bytes: int) -> int:
@@ -118,9 +120,17 @@ _BUSY = object()
 
 
 class ChumpyStub:
-    """Stand-in for a pickled chumpy object; `.value()` rebuilds its numpy array."""
+    """Stand-in for a pickled chumpy object; `.value()` rebuilds its numpy array.
+
+    `charge(nbytes, what)`, set by the unpickler, is called before each array a stub computes is
+    allocated (400 Selects sharing one index array each allocate their own result)."""
 
     chumpy_name = "chumpy.ch.Ch"
+    charge = None
+
+    def _account(self, nbytes: int, what: str) -> None:
+        if self.charge is not None:
+            self.charge(int(nbytes), f"{self.chumpy_name} {what}")
 
     def __setstate__(self, state: Any) -> None:
         self.state = state if isinstance(state, dict) else {"x": state}
@@ -151,12 +161,16 @@ class ChumpySelectStub(ChumpyStub):
     chumpy_name = "chumpy.reordering.Select"
 
     def _compute(self) -> np.ndarray:
-        a = _numeric_array(chumpy_value(self.state.get("a")), f"{self.chumpy_name} 'a'").ravel()
+        a = _numeric_array(chumpy_value(self.state.get("a")), f"{self.chumpy_name} 'a'")
+        if not a.flags.c_contiguous:
+            self._account(a.nbytes, "copying its array")
+        a = a.ravel()
         idxs = _numeric_array(self.state.get("idxs"), f"{self.chumpy_name} 'idxs'")
         if idxs.dtype.kind not in "iu" or idxs.ndim != 1:
             raise _Refused(f"{self.chumpy_name} 'idxs' is {idxs.dtype} {idxs.shape}, expected 1-d integers")
         if idxs.size and (idxs.min() < 0 or idxs.max() >= a.size):
             raise _Refused(f"{self.chumpy_name} 'idxs' reaches outside its {a.size} values")
+        self._account(idxs.size * a.itemsize, f"selecting {idxs.size} values")
         out = a[idxs]
         shape = self.state.get("preferred_shape")
         return out if shape is None else _reshaped(out, shape, "C", f"{self.chumpy_name} 'preferred_shape'")
@@ -169,6 +183,7 @@ class ChumpyReshapeStub(ChumpyStub):
 
     def _compute(self) -> np.ndarray:
         a = _numeric_array(chumpy_value(self.state.get("a")), f"{self.chumpy_name} 'a'")
+        self._account(a.nbytes, "reshaping its array (a copy when the order differs)")
         return _reshaped(a, self.state.get("newshape"), self.state.get("order", "C"), f"{self.chumpy_name} 'newshape'")
 
 
@@ -197,6 +212,11 @@ def _reshaped(arr: np.ndarray, shape: Any, order: Any, what: str) -> np.ndarray:
     if math.prod(shape) != arr.size or order not in ("C", "F"):
         raise _Refused(f"{what} {shape} (order {_short(order)}) does not fit {arr.size} values")
     return arr.reshape(shape, order=order)
+
+
+def _printable(text: str) -> str:
+    """A name from the file as it can stand in a one-line message (repr when it holds odd characters)."""
+    return text if text.isprintable() and len(text) <= 200 else _short(text)
 
 
 def _short(obj: Any) -> str:
@@ -273,9 +293,11 @@ class _RestrictedUnpickler(pickle._Unpickler):  # type: ignore[name-defined]
     def __init__(self, file: BinaryIO, allowed: dict[str, set[str]], label: str, encoding: str = "latin1",
                  substitutes: dict[tuple[str, str], str] | None = None, *, file_bytes: int | None = None,
                  joblib: bool = False, torch_tensors: bool = False):
-        data = file.read()  # the whole stream in memory: reads stay bounded by what the file holds
+        data = file.read(MAX_PICKLE_BYTES + 1)  # the whole stream in memory: reads stay bounded by the file
         if not isinstance(data, (bytes, bytearray)):
             raise _Refused("is not a binary file")
+        if len(data) > MAX_PICKLE_BYTES:
+            raise _Refused(f"is larger than {MAX_PICKLE_BYTES >> 20} MiB; not read")
         self.stream = io.BytesIO(data)
         super().__init__(self.stream, encoding=encoding)
         self._allowed = allowed
@@ -298,7 +320,7 @@ class _RestrictedUnpickler(pickle._Unpickler):  # type: ignore[name-defined]
             cls = _inert_class(module, name)
             if cls is not None and (cls is not _JoblibArrayRecord or self._joblib):
                 return cls
-        raise HopeError(f"{self._label}: pickle asks for class {module}.{name}, which is not allowed")
+        raise HopeError(f"{self._label}: pickle asks for class {_printable(f'{module}.{name}')}, which is not allowed")
 
     # -- allocation
     def _charge(self, nbytes: int, what: str) -> None:
@@ -413,6 +435,7 @@ class _RestrictedUnpickler(pickle._Unpickler):  # type: ignore[name-defined]
         (size,) = struct.unpack("<Q", self.read(8))
         if size > self._limit:
             raise _Refused(f"pickle declares a bytearray of {size} bytes, more than this file may allocate")
+        self._charge(size, f"a bytearray of {size} bytes")
         data = self.read(size)
         if len(data) != size:
             raise _Refused(f"pickle declares a bytearray of {size} bytes and holds {len(data)}")
@@ -425,7 +448,12 @@ class _RestrictedUnpickler(pickle._Unpickler):  # type: ignore[name-defined]
         if self._pending:
             left = next(iter(self._pending.values()))[0]
             raise _Refused(f"pickle leaves {_describe(left)} unfinished (its state never comes)")
-        _check_result(obj, self._torch)
+        lists = _check_result(obj, self._torch)
+        # A list of lists may share its rows (a 200-byte pickle can make [[[...]*k]*k]*k): what np.asarray (or
+        # any reader that walks it) makes of it is charged now, every shared row counted where it is used.
+        if lists:
+            self._charge(lists * LIST_ITEM_BYTES, f"nested lists of {lists} values (shared rows counted each "
+                                                  "time they are used), as numpy arrays")
         return obj
 
     # -- what REDUCE may call
@@ -516,6 +544,8 @@ class _RestrictedUnpickler(pickle._Unpickler):  # type: ignore[name-defined]
         # only the text->bytes use that Python-3 protocol-2 pickles make of _codecs.encode
         if not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
             raise _Refused(f"pickle asks for _codecs.encode with encoding {_short(encoding)}, which is not allowed")
+        # every call makes new bytes, however often the pickle's memo hands it the same text: charge each
+        self._charge(len(text), f"bytes of {len(text)} characters from _codecs.encode")
         return text.encode("latin1")
 
     def _bytes(self, *args: Any) -> bytes:
@@ -537,7 +567,11 @@ class _RestrictedUnpickler(pickle._Unpickler):  # type: ignore[name-defined]
     # -- BUILD of the admitted classes
     def _build_chumpy(self, stub: ChumpyStub, state: Any) -> None:
         stub.__setstate__(state)
-        stub.value()  # validated now, while the file's name is known
+        stub.charge = self._charge
+        try:
+            stub.value()  # validated now, while the file's name is known, and charged against the limit
+        finally:
+            stub.charge = None  # computed and cached: a later value() allocates nothing
 
     def _build_sparse(self, matrix: Any, state: Any) -> None:
         import scipy.sparse as sp
@@ -702,10 +736,13 @@ def _check_torch_storage_record(data: bytes, label: str) -> int:
 
 _PLAIN_TYPES = (type(None), bool, int, float, complex, str, bytes, bytearray)
 _CHUMPY_TYPES = (ChumpyStub, ChumpySelectStub, ChumpyReshapeStub)
+_WALKED = (dict, OrderedDict, set, frozenset, np.ndarray, *_CHUMPY_TYPES)
 
 
-def _check_result(obj: Any, torch_tensors: bool) -> None:
-    """Refuse anything in the loaded object graph that is not data (a class, a function, a placeholder)."""
+def _check_result(obj: Any, torch_tensors: bool) -> int:
+    """Refuse anything in the loaded object graph that is not data (a class, a function, a placeholder).
+
+    Returns the values that np.asarray would make of its lists and tuples (`_list_values`)."""
     tensor = None
     if torch_tensors:
         import torch
@@ -735,6 +772,92 @@ def _check_result(obj: Any, torch_tensors: bool) -> None:
             continue
         else:
             raise _Refused(f"pickle holds {_describe(x)}, which is not allowed")
+    return _list_values(obj)
+
+
+def _list_values(obj: Any) -> int:
+    """How many values all (nested) lists and tuples of a loaded object expand to, a row shared k times
+    counted k times: what np.asarray, or any reader that walks them, makes of them. A list reached from
+    a non-list container (a dict value, a chumpy state, the top) counts once per reference. A list that
+    contains itself is refused; so is nesting deeper than MAX_NDIM."""
+    sizes: dict[int, int] = {}
+    depth: dict[int, int] = {}
+    busy: set[int] = set()
+    keep = []  # the lists measured, so their ids stay theirs
+
+    def measure(root) -> int:
+        if id(root) in sizes:
+            return sizes[id(root)]
+        stack = [(root, False)]
+        while stack:
+            x, done = stack.pop()
+            if done:
+                total, deepest = 0, 0
+                for c in x:
+                    if type(c) in (list, tuple):
+                        total += sizes[id(c)]
+                        deepest = max(deepest, depth[id(c)])
+                    else:
+                        total += 1
+                        if type(c) in _WALKED:
+                            todo.append(c)  # a dict (or set, holder) inside a list: its lists count too
+                busy.discard(id(x))
+                sizes[id(x)], depth[id(x)] = total, deepest + 1
+                if deepest + 1 > MAX_NDIM and total:
+                    raise _Refused(f"pickle holds lists nested {deepest + 1} deep, more than {MAX_NDIM}")
+                keep.append(x)
+                continue
+            if id(x) in sizes:
+                continue
+            if id(x) in busy:
+                raise _Refused("pickle holds a list that contains itself")
+            busy.add(id(x))
+            stack.append((x, True))
+            for c in x:
+                if type(c) in (list, tuple) and id(c) not in sizes:
+                    if id(c) in busy:
+                        raise _Refused("pickle holds a list that contains itself")
+                    stack.append((c, False))
+        return sizes[id(root)]
+
+    total = 0
+    seen: set[int] = set()
+    todo: list = [obj]
+    while todo:  # the containers that are not lists: dicts, sets, object arrays, chumpy states
+        x = todo.pop()
+        t = type(x)
+        if t in (list, tuple):
+            total += measure(x)
+            continue
+        if id(x) in seen:
+            continue
+        seen.add(id(x))
+        if t in (dict, OrderedDict):
+            todo.extend(x.keys())
+            todo.extend(x.values())
+        elif t in (set, frozenset):
+            todo.extend(x)
+        elif t is np.ndarray and x.dtype.kind == "O":
+            todo.extend(x.reshape(-1))
+        elif t in _CHUMPY_TYPES:
+            todo.extend(x.state.values())
+    return total
+
+
+def _read_file(path: str | Path, label: str, kind: str) -> bytes:
+    """A local file's bytes, bounded (`hope_data.bounded`): a regular file of at most MAX_PICKLE_BYTES (a FIFO
+    or a device is refused unopened, a growing file refused); every failure one line naming `label`."""
+    from hope_data.bounded import read_bytes
+
+    try:
+        data = read_bytes(path, max_bytes=MAX_PICKLE_BYTES, what=f"a {kind}", missing_ok=True)
+    except HopeError as e:
+        text = str(e)
+        why = text[len(str(path)) + 2:] if text.startswith(f"{path}: ") else text
+        raise HopeError(f"{label}: {why}") from None
+    if data is None:
+        raise HopeError(f"{label}: cannot read {kind} (no such file)")
+    return data
 
 
 def _label_of(fileobj_or_path: Any, label: str | None) -> str:
@@ -749,8 +872,10 @@ def _run_load(unpickler: Any, label: str) -> Any:
     try:
         return unpickler.load()
     except _Refused as e:
-        raise HopeError(f"{label}: {e}") from None
-    except HopeError:
+        raise HopeError(f"{label}: {' '.join(str(e).split())}") from None
+    except HopeError as e:
+        if "\n" in str(e) or "\r" in str(e):
+            raise HopeError(" ".join(str(e).split())) from None
         raise
     except MemoryError:
         raise HopeError(f"{label}: pickle needs more memory than this machine has free") from None
@@ -769,12 +894,8 @@ def restricted_load(
     allowed = NUMPY_ARRAY_ONLY if allowed is None else allowed
     label = _label_of(fileobj_or_path, label)
     if isinstance(fileobj_or_path, (str, Path)):
-        try:
-            with open(fileobj_or_path, "rb") as f:
-                unpickler = _RestrictedUnpickler(f, allowed, label, encoding)
-        except OSError as e:
-            raise HopeError(f"{label}: cannot read pickle ({e.strerror or e})") from None
-        return _run_load(unpickler, label)
+        data = _read_file(fileobj_or_path, label, "pickle")
+        return _run_load(_RestrictedUnpickler(io.BytesIO(data), allowed, label, encoding, file_bytes=len(data)), label)
     return _run_load(_RestrictedUnpickler(fileobj_or_path, allowed, label, encoding), label)
 
 
@@ -842,18 +963,19 @@ def load_saved_dict(path: str | Path, *, label: str | None = None) -> dict:
 
     label = _label_of(path, label)
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise HopeError(f"{label}: file is missing")
-    with open(path, "rb") as fh:
+    with io.BytesIO(_read_file(path, label, "saved dict")) as fh:
         try:
             version = npformat.read_magic(fh)
             header = npformat.read_array_header_1_0 if version == (1, 0) else npformat.read_array_header_2_0
             shape, _, dtype = header(fh)
-        except ValueError as e:
-            raise HopeError(f"{label}: not a .npy file ({e})") from None
+        except Exception as e:  # noqa: BLE001 - numpy's header parser raises ValueError, TokenError, SyntaxError...
+            raise HopeError(f"{label}: not a .npy file ({_one_line(e)})") from None
         if not dtype.hasobject or shape != ():
             raise HopeError(f"{label}: holds a {dtype} array of shape {shape}, expected a saved dict")
-        unpickler = _RestrictedUnpickler(fh, SAVED_DICT_ALLOWED, label, "latin1", _SAVED_DICT_SUBSTITUTES)
+        unpickler = _RestrictedUnpickler(fh, SAVED_DICT_ALLOWED, label, "latin1", _SAVED_DICT_SUBSTITUTES,
+                                         file_bytes=len(fh.getbuffer()))
         obj = _run_load(unpickler, label)
     if isinstance(obj, np.ndarray) and obj.shape == ():
         obj = obj.item()
@@ -868,12 +990,28 @@ def load_plain_npz(path: str | Path, *, label: str | None = None) -> dict[str, n
     Before anything is inflated, the members' declared sizes must stay within `allocation_limit` of
     the file and each array header must fit its member (numpy allocates the declared shape first).
     """
-    from numpy.lib import format as npformat
+    from hope_data.bounded import open_regular
 
     label = _label_of(path, label)
     try:
-        limit = allocation_limit(os.path.getsize(path))
-        with zipfile.ZipFile(path) as zf:
+        raw = open_regular(path)  # a FIFO or a device is refused unopened; one descriptor for every read below
+    except HopeError as e:
+        raise HopeError(f"{label}: {str(e).removeprefix(f'{os.fspath(path)}: ')}") from None
+    except OSError as e:
+        raise HopeError(f"{label}: cannot read npz ({e.strerror or _one_line(e)})") from None
+    with raw, io.BufferedReader(raw) as fh:
+        return _load_plain_npz(fh, os.fstat(raw.fileno()).st_size, label)
+
+
+def _load_plain_npz(fh: BinaryIO, size: int, label: str) -> dict[str, np.ndarray]:
+    from numpy.lib import format as npformat
+
+    try:
+        if size > MAX_PICKLE_BYTES:
+            raise HopeError(f"{label}: {size} bytes, more than the {MAX_PICKLE_BYTES >> 20} MiB an npz may hold; "
+                            "not read")
+        limit = allocation_limit(size)
+        with zipfile.ZipFile(fh) as zf:
             members = zf.infolist()
             declared = sum(m.file_size for m in members)
             if declared > limit:
@@ -888,7 +1026,8 @@ def load_plain_npz(path: str | Path, *, label: str | None = None) -> dict[str, n
                     if need > m.file_size:
                         raise HopeError(f"{label}: field '{m.filename.removesuffix('.npy')}' declares shape {shape} "
                                         f"{dtype} ({need} bytes), its member holds {m.file_size}")
-        with np.load(path, allow_pickle=False) as z:
+        fh.seek(0)
+        with np.load(fh, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
     except HopeError:
         raise
@@ -970,10 +1109,7 @@ def restricted_joblib_load(path: str | Path, *, label: str | None = None, allow_
     """Load a joblib dump of dicts/lists/tuples of numeric numpy arrays and scalars (and, with
     `allow_torch_tensors`, plain CPU-loaded torch tensors: no autograd hooks, requires_grad dropped)."""
     label = _label_of(path, label)
-    try:
-        raw = Path(path).read_bytes()
-    except OSError as e:
-        raise HopeError(f"{label}: cannot read joblib file ({e.strerror or e})") from None
+    raw = _read_file(path, label, "joblib file")
     file_bytes = len(raw)
     if raw.startswith(b"ZF") or raw.startswith(b"\x04\x22\x4d\x18"):
         raise HopeError(f"{label}: joblib compression format not supported (ZF/lz4); re-dump uncompressed")

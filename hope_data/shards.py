@@ -23,7 +23,6 @@ import math
 import os
 import random
 import re
-import stat
 import tarfile
 import warnings
 from dataclasses import dataclass
@@ -33,6 +32,8 @@ from pathlib import Path
 import numpy as np
 import xxhash
 
+from hope_data import bounded
+from hope_data.checks import value_defects
 from hope_data.errors import HopeError
 from hope_data.features import FEATURES_GROUP, SCALE, TOKENS, precision_of, quantize, scale_path, tokens_path
 from hope_data.lock import exclusive_lock
@@ -64,7 +65,7 @@ TAR_BLOCK = 512
 TAR_RECORD = 10240             # tarfile pads the archive to a multiple of this
 PACK_WINDOW = 512              # frames read from the store at once while packing
 PACK_WINDOW_BYTES = 64 << 20   # ... fewer when features make frames large
-HTTP_TIMEOUT_S = 60.0          # connect / between-bytes timeout of remote reads (HOPE_HTTP_TIMEOUT)
+HTTP_TIMEOUT_S = bounded.HTTP_TIMEOUT_S  # remote reads: HOPE_HTTP_TIMEOUT (see hope_data.bounded)
 
 
 def _tar_member_bytes(size: int) -> int:
@@ -101,81 +102,19 @@ def feature_member(backbone_id: str, name: str) -> str:
     return f"{name}.{backbone_id}.npy"
 
 
-# -- reading files and URLs without hanging ------------------------------------------------------
-def http_timeout() -> float:
-    try:
-        return float(os.environ.get("HOPE_HTTP_TIMEOUT", HTTP_TIMEOUT_S))
-    except ValueError:
-        raise HopeError(f"HOPE_HTTP_TIMEOUT: {os.environ['HOPE_HTTP_TIMEOUT']!r} is not a number of seconds") from None
+# -- reading files and URLs without hanging (hope_data.bounded) -------------------------------
+# The primitives live in hope_data.bounded; the names stay importable from here.
+http_timeout = bounded.http_timeout
+open_regular = bounded.open_regular
+read_errors = bounded.read_errors
+_file_kind = bounded.file_kind
 
 
-def _file_kind(mode: int) -> str:
-    for test, kind in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
-                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"), (stat.S_ISLNK, "a symbolic link")):
-        if test(mode):
-            return kind
-    return "not a regular file"
-
-
-def open_regular(path) -> io.RawIOBase:
-    """Open a local regular file for reading; a FIFO, device or directory is refused unopened
-    (reading one could block forever or never end). FileNotFoundError passes through."""
-    path = str(path)
-    st = os.stat(path)
-    if not stat.S_ISREG(st.st_mode):
-        raise HopeError(f"{path}: is {_file_kind(st.st_mode)}, not a regular file; not read")
-    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
-    mode = os.fstat(fd).st_mode
-    if not stat.S_ISREG(mode):  # swapped after the first check
-        os.close(fd)
-        raise HopeError(f"{path}: is {_file_kind(mode)}, not a regular file; not read")
-    return os.fdopen(fd, "rb", buffering=0)
-
-
-def open_input(loc: str):
-    """A local regular file or a URL opened for one sequential read.
-
-    HTTP is streamed in one GET (works with static servers that ignore Range, such as
-    `python -m http.server`), with a connect and between-bytes timeout so a stalled server ends
-    in an error instead of a hang.
-    """
-    if not _is_url(loc):
-        return open_regular(loc)
-    import fsspec
-
-    kw = {}
-    if loc.startswith(("http://", "https://")):
-        import aiohttp
-
-        t = http_timeout()
-        kw = {"block_size": 0, "client_kwargs": {"timeout": aiohttp.ClientTimeout(total=None, connect=t,
-                                                                                   sock_connect=t, sock_read=t)}}
-    try:
-        return fsspec.open(loc, "rb", **kw).open()
-    except FileNotFoundError as e:
-        # fsspec's HTTP size probe turns every failure (a timeout too) into FileNotFoundError.
-        cause = e.__cause__
-        if cause is None or getattr(cause, "status", None) in (404, 410):
-            raise
-        raise cause from None
-
-
-def read_errors() -> tuple[type, ...]:
-    """Exceptions a failing local or remote read raises (FileNotFoundError is one of them)."""
-    errors: list[type] = [OSError, EOFError, TimeoutError]
-    try:
-        import aiohttp
-
-        errors.append(aiohttp.ClientError)
-    except ImportError:
-        pass
-    try:
-        from fsspec.exceptions import FSTimeoutError
-
-        errors.append(FSTimeoutError)
-    except ImportError:
-        pass
-    return tuple(errors)
+def open_input(loc: str, max_bytes: int = 1 << 30):
+    """A local regular file or a URL opened for one sequential read (`hope_data.bounded.open_input`):
+    special files refused unopened, HTTP streamed in one GET under HOPE_HTTP_TIMEOUT and the
+    HOPE_HTTP_MIN_RATE rule, `max_bytes` setting the remote read's total deadline."""
+    return bounded.open_input(loc, max_bytes=max_bytes)
 
 
 def _why(error: Exception) -> str:
@@ -185,28 +124,18 @@ def _why(error: Exception) -> str:
 
 def parse_json(raw: bytes, where: str):
     """json.loads with every malformed input (deep nesting included) as one HopeError line."""
-    try:
-        return json.loads(raw)
-    except RecursionError:
-        raise HopeError(f"{where}: JSON nested too deeply; not a HOPE file") from None
-    except ValueError as e:  # UnicodeDecodeError included
-        raise HopeError(f"{where}: not valid JSON ({' '.join(str(e).split())})") from None
+    return bounded.parse_json(raw, where)
+
+
+def _manifest_cap() -> int:
+    import hope_data.store as store_module
+
+    return store_module.MAX_MANIFEST_BYTES
 
 
 def _read_json_opt(loc: str, limit: int = MAX_INDEX_BYTES) -> tuple[object, bytes] | None:
     """(parsed JSON, raw bytes) of a local path or URL, or None when it does not exist."""
-    try:
-        with open_input(loc) as f:
-            raw = f.read(limit + 1)
-    except (FileNotFoundError, NotADirectoryError):
-        return None
-    except HopeError:
-        raise
-    except read_errors() as e:
-        raise HopeError(f"{loc}: cannot be read ({_why(e)})") from None
-    if len(raw) > limit:
-        raise HopeError(f"{loc}: larger than {limit} bytes; not a HOPE index")
-    return parse_json(raw, loc), raw
+    return bounded.read_json(loc, max_bytes=limit, what=loc.rsplit("/", 1)[-1], missing_ok=True)
 
 
 def manifest_sha256(path) -> str:
@@ -215,7 +144,7 @@ def manifest_sha256(path) -> str:
         parts = part_dirs(Path(path))
         if parts:
             return hashlib.sha256("".join(manifest_sha256(p) for p in parts).encode()).hexdigest()
-    found = _read_json_opt(_loc(path, MANIFEST))
+    found = _read_json_opt(_loc(path, MANIFEST), _manifest_cap())
     if found is None:
         raise HopeError(f"{path}: no manifest.json: not a complete HOPE store")
     return hashlib.sha256(found[1]).hexdigest()
@@ -454,7 +383,7 @@ def _pack_one(store_path: Path, clip_len, stride, max_samples, max_bytes, show, 
         raise
     bar.close()
     result = {}
-    manifest_raw = _read_json_opt(_loc(store_path, MANIFEST))[1]
+    manifest_raw = _read_json_opt(_loc(store_path, MANIFEST), _manifest_cap())[1]
     manifest_digest = hashlib.sha256(manifest_raw).hexdigest()
     fields, feats = _index_fields(clip_len, sets)
     pack_record = {"format": "hope-wds", "schema_version": SCHEMA_VERSION, "source": attrs.get("source"),
@@ -1004,6 +933,16 @@ def _decode_sample(key: str, members: dict, spec: MemberSpec, feature: str | Non
             if i >= spec.clip_len:
                 raise ShardError(f"{where}: member {ext} is beyond the clip's {spec.clip_len} frames")
             images[i] = bytes(data)
+    # The values, by the rules the writer applied (hope_data.checks.VALUE_RULES): a re-packed clip with
+    # NaN pressure has a valid digest, and must not pass as a clip.
+    defects = value_defects(out)
+    if defects:
+        raise ShardError(f"{where}: {defects[0]} (clip values checked against the store's rules)")
+    start, track = meta.get("start"), meta.get("track_index")
+    if (type(start) is not int or start < 0 or type(track) is not int or track < 0
+            or meta.get("length", spec.clip_len) != spec.clip_len):
+        raise ShardError(f"{where}: json member field 'start', 'track_index' or 'length' is not a frame count "
+                         f"(start {start!r}, track_index {track!r}, length {meta.get('length')!r})")
     out["images"] = images
     out["meta"] = meta
     return out
@@ -1011,7 +950,7 @@ def _decode_sample(key: str, members: dict, spec: MemberSpec, feature: str | Non
 
 def _open_shard(ref: ShardRef):
     try:
-        f = open_input(ref.url)
+        f = open_input(ref.url, max_bytes=ref.bytes + 1)
     except HopeError as e:
         raise ShardError(str(e).removeprefix(f"{ref.url}: ")) from None
     if not _is_url(ref.url):
@@ -1232,7 +1171,7 @@ def verify(path_or_url) -> list[str]:
     from hope_data.validate import checksum_defects
 
     src = str(path_or_url).rstrip("/")
-    found = _read_json_opt(_loc(src, MANIFEST))
+    found = _read_json_opt(_loc(src, MANIFEST), _manifest_cap())
     if found is not None:
         manifest = read_manifest(src)
         problems = [f"{src}/{d}" for d in checksum_defects(src if _is_url(src) else Path(src), manifest)]
@@ -1305,13 +1244,15 @@ def _verify_shard(ref: ShardRef) -> list[str]:
     try:
         reader = _ShardReader(f, ref, whole)
         try:
-            for _ in _checked_samples(reader, ref):
-                pass
+            for key, members in _checked_samples(reader, ref):
+                _decode_sample(key, members, ref.spec, None)  # the values too: a digest proves no sanity
         except ShardError as e:
             defect = str(e)
         reader.finish()  # the rest is hashed too: the whole-shard sha256 says whether the bytes changed
     except ShardError as e:
         return [f"{ref.url}: {e}"]  # the size is off: that says more than the first bad member
+    except HopeError as e:
+        return [str(e) if str(e).startswith(ref.url) else f"{ref.url}: {e}"]
     except read_errors() as e:
         return [f"{ref.url}: cannot be read ({_why(e)})"]
     finally:
@@ -1334,7 +1275,7 @@ def file_digest(loc: str, want_bytes: int) -> tuple[int, str | None]:
 
     The sha256 is None when the size differs (a larger file is not read to its end).
     """
-    with open_input(loc) as f:
+    with open_input(loc, max_bytes=want_bytes + 1) as f:
         if not _is_url(loc):
             size = os.fstat(f.fileno()).st_size
             if size != want_bytes:
@@ -1352,7 +1293,7 @@ def card_vouched_by_pack(root) -> dict | None:
     `pack` rewrites README.md after the manifest was published and records the new card there.
     """
     try:
-        pack, manifest = _read_json_opt(_loc(root, WDS, PACK)), _read_json_opt(_loc(root, MANIFEST))
+        pack, manifest = _read_json_opt(_loc(root, WDS, PACK)), _read_json_opt(_loc(root, MANIFEST), _manifest_cap())
     except HopeError:
         return None
     if pack is None or manifest is None or not isinstance(pack[0], dict):

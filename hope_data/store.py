@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hope_data.checks import finite_mano_mask
+from hope_data.checks import check_values, finite_mano_mask
 from hope_data.errors import HopeError
 from hope_data.schema import (FRAME_FIELDS, NUM_VERTICES, SCHEMA_MAJOR, SCHEMA_VERSION, STORE_FIELDS, FieldSpec,
                               check_attrs, check_frames, check_major, fill_value, schema)
@@ -57,6 +57,16 @@ SMALL_CHUNK_RANGE = (256, 1024)  # frames per chunk of the other frame-axis arra
 CHECKPOINT_SECONDS = 30.0       # default; HOPE_CHECKPOINT_SECONDS overrides
 CACHE_BYTES = 64 << 20          # decoded chunks a Store keeps (per process)
 LAYOUT_FIELDS = ("track", "image_span")  # frame-axis store fields the writer fills itself
+# Reading a store from elsewhere (hope_data.bounded): caps on what one file may hold.
+MAX_MANIFEST_BYTES = 256 << 20   # manifest.json (a million chunk entries is ~150 MB)
+MAX_METADATA_BYTES = 64 << 20    # one zarr.json (the track table's attributes are the largest)
+MAX_PROGRESS_BYTES = 256 << 20   # .staging/progress.json
+MAX_CHUNK_BYTES = 512 << 20      # one decoded chunk (the writer's largest: 4 MiB of JPEG, ~20 MB of tokens)
+# what the toolkit writes (zstd: schema-1 stores); nothing else is decoded. blosc and zstd chunks declare their
+# decoded size in a header, checked against the array's chunk before decoding.
+ALLOWED_CODECS = ("bytes", "blosc", "zstd", "transpose", "crc32c")
+NUMERIC_DATA_TYPES = ("bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
+                      "float16", "float32", "float64")
 
 
 # -- layout -------------------------------------------------------------------------------------
@@ -198,6 +208,95 @@ def _disk_errors(where):
                               "then run again with --resume") from None
 
 
+# -- zarr metadata from elsewhere --------------------------------------------------------------------
+def _chunk_allowance(chunk_bytes: int) -> int:
+    """Most bytes an encoded chunk of `chunk_bytes` decoded bytes may take (blosc adds at most a header and
+    a few bytes a block)."""
+    return chunk_bytes + chunk_bytes // 64 + 4096
+
+
+def _check_node(meta, where: str, name: str) -> tuple[int, str | None] | None:
+    """(decoded chunk bytes, compressor 'blosc' / 'zstd' / None) of an array's metadata, None for a group; HopeError for anything the
+    toolkit would not decode safely."""
+    at = f"{where}: " + (f"member '{name}': " if name else "")
+    if not isinstance(meta, dict):
+        raise HopeError(f"{at}zarr metadata is not a JSON object")
+    node = meta.get("node_type")
+    if meta.get("zarr_format") != 3 or node not in ("group", "array"):
+        raise HopeError(f"{at}field 'node_type'/'zarr_format' is {node!r}/{meta.get('zarr_format')!r}, expected a "
+                        "zarr v3 group or array")
+    if node == "group":
+        return None
+    codecs = meta.get("codecs")
+    if not isinstance(codecs, list) or not codecs:
+        raise HopeError(f"{at}field 'codecs' is not a list of codecs")
+    compressors = []
+    for c in codecs:
+        cname = c.get("name") if isinstance(c, dict) else c
+        if not isinstance(cname, str) or cname not in ALLOWED_CODECS:
+            raise HopeError(f"{at}field 'codecs' names codec {str(cname)[:60]!r}, which this toolkit does not decode "
+                            f"(allowed: {', '.join(ALLOWED_CODECS)}); not read")
+        if cname in ("blosc", "zstd"):
+            compressors.append(cname)
+    if len(compressors) > 1:
+        raise HopeError(f"{at}field 'codecs' chains {' and '.join(compressors)}; one compressor is read")
+    dtype = meta.get("data_type")
+    if not isinstance(dtype, str) or dtype not in NUMERIC_DATA_TYPES:
+        raise HopeError(f"{at}field 'data_type' is {str(dtype)[:60]!r}, expected a numeric type "
+                        f"({', '.join(NUMERIC_DATA_TYPES)})")
+    grid = meta.get("chunk_grid")
+    chunk = grid.get("configuration", {}).get("chunk_shape") if isinstance(grid, dict) else None
+    shape = meta.get("shape")
+    if (not isinstance(grid, dict) or grid.get("name") != "regular" or not isinstance(chunk, list)
+            or not isinstance(shape, list) or len(chunk) != len(shape) or len(shape) > 32
+            or not all(type(n) is int and n >= 1 for n in chunk) or not all(type(n) is int and n >= 0 for n in shape)):
+        raise HopeError(f"{at}field 'chunk_grid'/'shape' is not a regular grid of positive chunk sizes")
+    nbytes = math.prod(chunk) * np.dtype(dtype).itemsize
+    if nbytes > MAX_CHUNK_BYTES:
+        raise HopeError(f"{at}field 'chunk_grid' declares chunks of {nbytes} bytes, more than the "
+                        f"{MAX_CHUNK_BYTES >> 20} MiB this toolkit decodes; not read")
+    return nbytes, (compressors[0] if compressors else None)
+
+
+def _declared_size(data: bytes, compressor: str) -> int | None:
+    """Decoded bytes a blosc or zstd chunk declares in its header (None: it declares none)."""
+    if compressor == "blosc":  # version, versionlz, flags, typesize, nbytes, blocksize, cbytes
+        return int.from_bytes(data[4:8], "little") if len(data) >= 16 else None
+    if len(data) < 6 or data[:4] != b"\x28\xb5\x2f\xfd":  # a zstd frame
+        return None
+    fhd = data[4]
+    fcs_flag, single, dict_flag = fhd >> 6, (fhd >> 5) & 1, fhd & 3
+    pos = 5 + (0 if single else 1) + (0, 1, 2, 4)[dict_flag]
+    size = (1 if single else 0, 2, 4, 8)[fcs_flag]
+    if size == 0 or len(data) < pos + size:
+        return None
+    value = int.from_bytes(data[pos:pos + size], "little")
+    return value + 256 if size == 2 else value
+
+
+def check_zarr_metadata(raw: bytes, where: str) -> dict[str, tuple[int, str | None]]:
+    """Parse one zarr.json (depth-capped) and check it and any consolidated member metadata: codecs in
+    ALLOWED_CODECS, numeric data types, chunks within MAX_CHUNK_BYTES. Returns {member path ('' for this
+    node): (decoded chunk bytes, compressor)} for the arrays it describes."""
+    from hope_data.bounded import parse_json
+
+    meta = parse_json(raw, where)
+    out = {}
+    info = _check_node(meta, where, "")
+    if info is not None:
+        out[""] = info
+    consolidated = meta.get("consolidated_metadata")
+    if consolidated is not None:
+        members = consolidated.get("metadata") if isinstance(consolidated, dict) else None
+        if not isinstance(members, dict):
+            raise HopeError(f"{where}: field 'consolidated_metadata' is not an object of member metadata")
+        for name, sub in members.items():
+            info = _check_node(sub, where, str(name))
+            if info is not None:
+                out[str(name)] = info
+    return out
+
+
 # -- zarr store wrappers ---------------------------------------------------------------------------
 @functools.lru_cache(maxsize=1)
 def _wrappers():
@@ -257,65 +356,114 @@ def _wrappers():
 
         @staticmethod
         def read_log(path: Path) -> dict[str, tuple[int, str]]:
+            from hope_data.bounded import read_bytes
+
             records: dict[str, tuple[int, str]] = {}
-            if path.exists():
-                for line in path.read_text(encoding="utf-8").splitlines():
-                    digest, size, key = line.split(" ", 2)
-                    if digest == "-":
-                        records.pop(key, None)
-                    else:
-                        records[key] = (int(size), digest)
+            raw = read_bytes(path, max_bytes=MAX_PROGRESS_BYTES, what=CHECKSUM_LOG, missing_ok=True)
+            for i, line in enumerate((raw or b"").decode("utf-8", "replace").splitlines()):
+                parts = line.split(" ", 2)
+                if len(parts) != 3 or not parts[1].lstrip("-").isdigit():
+                    raise HopeError(f"{path}: line {i + 1} is not '<sha256> <bytes> <key>'; run again without --resume")
+                digest, size, key = parts
+                if digest == "-":
+                    records.pop(key, None)
+                else:
+                    records[key] = (int(size), digest)
             return records
 
     class VouchedStore(WrapperStore):
-        """Read-only view that returns only bytes the manifest vouches for.
+        """Read-only view that reads every key itself, bounded (`hope_data.bounded`), and returns only
+        bytes that are safe to hand to zarr and, with a manifest, that it vouches for.
 
-        Every key read must be listed in the manifest with the same size and sha256; a listed key that
-        is missing (deleted, HTTP 404) is an error, never a fill value. In a schema-2 store every chunk
-        was written, so an unlisted chunk key is an error too; only metadata probes (``zarr.json`` of a
-        member that does not exist) read as absent.
+        - each key is read as a regular file inside the store (or one bounded GET), at most the size
+          the manifest lists (else the array's largest possible chunk, or MAX_METADATA_BYTES for a
+          `zarr.json`); a FIFO, device or symbolic link leaving the store is refused unread;
+        - every `zarr.json` is parsed here first: depth-capped JSON, only the codecs the toolkit writes
+          (ALLOWED_CODECS; `numcodecs.pickle` and friends are refused naming the file and the codec),
+          numeric data types, and chunks of at most MAX_CHUNK_BYTES decoded;
+        - a blosc chunk whose header declares more bytes than its array's chunk holds is refused before
+          it is inflated;
+        - with `files` (verify): every key read must be listed in the manifest with the same size and
+          sha256; a listed key that is missing (deleted, HTTP 404) is an error, never a fill value. In a
+          schema-2 store every chunk was written, so an unlisted chunk key is an error too; only
+          metadata probes (``zarr.json`` of a member that does not exist) read as absent.
         """
 
-        def __init__(self, store, files: dict[str, dict], where: str, every_chunk_written: bool):
+        def __init__(self, store, files: dict[str, dict] | None, where: str, every_chunk_written: bool,
+                     root=None, arrays: dict | None = None):
             super().__init__(store)
             self.files, self.where, self.every_chunk_written = files, where, every_chunk_written
+            self.root = root  # a local folder (Path) or a URL (str) the keys are read under
+            self.arrays = {} if arrays is None else arrays  # array prefix -> (chunk bytes, blosc?)
 
         def _with_store(self, store):
-            return type(self)(store, self.files, self.where, self.every_chunk_written)
+            return type(self)(store, self.files, self.where, self.every_chunk_written, self.root, self.arrays)
+
+        def _cap(self, key: str) -> int:
+            if key.endswith("zarr.json"):
+                return MAX_METADATA_BYTES
+            info = self.arrays.get(key.rsplit("/c/", 1)[0] if "/c/" in key else "")
+            return _chunk_allowance(MAX_CHUNK_BYTES if info is None else info[0])
+
+        def _read(self, key: str, cap: int) -> bytes | None:
+            from hope_data import bounded
+
+            if self.root is None:  # no location known: the wrapped store reads (tests of other stores)
+                return None
+            if isinstance(self.root, Path):
+                return bounded.read_bytes(self.root / key, max_bytes=cap, what="this key", missing_ok=True,
+                                          root=self.root.parent)
+            return bounded.read_bytes(_join(self.root, key), max_bytes=cap, what="this key", missing_ok=True)
 
         async def get(self, key, prototype, byte_range=None):
-            want = self.files.get(key)
+            from hope_data.bounded import TooLarge
+
+            want = None if self.files is None else self.files.get(key)
+            cap = int(want["bytes"]) if want is not None else self._cap(key)
             try:
-                value = await self._store.get(key, prototype, None)
-            except HopeError:
-                raise
-            except Exception as e:  # a network or file-system failure: say so, do not read it as absent
+                data = await asyncio.to_thread(self._read, key, cap)
+            except TooLarge as e:
+                size = f"{e.size} bytes" if e.size is not None else f"more than {cap} bytes"
+                if want is not None:
+                    raise HopeError(f"{self.where}/{key}: {size}, {MANIFEST} says {want['bytes']}; the store is "
+                                    "damaged: run `hope-convert verify` on it") from None
+                raise HopeError(f"{self.where}/{key}: {size}, more than this key may hold; not read") from None
+            except HopeError as e:  # a special file, a link leaving the store, a failed or timed-out read
+                why = str(e).split(": ", 1)[1] if ": " in str(e) else str(e)
+                raise HopeError(f"{self.where}/{key}: {why}") from None
+            except Exception as e:  # noqa: BLE001 - a file-system failure: say so, do not read it as absent
                 why = " ".join(f"{type(e).__name__}: {e}".split())
                 raise HopeError(f"{self.where}/{key}: cannot be read ({why})") from None
-            if value is None:
+            if data is None:
                 if want is not None:
                     raise HopeError(f"{self.where}/{key}: listed in {MANIFEST} but missing (deleted, or not served: "
                                     "HTTP 404); the store is damaged: run `hope-convert verify` on it")
-                if self.every_chunk_written and not key.endswith("zarr.json"):
+                if self.files is not None and self.every_chunk_written and not key.endswith("zarr.json"):
                     raise HopeError(f"{self.where}/{key}: chunk missing and not listed in {MANIFEST}; the store is "
                                     "damaged (every chunk of a schema-2 store is written)")
                 return None
-            data = value.as_numpy_array()
-            if want is None:
-                raise HopeError(f"{self.where}/{key}: not listed in {MANIFEST}; the manifest does not vouch for it "
-                                "(changed after publishing?)")
-            if data.nbytes != int(want["bytes"]):
-                raise HopeError(f"{self.where}/{key}: {data.nbytes} bytes, {MANIFEST} says {want['bytes']}; the store "
-                                "is damaged: run `hope-convert verify` on it")
-            digest = await asyncio.to_thread(lambda: hashlib.sha256(data).hexdigest())
-            if digest != want["sha256"]:
-                raise HopeError(f"{self.where}/{key}: sha256 differs from {MANIFEST} (content changed since "
-                                "publishing); the store is damaged: run `hope-convert verify` on it")
+            if self.files is not None:
+                if want is None:
+                    raise HopeError(f"{self.where}/{key}: not listed in {MANIFEST}; the manifest does not vouch for "
+                                    "it (changed after publishing?)")
+                if len(data) != int(want["bytes"]):
+                    raise HopeError(f"{self.where}/{key}: {len(data)} bytes, {MANIFEST} says {want['bytes']}; the "
+                                    "store is damaged: run `hope-convert verify` on it")
+                digest = await asyncio.to_thread(lambda: hashlib.sha256(data).hexdigest())
+                if digest != want["sha256"]:
+                    raise HopeError(f"{self.where}/{key}: sha256 differs from {MANIFEST} (content changed since "
+                                    "publishing); the store is damaged: run `hope-convert verify` on it")
+            if key.endswith("zarr.json"):
+                prefix = key[:-len("zarr.json")]
+                for member, info in check_zarr_metadata(data, f"{self.where}/{key}").items():
+                    self.arrays[(prefix + member).rstrip("/")] = info
+            else:
+                self._check_chunk(key, data)
+            n = len(data)
             if byte_range is None:
-                return value
+                return prototype.buffer.from_bytes(data)
             from zarr.abc.store import OffsetByteRequest, RangeByteRequest, SuffixByteRequest
 
-            n = data.nbytes
             if isinstance(byte_range, RangeByteRequest):
                 lo, hi = byte_range.start, byte_range.end
             elif isinstance(byte_range, OffsetByteRequest):
@@ -324,7 +472,17 @@ def _wrappers():
                 lo, hi = max(0, n - byte_range.suffix), n
             else:
                 raise TypeError(f"unexpected byte range {byte_range!r}")
-            return prototype.buffer.from_bytes(data[lo:hi].tobytes())
+            return prototype.buffer.from_bytes(data[lo:hi])
+
+        def _check_chunk(self, key: str, data: bytes) -> None:
+            info = self.arrays.get(key.rsplit("/c/", 1)[0] if "/c/" in key else "")
+            if info is None or info[1] is None:
+                return
+            declared = _declared_size(data, info[1])
+            if declared is None or declared > info[0]:
+                said = "no decoded size" if declared is None else f"{declared} decoded bytes"
+                raise HopeError(f"{self.where}/{key}: {info[1]} chunk declares {said}, its array's chunks hold "
+                                f"{info[0]}; refused before decoding")
 
         async def get_partial_values(self, prototype, key_ranges):
             return [await self.get(key, prototype, rng) for key, rng in key_ranges]
@@ -419,6 +577,22 @@ class _Stats:
         }
 
 
+def _progress_spec() -> dict:
+    """What progress.json holds (StoreWriter._write_progress), field by field."""
+    from hope_data.bounded import Int, ListOf, MapOf, Nullable, Num
+
+    count = Int(0)
+    per_vertex = ListOf(count, NUM_VERTICES)
+    stats = {"frames": count, "tracks": count, "images": count, "distinct_images": count,
+             "distinct_image_bytes": count, "mano_valid": count, "splits": MapOf({"tracks": count, "frames": count}),
+             "sides": MapOf(count), "pressure_valid": per_vertex, "contact_valid": per_vertex, "contact": per_vertex,
+             "pressure_sum": Num(), "pressure_max": Num()}
+    track = {"track_id": str, "sequence": str, "split": str, "side": str, "camera": str, "meta": dict}
+    return {"resume_key": dict, "layout": Int(0), "units_done": MapOf(count), "num_frames": count,
+            "image_chunks": count, "image_chunk_bytes": Nullable(Int(1)), "track_meta": ListOf(track),
+            "track_lengths": ListOf(Int(1)), "stats": stats}
+
+
 def _resume_key(attrs: dict) -> dict:
     return {k: v for k, v in attrs.items() if k not in ("created", "converter")} | {
         "arguments": attrs.get("converter", {}).get("arguments")}
@@ -438,6 +612,7 @@ def check_track_content(track: Track, attrs: dict, where: str) -> int:
     if bad.size:  # the converters mask such frames; this is the net under them
         raise HopeError(f"{where}: field 'mano_valid' is true at frame {int(bad[0])} ({bad.size} frames) whose MANO "
                         "inputs are NaN or implausible (mask them: hope_data.checks.mask_mano)")
+    check_values(track.frames, where)  # the rest of the value rules the readers apply too (camera_K, time, ...)
     return n
 
 
@@ -780,17 +955,34 @@ class StoreWriter:
         self._write_progress()
 
     def _read_progress(self, path: Path) -> dict:
+        """progress.json, read bounded and checked field by field: a damaged or hand-edited one is one line
+        naming the field (run again without --resume), never a crash in the resume."""
+        from hope_data.bounded import check_json, parse_json, read_bytes
+
+        hint = "the interrupted run cannot be resumed: run again without --resume"
         try:
-            progress = json.loads(path.read_text(encoding="utf-8"))
-        except (ValueError, UnicodeDecodeError) as e:
-            raise HopeError(f"{path}: not valid JSON ({' '.join(str(e).split())}); the interrupted run cannot be "
-                            "resumed: run again without --resume") from None
+            raw = read_bytes(path, max_bytes=MAX_PROGRESS_BYTES, what=PROGRESS)
+            progress = parse_json(raw, str(path))
+        except HopeError as e:
+            raise HopeError(f"{e}; {hint}") from None
         need = ("resume_key", "layout", "units_done", "num_frames", "image_chunks", "image_chunk_bytes", "track_meta",
                 "track_lengths", "stats")
         missing = [k for k in need if not isinstance(progress, dict) or k not in progress]
         if missing:
             raise HopeError(f"{path}: field '{missing[0]}' missing (written by another toolkit version, or damaged); "
                             "run again without --resume")
+        try:
+            check_json(progress, _progress_spec(), str(path))
+            lengths, meta = progress["track_lengths"], progress["track_meta"]
+            if len(lengths) != len(meta):
+                raise HopeError(f"{path}: field 'track_lengths' has {len(lengths)} entries, 'track_meta' {len(meta)}")
+            if sum(lengths) != progress["num_frames"]:
+                raise HopeError(f"{path}: field 'num_frames' is {progress['num_frames']}, the tracks hold {sum(lengths)}")
+            ids = [m["track_id"] for m in meta]
+            if len(set(ids)) != len(ids):
+                raise HopeError(f"{path}: field 'track_meta' lists a track_id twice")
+        except HopeError as e:
+            raise HopeError(f"{e}; {hint}") from None
         return progress
 
     def _open_staging(self, progress: dict) -> None:
@@ -1113,28 +1305,36 @@ def _join(base: str, *parts: str) -> str:
     return "/".join([str(base).rstrip("/"), *parts])
 
 
-def read_manifest(path) -> dict:
-    loc = _join(path, MANIFEST) if _is_url(path) else Path(path) / MANIFEST
-    try:
-        if isinstance(loc, Path):
-            raw = loc.read_bytes()
-        else:  # one plain GET (works with static servers that ignore Range)
-            import fsspec
+def _manifest_spec():
+    from hope_data.bounded import Int, ListOf, MapOf, Num, Str
 
-            fs, inner = fsspec.core.url_to_fs(loc)
-            raw = fs.cat_file(inner)
-    except (FileNotFoundError, NotADirectoryError):
+    count = Int(0)
+    return {"schema_version": str, "source?": str, "attrs?": dict, "units_done?": ListOf(str),
+            "failed_units?": dict, "history?": list, "parts?": list,
+            "files?": MapOf({"bytes": Int(0), "sha256": Str(r"[0-9a-f]{64}")}),
+            "counts?": {"frames?": count, "tracks?": count, "frames_with_image?": count, "frames_with_mano?": count,
+                        "splits?": MapOf({"tracks": count, "frames": count}), "sides?": MapOf(count),
+                        "coverage_pressure?": ListOf(Num(0), NUM_VERTICES),
+                        "coverage_contact?": ListOf(Num(0), NUM_VERTICES)}}
+
+
+def read_manifest(path) -> dict:
+    """A store's manifest.json, read bounded (a regular file of at most MAX_MANIFEST_BYTES, or one bounded
+    GET), depth-capped and type-checked: every defect is one HopeError line naming the file and field."""
+    from hope_data.bounded import read_json
+
+    loc = _join(path, MANIFEST) if _is_url(path) else Path(path) / MANIFEST
+    found = read_json(loc, max_bytes=MAX_MANIFEST_BYTES, what=MANIFEST, missing_ok=True)
+    if found is None:
         raise HopeError(f"{path}: no manifest.json: not a complete HOPE store (an interrupted conversion? "
-                        "run it again with --resume)") from None
-    except OSError as e:
-        raise HopeError(f"{loc}: cannot be read ({e.strerror or e})") from None
-    try:
-        manifest = json.loads(raw)
-    except ValueError as e:
-        raise HopeError(f"{loc}: not valid JSON ({e})") from None
+                        "run it again with --resume)")
+    manifest = found[0]
     if not isinstance(manifest, dict) or "schema_version" not in manifest:
         raise HopeError(f"{loc}: field 'schema_version' missing")
     check_major(manifest["schema_version"], str(loc))
+    from hope_data.bounded import check_json
+
+    check_json(manifest, _manifest_spec(), str(loc))
     return manifest
 
 
@@ -1165,6 +1365,22 @@ class _ChunkCache:
             self.nbytes -= dropped.nbytes
 
 
+def _track_table(where: str, meta, starts: np.ndarray, lengths: np.ndarray, num_frames: int) -> list[TrackInfo]:
+    """The track table, checked: one entry per start and length, string ids, tracks inside the frames."""
+    from hope_data.bounded import ListOf, check_json
+
+    entry = {"track_id": str, "sequence": str, "split": str, "side": str, "camera": str, "meta?": dict}
+    check_json(meta, ListOf(entry), where, "tracks")
+    if not (len(meta) == len(starts) == len(lengths)) or starts.ndim != 1 or lengths.ndim != 1:
+        raise HopeError(f"{where}: track table has {len(starts)} starts, {len(lengths)} lengths, {len(meta)} entries")
+    if len(meta) and (starts.dtype.kind not in "iu" or lengths.dtype.kind not in "iu" or starts.min() < 0
+                      or lengths.min() < 1 or int((starts + lengths).max()) > num_frames):
+        raise HopeError(f"{where}: arrays 'start'/'length' give tracks outside the store's {num_frames} frames")
+    return [TrackInfo(i, m["track_id"], m["sequence"], m["split"], m["side"], m["camera"], int(s), int(n),
+                      m.get("meta", {}))
+            for i, (m, s, n) in enumerate(zip(meta, starts.tolist(), lengths.tolist()))]
+
+
 class Store:
     """A published HOPE store, opened read-only from a local path or an fsspec URL.
 
@@ -1184,7 +1400,15 @@ class Store:
         if _is_url(path):
             from zarr.storage import FsspecStore
 
-            zstore = FsspecStore.from_url(_join(path, FRAMES), read_only=True)
+            # keys are read by the bounded view; the fsspec store only lists (with a total timeout)
+            options = {}
+            if str(path).startswith(("http://", "https://")):
+                import aiohttp
+
+                from hope_data.bounded import http_timeout
+
+                options = {"client_kwargs": {"timeout": aiohttp.ClientTimeout(total=http_timeout())}}
+            zstore = FsspecStore.from_url(_join(path, FRAMES), read_only=True, storage_options=options)
         else:
             from zarr.storage import LocalStore
 
@@ -1192,33 +1416,46 @@ class Store:
                 raise HopeError(f"{where}: missing; the store is damaged")
             zstore = LocalStore(Path(path) / FRAMES, read_only=True)
         self.verified = verify
-        if verify:
-            prefix = FRAMES + "/"
-            files = {k[len(prefix):]: v for k, v in self.manifest.get("files", {}).items() if k.startswith(prefix)}
-            zstore = _wrappers()[1](zstore, files, where, every_chunk_written=self.layout >= 2)
-        try:
+        # Every key is read by the bounded view; with verify, only what the manifest vouches for.
+        prefix = FRAMES + "/"
+        files = {k[len(prefix):]: v for k, v in self.manifest.get("files", {}).items() if k.startswith(prefix)}
+        root = _join(path, FRAMES) if _is_url(path) else Path(path) / FRAMES
+        zstore = _wrappers()[1](zstore, files if verify else None, where, every_chunk_written=self.layout >= 2,
+                                root=root)
+        with self._open_errors(where):
             self.group = zarr.open_group(store=zstore, mode="r", zarr_format=3)
-        except FileNotFoundError:
-            raise HopeError(f"{where}: no zarr group; the store is damaged") from None
-        self.attrs = dict(self.group.attrs.get("hope", {}))
-        check_major(self.attrs.get("schema_version", "?"), where)
-        self.store_fields = STORE_FIELDS if self.layout >= 2 else {"track": STORE_FIELDS["track"],
-                                                                   **_legacy_store_fields(self.layout)}
-        for name in (*FRAME_FIELDS, *self.store_fields):
-            if name not in self.group:
-                raise HopeError(f"{path}: array '{name}' missing from {FRAMES}")
-        t = self.group["tracks"]
-        starts, lengths = t["start"][:], t["length"][:]
-        meta = t.attrs["tracks"]
-        if not (len(meta) == len(starts) == len(lengths)):
-            raise HopeError(f"{path}: track table has {len(starts)} starts, {len(lengths)} lengths, {len(meta)} entries")
-        self.tracks = [TrackInfo(i, m["track_id"], m["sequence"], m["split"], m["side"], m["camera"],
-                                 int(s), int(n), m.get("meta", {}))
-                       for i, (m, s, n) in enumerate(zip(meta, starts, lengths))]
-        self.num_frames = int(self.group["track"].shape[0])
+            attrs = self.group.attrs.get("hope", {})
+            if not isinstance(attrs, dict):
+                raise HopeError(f"{where}: attribute 'hope' is not an object")
+            self.attrs = dict(attrs)
+            check_major(self.attrs.get("schema_version", "?"), where)
+            self.store_fields = STORE_FIELDS if self.layout >= 2 else {"track": STORE_FIELDS["track"],
+                                                                       **_legacy_store_fields(self.layout)}
+            for name in (*FRAME_FIELDS, *self.store_fields):
+                if name not in self.group:
+                    raise HopeError(f"{path}: array '{name}' missing from {FRAMES}")
+            self.num_frames = int(self.group["track"].shape[0])
+            t = self.group["tracks"]
+            starts, lengths = np.asarray(t["start"][:]), np.asarray(t["length"][:])
+            meta = t.attrs.get("tracks")
+        self.tracks = _track_table(f"{where}/tracks", meta, starts, lengths, self.num_frames)
         self._arrays: dict = {}
         self._cache = _ChunkCache(cache_bytes)
         self.read_stats = {"decoded_bytes": 0, "returned_bytes": 0}
+
+    @staticmethod
+    @contextlib.contextmanager
+    def _open_errors(where: str):
+        """zarr's own failures while opening (a group or array that is not one) as one line."""
+        try:
+            yield
+        except HopeError:
+            raise
+        except FileNotFoundError:
+            raise HopeError(f"{where}: no zarr group; the store is damaged") from None
+        except Exception as e:  # noqa: BLE001 - metadata zarr refuses: name it, never a traceback
+            why = " ".join(f"{type(e).__name__}: {e}".split())[:300]
+            raise HopeError(f"{where}: zarr metadata cannot be read ({why}); the store is damaged") from None
 
     def __repr__(self) -> str:
         return f"Store({self.path}, source={self.attrs.get('source')}, tracks={len(self.tracks)}, frames={self.num_frames})"
@@ -1340,6 +1577,9 @@ class Store:
             raise HopeError(f"{self.path}: clip {start}+{length} outside track {info.track_id} of {info.length} frames")
         a = info.start + start
         out = {name: self._frames(name, a, a + length) for name in (fields or FRAME_FIELDS)}
+        # The values leave the store only by the writer's rules (hope_data.checks.VALUE_RULES): the manifest
+        # proves the bytes are what was published, not that a store from elsewhere is sane.
+        check_values(out, f"{self.path}: track {info.track_id}", start)
         if images:
             out["images"] = self.images(a, a + length)
         return out

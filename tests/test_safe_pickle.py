@@ -491,3 +491,102 @@ def test_object_dtype_cannot_be_smuggled():
     smuggled = holder[:mark] + b"(" + holder[mark:tuple3] + b"\x88t" + holder[tuple3 + 1:]
     with pytest.raises(HopeError, match=r"x\.pkl: not a readable pickle \(TypeError"):
         restricted_load(io.BytesIO(smuggled), None, label="x.pkl")
+
+
+# -- accounting complete: every allocation a pickle can cause counts (issue 35) -----------------------
+def _shared_nested_list(width: int = 10, depth: int = 9) -> list:
+    row = [1.0] * width
+    for _ in range(depth - 1):
+        row = [row] * width  # one row, used `width` times: pickle stores it once
+    return row
+
+
+@pytest.mark.attack("a 302-byte pickle of a nested list whose rows are shared (10**9 values once np.asarray makes "
+                    "an array of it: 8 GB), loaded plainly and as an np.save'd dict",
+                    "HopeError 'nested lists of 1000000000 values' at load, before any caller converts it; memory "
+                    "stays flat")
+def test_shared_nested_lists_are_charged(tmp_path):
+    data = pickle.dumps({"hand_pose": _shared_nested_list()}, protocol=2)
+    assert len(data) < 310
+    out, peak = _peak_mib(lambda: restricted_load(io.BytesIO(data), NUMPY_ARRAY_ONLY, label="p.pkl"))
+    assert isinstance(out, HopeError) and "p.pkl: pickle asks for nested lists of 1000000000 values" in str(out), out
+    assert peak < 20, peak
+    path = tmp_path / "d.npy"
+    np.save(path, {"pose": _shared_nested_list()}, allow_pickle=True)
+    with pytest.raises(HopeError, match=r"d\.npy: pickle asks for nested lists of 1000000000 values"):
+        load_saved_dict(path)
+    ok = pickle.dumps({"rows": [[1.0, 2.0]] * 3, "names": ["a", "b"]}, protocol=2)  # small sharing is data
+    assert restricted_load(io.BytesIO(ok), NUMPY_ARRAY_ONLY)["rows"] == [[1.0, 2.0]] * 3
+    cyclic = []
+    cyclic.append(cyclic)
+    with pytest.raises(HopeError, match="a list that contains itself"):
+        restricted_load(io.BytesIO(pickle.dumps({"x": cyclic}, protocol=2)), NUMPY_ARRAY_ONLY)
+
+
+@pytest.mark.attack("a 1 MB protocol-2 pickle calling _codecs.encode 1000 times on one memoised 1 MB text (1 GB "
+                    "of bytes)", "HopeError once the encoded bytes pass the file's allocation limit; peak memory "
+                    "near the limit, not 1 GB")
+def test_codecs_encode_is_charged():
+    text = "a" * (1 << 20)
+    calls = _global("_codecs", "encode") + b"q\x00" + _text(text) + b"q\x01" + b"]q\x02("
+    calls += (b"h\x00h\x01" + _text("latin1") + b"\x86R") * 1000
+    data = b"\x80\x02" + calls + b"e."
+    out, peak = _peak_mib(lambda: restricted_load(io.BytesIO(data), NUMPY_ARRAY_ONLY, label="c.pkl"))
+    assert isinstance(out, HopeError) and "c.pkl: pickle asks for bytes of 1048576 characters from _codecs.encode" \
+        in str(out) and "more than this file may allocate (256 MiB in all)" in str(out), out
+    assert peak < 300, peak
+    few = b"\x80\x02" + _global("_codecs", "encode") + _text("ab") + _text("latin1") + b"\x86R."
+    assert restricted_load(io.BytesIO(few), NUMPY_ARRAY_ONLY) == b"ab"
+
+
+@pytest.mark.attack("400 chumpy Selects sharing one 8 MB index array (3.2 GB of selected values from an 8 MB file)",
+                    "HopeError naming the Select once the selections pass the file's allocation limit; peak memory "
+                    "near the limit")
+def test_chumpy_selects_sharing_an_index_array_are_charged():
+    with _FakeChumpy() as (Ch, Select):
+        inner = Ch()
+        inner.__dict__.update(x=np.arange(10.0))
+        idxs = np.zeros(1 << 20, np.int64)
+        sels = []
+        for _ in range(400):
+            sel = Select()
+            sel.__dict__.update(a=inner, idxs=idxs, preferred_shape=None)
+            sels.append(sel)
+        data = pickle.dumps({"shapedirs": sels}, protocol=2)
+        one = pickle.dumps({"shapedirs": sels[:2]}, protocol=2)
+    assert len(data) < 10 << 20
+    out, peak = _peak_mib(lambda: restricted_load(io.BytesIO(data), MANO_ALLOWED, label="m.pkl"))
+    assert isinstance(out, HopeError) and "m.pkl: pickle asks for chumpy.reordering.Select selecting 1048576 values" \
+        in str(out), out
+    assert peak < 800, peak  # the limit is 64 x 8 MB = 512 MiB
+    back = restricted_load(io.BytesIO(one), MANO_ALLOWED)["shapedirs"]
+    assert [b.value().shape for b in back] == [(1 << 20,)] * 2
+
+
+@pytest.mark.attack("a FIFO and /dev/zero given to every pickle/npz loader (plain, array, saved dict, npz, joblib)",
+                    "each refused unopened in one line naming the file ('is a FIFO' / 'is a character device'); "
+                    "no hang, no memory growth")
+@pytest.mark.parametrize("loader", [lambda p: restricted_load(p, None), load_numpy_array, load_saved_dict,
+                                    load_plain_npz, restricted_joblib_load])
+def test_special_files_are_refused_by_every_loader(tmp_path, loader):
+    import threading
+
+    fifo = tmp_path / "force.pkl"
+    os.mkfifo(fifo)
+    zero = tmp_path / "zero.pkl"
+    zero.symlink_to("/dev/zero")
+    for path, why in ((fifo, "is a FIFO"), (zero, "is a character device")):
+        out = {}
+        t = threading.Thread(target=lambda: out.setdefault("e", _catch(lambda: loader(path))), daemon=True)
+        t.start()
+        t.join(20)
+        assert not t.is_alive(), f"{path} hung"
+        assert isinstance(out["e"], HopeError) and why in str(out["e"]) and path.name in str(out["e"]), out["e"]
+        assert "\n" not in str(out["e"])
+
+
+def _catch(fn):
+    try:
+        return fn()
+    except Exception as e:  # noqa: BLE001 - handed back to the test
+        return e
