@@ -8,6 +8,9 @@
 # OpenTouch through one learned kPa-per-unit scale (reported after training, kept in the checkpoint).
 # Weights: proportional to each source's frames (OpenTouch 189k, PVDB 130k, DexYCB 30k, ARCTIC 187k),
 # so an epoch sees every frame about once, as training on the union does.
+# The same stores as a mixture file (hope-train refuses data.mixture=... where it would change a setting below):
+#   hope-convert mix mixture.json --store stores/opentouch --store stores/pvdb --store stores/dexycb --store stores/arctic \
+#       --weight 189 --weight 130 --weight 30 --weight 187 --hand-input hawor --unit-scale learned
 model:
   dim: 64
   layers: 2
@@ -49,3 +52,5 @@ train:
   save_every: 1000
   val_every: 2000
   val_metric: vertex_f1
+  # optional (docs/training.md): train.tb_figures_every=5 (a validation frame on the hand every 5 validations),
+  # train.wandb=true (Weights & Biases; pip install wandb; train.wandb_mode=offline needs no network)

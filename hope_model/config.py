@@ -129,7 +129,17 @@ class TrainConfig:
     val_every: int | None = None  # steps between validations on data.val_stores (default: once per epoch)
     val_metric: str = "vertex_f1"  # picks checkpoint_best.pt (mean over val stores; mae_*/rmse_* are minimised)
     val_batch_size: int = 8
-    tensorboard: bool = True  # event files in train.out beside metrics.csv
+    tensorboard: bool = True  # event files in train.out beside metrics.csv (with the run's hparams at the end)
+    # every N validations, a picture of one validation clip's frame (labels and prediction on the hand
+    # mesh, hope_data.render.label_figure) in TensorBoard and train.out/figures/; null: none. Needs MANO.
+    tb_figures_every: int | None = None
+    # Weights & Biases (optional, never required: pip install wandb): the same scalars, the config and
+    # the final validation. wandb_mode: "online", "offline" (no network; `wandb sync` later) or
+    # "disabled"; null: the WANDB_MODE environment variable, else online.
+    wandb: bool = False
+    wandb_project: str = "hope"
+    wandb_name: str | None = None  # default: train.out's folder name
+    wandb_mode: str | None = None
 
 
 @dataclass

@@ -23,7 +23,7 @@ from hope_data.errors import HopeError
 from hope_model.data import HandPoser, StoreClips, length_grouped_batches, prepare_batch
 from hope_model.model import source_token_ids
 from hope_model.metrics import ContactPressureMetrics, PadMapIoU
-from hope_model.train import load_checkpoint, model_from_checkpoint
+from hope_model.train import load_checkpoint, model_from_checkpoint, resolve_device
 
 ROBUSTNESS_LEVELS = {
     "translation_mm": (10, 20, 50, 100),
@@ -209,9 +209,15 @@ PROTOCOL = (
     "Every frame of the chosen split is scored exactly once (non-overlapping T-frame windows; a track's tail "
     "window is shifted back and only its new frames count).",
     "vertex_precision/recall/f1: pooled over every contact-labelled (frame, vertex); contact = probability >= 0.5.",
+    "n/a (null in metrics.json) means nothing to measure, never a score: precision where nothing is predicted in "
+    "contact, recall and F1 where nothing is labelled in contact (F1 is 0 where labelled contact is all missed), "
+    "mae/rmse over an empty set of pressure labels (contact-only sources, or no contact vertex for mae_contact).",
     "frame_precision/recall/f1: one decision per contact-labelled frame: is any vertex in contact.",
     "haco_precision/recall/f1 (C-Pre/C-Rec/C-F1): HACO's per-sample values (None -> 0) averaged over every "
-    "scored frame, frames without a hand or without a labelled vertex included (they score 0).",
+    "scored frame, frames without a hand or without a labelled vertex included (they score 0); n/a when no "
+    "scored frame has labelled contact.",
+    "MANO input: where the hand parameters fed to the model came from (the store's mano_origin, e.g. "
+    "ground_truth, hawor, keypoint_fit; or the attached estimate set's format), not whether they are ground truth.",
     "mae/rmse: pooled over the pressure-labelled vertices (Omega^p) in the store's unit, all / contact / "
     "non-contact by the contact label; n/a for contact-only sources.",
     "pad_contact_iou / pad_volumetric_iou (PVDB): PressureVision's pooled pixel IoUs of the predicted pressure "
@@ -219,6 +225,28 @@ PROTOCOL = (
     "A labelled frame whose hand input is missing (no estimate) counts as predicting no contact and zero "
     "pressure (frames_without_input counts them); labels are always the store's ground truth.",
 )
+
+
+def mano_origin_of(store, hand_input: str = "gt") -> str:
+    """Where a store's MANO input came from: for hand_input "gt" the store's `mano_origin` attribute
+    ("ground_truth", "hawor", "keypoint_fit", ...: PVDB's own MANO is an estimate, never ground truth);
+    for an attached estimate set, the format it was attached from (e.g. "hawor", "hope")."""
+    if hand_input == "gt":
+        return str(store.attrs.get("mano_origin") or "unknown")
+    manifests = store.manifest.get("parts", [store.manifest])
+    formats = {str(((m.get("estimates") or {}).get(hand_input) or {}).get("format") or hand_input) for m in manifests}
+    return "+".join(sorted(formats))
+
+
+def mano_input_label(entry: dict) -> str:
+    """What a report prints for a store's MANO input: its origin, and the estimate set's name where that
+    differs (e.g. "hawor", "ground_truth", "hope (estimates/mine)"). Old results without an origin: the
+    hand input as recorded."""
+    hand_input = entry.get("hand_input") or "gt"
+    origin = entry.get("mano_origin")
+    if not origin:
+        return hand_input
+    return origin if hand_input in ("gt", origin) else f"{origin} (estimates/{hand_input})"
 
 
 def checkpoint_hand_inputs(ckpt: dict) -> dict[str, str]:
@@ -241,7 +269,7 @@ def evaluate_checkpoint(
     *,
     split: str | None = "test",
     mano_dir=None,
-    device: str = "cpu",
+    device: str = "auto",
     batch_size: int | None = None,
     robustness: bool = False,
     baselines: bool = True,
@@ -253,7 +281,12 @@ def evaluate_checkpoint(
     """Metrics per store: model, baselines (zero, per-vertex prior) and, optionally, the robustness sweep.
 
     `hand_input`: "gt" or an estimate-set name for every store; None takes, per store, the input the
-    checkpoint was trained with for that source (ground truth where it had none)."""
+    checkpoint was trained with for that source (ground truth where it had none).
+    `device`: "auto" (CUDA when available, as training), "cpu", "cuda" or "cuda:N"."""
+    try:
+        device = resolve_device(str(device))
+    except HopeError:
+        raise HopeError(f"--device: {device!r} asked for but CUDA is not available (use auto or cpu)") from None
     ckpt = load_checkpoint(checkpoint)
     model, cfg = model_from_checkpoint(ckpt, device=device)
     batch_size = batch_size or cfg.train.val_batch_size  # the batches validation used: identical numbers
@@ -268,7 +301,8 @@ def evaluate_checkpoint(
     results = {"checkpoint": str(checkpoint), "checkpoint_step": int(ckpt["step"]), "split": split,
                "model": {k: cfg.model.__dict__[k] for k in ("use_rgb", "use_pose", "use_temporal")},
                "trained_on": [{"name": s.get("name"), "path": s.get("path"), "weight": s.get("weight"),
-                               "hand_input": trained_inputs.get(str(s.get("name")), "gt")}
+                               "hand_input": s.get("hand_input") or trained_inputs.get(str(s.get("name")), "gt"),
+                               "mano_origin": s.get("mano_origin")}
                               for s in ckpt.get("sources", [])],
                "mano_standin": bool(ckpt.get("mano_standin", False)),
                "backbone": {"id": cfg.data.backbone_id if cfg.model.use_rgb else None,
@@ -323,7 +357,8 @@ def evaluate_checkpoint(
                 metrics.update({k: None for k in PRESSURE_METRICS})
         entry = {"store": str(store_path), "source": info.name,
                  "pressure_unit": info.pressure_unit if info.has_pressure else None,
-                 "has_pressure": info.has_pressure, "hand_input": chosen, "clips": len(dataset), "results": scores,
+                 "has_pressure": info.has_pressure, "hand_input": chosen,
+                 "mano_origin": mano_origin_of(dataset.store, chosen), "clips": len(dataset), "results": scores,
                  "mano_standin": bool(info.mano_standin), "notes": notes}
         if robustness:
             entry["robustness"] = {}
@@ -361,8 +396,8 @@ def paper_tables(results: dict, compare: list[dict] | None = None) -> str:
     L += _standin_lines(results)
     L += ["Protocol of every number:", ""] + [f"- {line}" for line in results.get("protocol", PROTOCOL)] + [""]
     L += ["## Table 1 — contact estimation", ""]
-    L += _table(["source", "hand input", "method", "frame P", "frame R", "frame F1", "vertex P", "vertex R", "vertex F1"],
-                [[e["source"], e.get("hand_input", "gt"), name] + [m.get(f"{lvl}_{k}") for lvl in ("frame", "vertex")
+    L += _table(["source", "MANO input", "method", "frame P", "frame R", "frame F1", "vertex P", "vertex R", "vertex F1"],
+                [[e["source"], mano_input_label(e), name] + [m.get(f"{lvl}_{k}") for lvl in ("frame", "vertex")
                                                                    for k in ("precision", "recall", "f1")]
                  for e in stores for name, m in e["results"].items()]) + [""]
     L += ["## Table 2 — pressure estimation", ""]
@@ -371,13 +406,13 @@ def paper_tables(results: dict, compare: list[dict] | None = None) -> str:
         if not e.get("has_pressure", True):
             continue
         for name, m in e["results"].items():
-            rows.append([e["source"], _unit(e), e.get("hand_input", "gt"), name, m.get("mae_all"), m.get("rmse_all"),
+            rows.append([e["source"], _unit(e), mano_input_label(e), name, m.get("mae_all"), m.get("rmse_all"),
                          m.get("mae_contact"), m.get("mae_non_contact"), m.get("pad_contact_iou"), m.get("pad_volumetric_iou")])
-    L += (_table(["source", "unit", "hand input", "method", "MAE", "RMSE", "MAE contact", "MAE non-contact",
+    L += (_table(["source", "unit", "MANO input", "method", "MAE", "RMSE", "MAE contact", "MAE non-contact",
                   "pad contact IoU", "pad volumetric IoU"], rows) if rows else ["No pressure-labelled store was scored."]) + [""]
     L += ["## HACO metrics (MOW protocol: per-sample C-Pre / C-Rec / C-F1)", ""]
-    L += _table(["source", "hand input", "method", "C-Pre", "C-Rec", "C-F1", "samples", "without input"],
-                [[e["source"], e.get("hand_input", "gt"), name, m.get("haco_precision"), m.get("haco_recall"),
+    L += _table(["source", "MANO input", "method", "C-Pre", "C-Rec", "C-F1", "samples", "without input"],
+                [[e["source"], mano_input_label(e), name, m.get("haco_precision"), m.get("haco_recall"),
                   m.get("haco_f1"), m.get("contact_samples"), m.get("frames_without_input")]
                  for e in stores for name, m in e["results"].items()]) + [""]
     runs = [results] + list(compare or [])
@@ -389,7 +424,7 @@ def paper_tables(results: dict, compare: list[dict] | None = None) -> str:
     for r in runs:
         per = {e["source"]: e["results"].get("vertexformer", {}) for e in r["stores"]}
         model = r.get("model", {})
-        trained = ", ".join(f"{t['name']}({t.get('hand_input', 'gt')})" for t in r.get("trained_on", [])) or "?"
+        trained = ", ".join(f"{t['name']}({mano_input_label(t)})" for t in r.get("trained_on", [])) or "?"
         rows.append([f"`{r['checkpoint']}`", trained, model.get("use_pose"), model.get("use_rgb"), model.get("use_temporal")]
                     + [per.get(s, {}).get("vertex_f1") for s in sources] + [per.get(s, {}).get("mae_all") for s in sources])
     L += _table(header, rows) + [""]
@@ -421,6 +456,14 @@ def _standin_lines(results: dict) -> list[str]:
     return out + [""] if out else []
 
 
+def _mano_input_detail(entry: dict) -> str:
+    hand_input = entry.get("hand_input") or "gt"
+    if not entry.get("mano_origin"):
+        return hand_input
+    where = "the store's own mano_*" if hand_input == "gt" else f"estimates/{hand_input}"
+    return f"{entry['mano_origin']} ({where})"
+
+
 def markdown_report(results: dict) -> str:
     lines = [f"# HOPE evaluation of `{results['checkpoint']}` (step {results['checkpoint_step']})", ""]
     lines += _standin_lines(results)
@@ -428,8 +471,8 @@ def markdown_report(results: dict) -> str:
         lines += ["Protocol:", ""] + [f"- {line}" for line in results["protocol"]] + [""]
     for entry in results["stores"]:
         cols = [c for c in TABLE_COLUMNS if any(c in r for r in entry["results"].values())]
-        lines += [f"## {entry['source']} — `{entry['store']}` (pressure unit: {_unit(entry)}, hand input: "
-                  f"{entry.get('hand_input', 'gt')}, clips: {entry['clips']})", ""]
+        lines += [f"## {entry['source']} — `{entry['store']}` (pressure unit: {_unit(entry)}, MANO input: "
+                  f"{_mano_input_detail(entry)}, clips: {entry['clips']})", ""]
         lines += ["| predictor | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
         for name, metrics in entry["results"].items():
             lines.append(f"| {name} | " + " | ".join(_fmt(metrics.get(c)) for c in cols) + " |")
@@ -477,7 +520,8 @@ def cli(
     out: Annotated[Path, typer.Option(help="Directory for metrics.json and metrics.md.")] = Path("eval_out"),
     split: Annotated[str, typer.Option(help="Track split to score ('all' for every track).")] = "test",
     mano_dir: Annotated[Optional[Path], typer.Option(help="MANO directory (else the config's, else HOPE_MANO_DIR).")] = None,
-    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    device: Annotated[str, typer.Option(help="auto (CUDA when available, as hope-train's train.device), cpu, cuda "
+                                        "or cuda:N.")] = "auto",
     batch_size: Annotated[Optional[int], typer.Option(help="Clips per batch (default: the checkpoint's "
                                                       "train.val_batch_size).")] = None,
     robustness: Annotated[bool, typer.Option(help="Also run the Table 5a noise sweep (15 extra passes).")] = False,

@@ -1,7 +1,11 @@
 """The paper's metrics as streaming accumulators over (frame, vertex) arrays.
 
-Convention for every ratio: an undefined value (zero denominator) is reported as 0.0, the rule
-HACO uses for its per-sample means; the accompanying counts show when a set was empty.
+Convention: a number with nothing to measure is None ("n/a" in tables, null in JSON, empty in CSV),
+never a plausible 0.0. Precision is None when nothing was predicted in contact, recall and F1 when
+nothing is labelled in contact (with labelled contact, F1 is 0 when none of it is found);
+mae/rmse are None over an empty set of pressure labels. HACO's per-sample means keep HACO's own
+rule (an undefined per-sample value counts 0) and are None only when no scored sample has any
+labelled contact. The accompanying counts show how large each set was.
 
 Which frames count (the protocol each number follows, also printed by hope-eval):
 - vertex_*: pooled counts over every contact-labelled (frame, vertex) of the scored frames.
@@ -18,13 +22,22 @@ from __future__ import annotations
 import numpy as np
 
 
-def _ratio(num: float, den: float) -> float:
-    return float(num) / float(den) if den > 0 else 0.0
+def _ratio(num: float, den: float) -> float | None:
+    """num / den, or None where the denominator is empty (nothing to measure)."""
+    return float(num) / float(den) if den > 0 else None
 
 
-def precision_recall_f1(tp: float, fp: float, fn: float) -> dict[str, float]:
+def precision_recall_f1(tp: float, fp: float, fn: float) -> dict[str, float | None]:
+    """Pooled scores; None where undefined: precision without a predicted positive, recall and F1
+    without a labelled positive. With labelled positives and none found, F1 is 0 (a miss, not n/a)."""
     p, r = _ratio(tp, tp + fp), _ratio(tp, tp + fn)
-    return {"precision": p, "recall": r, "f1": _ratio(2 * p * r, p + r)}
+    if r is None:
+        f1 = None
+    elif p is None or p + r == 0:
+        f1 = 0.0
+    else:
+        f1 = 2 * p * r / (p + r)
+    return {"precision": p, "recall": r, "f1": f1}
 
 
 def haco_sample_prf(gt: np.ndarray, pred: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -55,6 +68,7 @@ class ContactPressureMetrics:
         self.vertex_counts = np.zeros(3)
         self.haco_sum = np.zeros(3)
         self.haco_samples = 0
+        self.haco_positives = 0  # labelled contact vertices over the HACO samples
         self.frames_labelled = 0
         # pressure: [all, contact, non_contact] x (count, abs sum, sq sum)
         self.pressure = np.zeros((3, 3))
@@ -81,25 +95,29 @@ class ContactPressureMetrics:
         # HACO: every sample counts; one without a hand or without labelled vertices scores 0
         self.haco_sum += haco_sample_prf(gt[samples], pred[samples], cvalid[samples]).sum(0)
         self.haco_samples += int(samples.sum())
+        self.haco_positives += int(gt[samples].sum())
 
         err = pressure_pred - pressure
         for row, mask in enumerate((pvalid, pvalid & contact, pvalid & ~contact)):
             e = err[mask]
             self.pressure[row] += [e.size, np.abs(e).sum(), (e * e).sum()]
 
-    def compute(self) -> dict[str, float]:
-        out: dict[str, float] = {}
+    def compute(self) -> dict[str, float | None]:
+        out: dict[str, float | None] = {}
         for name, counts in (("frame", self.frame_counts), ("vertex", self.vertex_counts)):
             for key, value in precision_recall_f1(*counts).items():
                 out[f"{name}_{key}"] = value
-        haco = self.haco_sum / self.haco_samples if self.haco_samples else np.zeros(3)
-        out.update(haco_precision=float(haco[0]), haco_recall=float(haco[1]), haco_f1=float(haco[2]))
+        if self.haco_samples and self.haco_positives:
+            haco = self.haco_sum / self.haco_samples
+            out.update(haco_precision=float(haco[0]), haco_recall=float(haco[1]), haco_f1=float(haco[2]))
+        else:  # no labelled contact in any sample: HACO's mean would be 0 whatever was predicted
+            out.update(haco_precision=None, haco_recall=None, haco_f1=None)
         out["contact_samples"] = self.haco_samples
         out["contact_frames_labelled"] = self.frames_labelled
         for row, name in enumerate(("all", "contact", "non_contact")):
             n, abs_sum, sq_sum = self.pressure[row]
             out[f"mae_{name}"] = _ratio(abs_sum, n)
-            out[f"rmse_{name}"] = float(np.sqrt(_ratio(sq_sum, n)))
+            out[f"rmse_{name}"] = float(np.sqrt(sq_sum / n)) if n > 0 else None
             out[f"pressure_vertices_{name}"] = int(n)
         return out
 

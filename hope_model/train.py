@@ -79,13 +79,57 @@ def _mano_dir_or_none(cfg: Config):
     return cfg.data.mano_dir or os.environ.get("HOPE_MANO_DIR")
 
 
-def store_sources(cfg: Config) -> list[StoreSource]:
-    """The training stores: data.stores, or the stores of data.mixture, which replace them."""
-    if cfg.data.mixture:
-        from hope_data.mixture import load_mixture
+MIXTURE_SETTINGS = ("split", "format", "hand_input", "unit_scale")
 
-        return [StoreSource(path=s["path"], weight=float(s["weight"]), split="train")
-                for s in load_mixture(cfg.data.mixture)["stores"]]
+
+def _store_key(path: str) -> str:
+    return str(path) if "://" in str(path) else str(Path(path).resolve())
+
+
+def mixture_sources(cfg: Config) -> list[StoreSource]:
+    """The stores of data.mixture with every per-store setting the mixture records (weight, split,
+    format, hand_input, unit_scale). When data.stores is not empty too, it must name the same stores
+    with the same settings (the weights come from the mixture): a mixture never changes a setting the
+    config gives without a word."""
+    from hope_data.mixture import load_mixture
+
+    where = f"data.mixture ({cfg.data.mixture})"
+    entries = [StoreSource(path=s["path"], weight=float(s["weight"]), **{k: s[k] for k in MIXTURE_SETTINGS})
+               for s in load_mixture(cfg.data.mixture)["stores"]]
+    if not cfg.data.stores:
+        return entries
+    escape = 'or pass "data.stores=[]" to train on the mixture as it is written'
+    by_key: dict[str, list[StoreSource]] = {}
+    for e in entries:
+        by_key.setdefault(_store_key(e.path), []).append(e)
+    matched: set[int] = set()
+    for i, given in enumerate(cfg.data.stores):
+        candidates = by_key.get(_store_key(given.path), [])
+        if not candidates:
+            listing = ", ".join(e.path for e in entries)
+            raise HopeError(f"data.stores[{i}]: {given.path} is not in {where}, which mixes {listing}; add it to the "
+                            f"mixture (hope-convert mix ... --store {given.path}) {escape}")
+        entry = next((e for e in candidates if e.split == given.split), candidates[0])
+        matched.add(id(entry))
+        for key in MIXTURE_SETTINGS:
+            mine, theirs = getattr(given, key), getattr(entry, key)
+            if mine != theirs:
+                option = {"split": "--split", "format": "--format", "hand_input": "--hand-input",
+                          "unit_scale": "--unit-scale"}[key]
+                shown = "none" if mine is None else mine
+                raise HopeError(f"data.stores[{i}]: {given.path} has {key} {mine!r} but {where} records {theirs!r}; "
+                                f"re-run hope-convert mix with {option} {shown} for it {escape}")
+    extra = [e.path for e in entries if id(e) not in matched]
+    if extra:
+        raise HopeError(f"{where}: mixes {', '.join(extra)}, which data.stores does not list; list it in data.stores "
+                        f"{escape}")
+    return entries
+
+
+def store_sources(cfg: Config) -> list[StoreSource]:
+    """The training stores: data.stores, or the stores of data.mixture with the settings it records."""
+    if cfg.data.mixture:
+        return mixture_sources(cfg)
     return list(cfg.data.stores)
 
 
@@ -320,6 +364,18 @@ def initial_scales(plan: UnitPlan, stats: list[dict]) -> tuple[float, dict[int, 
     return force_scale, learned
 
 
+def source_records(sources) -> list[dict]:
+    """checkpoint['sources']: each source's SourceInfo and `mano_origin`, where its MANO input came from
+    (the store's mano_origin attribute for hand_input gt, the estimate set's format otherwise)."""
+    from hope_model.evaluate import mano_origin_of
+
+    records = describe_sources([s.info for s in sources])
+    for record, source in zip(records, sources):
+        store = getattr(source, "store", None)
+        record["mano_origin"] = mano_origin_of(store, record.get("hand_input") or "gt") if store is not None else None
+    return records
+
+
 def check_mano_standin(infos) -> bool:
     """True when the sources were made with the stand-in hand; a mix with real MANO is refused."""
     flags = {(i.path or i.name): bool(getattr(i, "mano_standin", False)) for i in infos}
@@ -436,15 +492,63 @@ def higher_is_better(metric: str) -> bool:
     return not metric.startswith(("mae", "rmse"))
 
 
+WANDB_MODES = ("online", "offline", "disabled")
+
+
+def check_loggers(cfg: Config) -> None:
+    """Refuse a logger that cannot start, before anything is written: a missing tensorboard or wandb
+    package (each optional), an unknown wandb mode."""
+    if cfg.train.tensorboard:
+        try:
+            import tensorboard  # noqa: F401
+        except ImportError:
+            raise HopeError("train.tensorboard: the tensorboard package is not installed "
+                            "(pip install tensorboard, or set train.tensorboard=false)") from None
+    if cfg.train.tb_figures_every is not None and cfg.train.tb_figures_every < 1:
+        raise HopeError(f"train.tb_figures_every: {cfg.train.tb_figures_every}, expected a positive number of "
+                        "validations or null")
+    if not cfg.train.wandb:
+        return
+    if cfg.train.wandb_mode is not None and cfg.train.wandb_mode not in WANDB_MODES:
+        raise HopeError(f"train.wandb_mode: {cfg.train.wandb_mode!r}, expected one of {', '.join(WANDB_MODES)} or null")
+    try:
+        import wandb  # noqa: F401
+    except ImportError:
+        raise HopeError("train.wandb: the wandb package is not installed (pip install wandb, or set "
+                        "train.wandb=false)") from None
+
+
+def flat_config(d: dict, prefix: str = "") -> dict:
+    """{"model.dim": 64, "data.stores": "[...]", ...}: the config as TensorBoard hparams take it (numbers,
+    booleans and strings; lists as JSON; null as "null")."""
+    out = {}
+    for key, value in d.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flat_config(value, name + "."))
+        elif isinstance(value, (bool, int, float, str)):
+            out[name] = value
+        else:
+            out[name] = json.dumps(value, default=str)
+    return out
+
+
+def _csv_value(v):
+    return "n/a" if v is None else v
+
+
 class RunLog:
-    """metrics.csv (training), val_metrics.csv (validation) and TensorBoard events, on rank 0."""
+    """metrics.csv (training), val_metrics.csv (validation), TensorBoard events and, optionally, a Weights &
+    Biases run, on rank 0. A metric with nothing to measure (None) is "n/a" in the CSV files and is not
+    logged to TensorBoard or W&B."""
 
     TRAIN_FIELDS = ["step", "epoch", "loss", "loss_contact", "loss_pressure", "lr", "clips_per_s",
                     "force_contact", "pressure_contact", "label_contact"]
     VAL_FIELDS = ["step", "store", "vertex_f1", "vertex_precision", "vertex_recall", "frame_f1", "haco_f1",
                   "mae_all", "mae_contact", "mae_non_contact", "rmse_all", "contact_samples", "pressure_vertices_all"]
 
-    def __init__(self, out: Path, *, append: bool, tensorboard: bool):
+    def __init__(self, out: Path, *, append: bool, tensorboard: bool, cfg: Config | None = None):
+        self.out = out
         self.files, self.writers = [], {}
         for name, fields in (("metrics.csv", self.TRAIN_FIELDS), ("val_metrics.csv", self.VAL_FIELDS)):
             path = out / name
@@ -463,39 +567,99 @@ class RunLog:
                 raise HopeError("train.tensorboard: the tensorboard package is not installed "
                                 "(pip install tensorboard, or set train.tensorboard=false)") from None
             self.tb = SummaryWriter(log_dir=str(out))
+        self.wandb = None
+        if cfg is not None and cfg.train.wandb:
+            self.wandb = self._start_wandb(cfg, append)
+
+    def _start_wandb(self, cfg: Config, append: bool):
+        try:
+            import wandb
+        except ImportError:
+            raise HopeError("train.wandb: the wandb package is not installed (pip install wandb, or set "
+                            "train.wandb=false)") from None
+        id_file = self.out / "wandb_run_id.txt"
+        run_id = id_file.read_text().strip() if append and id_file.is_file() else None
+        mode = cfg.train.wandb_mode or os.environ.get("WANDB_MODE") or "online"
+        run = wandb.init(project=cfg.train.wandb_project, name=cfg.train.wandb_name or self.out.resolve().name,
+                         dir=str(self.out), mode=mode, config=cfg.to_dict(), id=run_id,
+                         resume="allow" if run_id else None)
+        if getattr(run, "id", None):
+            id_file.write_text(str(run.id))
+        return run
 
     def _row(self, name: str, row: dict) -> None:
         writer, f = self.writers[name]
-        writer.writerow(row)
+        writer.writerow({k: _csv_value(v) for k, v in row.items()})
         f.flush()
 
     def train(self, row: dict) -> None:
         self._row("metrics.csv", row)
+        values = {f"train/{key}": row[key] for key in self.TRAIN_FIELDS[2:] if row.get(key) is not None}
         if self.tb is not None:
-            for key in self.TRAIN_FIELDS[2:]:
-                if row.get(key) is not None:
-                    self.tb.add_scalar(f"train/{key}", row[key], row["step"])
+            for key, value in values.items():
+                self.tb.add_scalar(key, value, row["step"])
+        if self.wandb is not None:
+            self.wandb.log({**values, "epoch": row["epoch"]}, step=row["step"])
 
     def validation(self, step: int, results: dict[str, dict]) -> None:
+        values = {}
         for store, metrics in results.items():
             self._row("val_metrics.csv", {"step": step, "store": store, **metrics})
-            if self.tb is not None:
-                for key in self.VAL_FIELDS[2:]:
-                    if key in metrics:
-                        self.tb.add_scalar(f"val/{store}/{key}", metrics[key], step)
+            values.update({f"val/{store}/{key}": metrics[key] for key in self.VAL_FIELDS[2:]
+                           if metrics.get(key) is not None})
         if self.tb is not None:
+            for key, value in values.items():
+                self.tb.add_scalar(key, value, step)
             self.tb.flush()
+        if self.wandb is not None and values:
+            self.wandb.log(values, step=step)
+
+    def figure(self, step: int, tag: str, path: Path) -> None:
+        """A picture written by hope_data.render (PNG) as a TensorBoard image and a W&B image."""
+        if self.tb is not None:
+            import cv2
+
+            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if image is not None:
+                self.tb.add_image(tag, image[:, :, ::-1].copy(), step, dataformats="HWC")
+                self.tb.flush()
+        if self.wandb is not None:
+            import wandb
+
+            self.wandb.log({tag: wandb.Image(str(path))}, step=step)
+
+    def finish(self, cfg: Config, step: int, final: dict[str, dict] | None, best: dict) -> None:
+        """The run's config as hparams with the final validation metrics (TensorBoard's HPARAMS tab:
+        `hparams/<store>/<metric>`), and the same in the W&B run's summary."""
+        metrics = {f"hparams/{store}/{key}": float(m[key]) for store, m in (final or {}).items()
+                   for key in self.VAL_FIELDS[2:] if m.get(key) is not None}
+        if best.get("value") is not None:
+            metrics[f"hparams/best_{best['metric']}"] = float(best["value"])
+        if self.tb is not None:
+            from torch.utils.tensorboard.summary import hparams
+
+            experiment, start, end = hparams(flat_config(cfg.to_dict()), metrics)
+            writer = self.tb._get_file_writer()
+            for summary in (experiment, start, end):
+                writer.add_summary(summary, step)
+            for key, value in metrics.items():
+                self.tb.add_scalar(key, value, step)
+            self.tb.flush()
+        if self.wandb is not None:
+            self.wandb.summary.update({k.replace("hparams/", "final/", 1): v for k, v in metrics.items()})
 
     def close(self) -> None:
         for f in self.files:
             f.close()
         if self.tb is not None:
             self.tb.close()
+        if self.wandb is not None:
+            self.wandb.finish()
 
 
 def validate(model, val_sets, *, cfg: Config, poser, backbone, device, scale_of: dict[str, float]) -> dict[str, dict]:
     """hope-eval's metrics (evaluate_dataset) of `model` on each validation set, in that store's unit."""
-    from hope_model.evaluate import evaluate_dataset, model_predictor, rescaled_pressure
+    from hope_model.evaluate import PRESSURE_METRICS, evaluate_dataset, model_predictor, rescaled_pressure
 
     was_training = model.training
     model.eval()
@@ -507,13 +671,58 @@ def validate(model, val_sets, *, cfg: Config, poser, backbone, device, scale_of:
         results[name] = evaluate_dataset(dataset, {"model": predict}, poser=poser, backbone=backbone, device=device,
                                          use_pose=cfg.model.use_pose, batch_size=cfg.train.val_batch_size,
                                          source_tokens=source_token_ids(cfg.model, [dataset.info.name], name))["model"]
+        if not dataset.info.has_pressure:  # a contact-only store has no pressure to score: n/a, as hope-eval says
+            results[name].update({k: None for k in PRESSURE_METRICS})
     model.train(was_training)
     return results
 
 
 def _val_score(results: dict[str, dict], metric: str) -> float | None:
-    values = [m[metric] for m in results.values() if metric in m]
+    """The mean of `metric` over the validation stores that measure it (None: n/a on every store)."""
+    values = [m[metric] for m in results.values() if m.get(metric) is not None]
     return float(np.mean(values)) if values else None
+
+
+def validation_figure(model, name: str, dataset, path: Path, *, cfg: Config, poser, backbone, device, scale: float,
+                      mano_dir, step: int) -> Path | None:
+    """label_figure of one frame of a validation set (the labelled frame with the most contact vertices in
+    its first clips): labels and prediction (contact = probability >= 0.5; pressure in the store's unit)
+    on the template hand. None when no frame has a contact label."""
+    from hope_data.render import label_figure, template_mesh
+    from hope_model.evaluate import model_predictor, rescaled_pressure
+
+    picked = None
+    for i in range(min(len(dataset), 8)):
+        sample = dataset[i]
+        counts = (np.asarray(sample["contact"], bool) & np.asarray(sample["contact_valid"], bool)).sum(-1)
+        labelled = np.asarray(sample["contact_valid"], bool).any(-1)
+        if labelled.any():
+            t = int(np.argmax(np.where(labelled, counts, -1)))
+            if picked is None or counts[t] > picked[2]:
+                picked = (i, sample, int(counts[t]), t)
+    if picked is None:
+        return None
+    i, sample, _, t = picked
+    batch = {k: torch.as_tensor(np.asarray(v))[None] for k, v in sample.items() if isinstance(v, np.ndarray)}
+    batch = prepare_batch(batch, poser=poser, backbone=backbone, device=device, use_pose=cfg.model.use_pose,
+                          source_tokens=source_token_ids(cfg.model, [dataset.info.name], name))
+    was_training = model.training
+    model.eval()
+    pred = rescaled_pressure(model_predictor(model), 1.0 / scale)(batch)
+    model.train(was_training)
+    prob = pred["contact_prob"][0, t].float().cpu().numpy()
+    pressure = pred["pressure"][0, t].float().cpu().numpy()
+    has_p = bool(dataset.info.has_pressure)
+    pvalid = np.asarray(sample["pressure_valid"][t], bool)
+    cvalid = np.asarray(sample["contact_valid"][t], bool)
+    rows = [{"name": "label", "contact": np.asarray(sample["contact"][t], bool), "contact_valid": cvalid,
+             **({"pressure": np.asarray(sample["pressure"][t], np.float64), "pressure_valid": pvalid} if has_p else {})},
+            {"name": "prediction", "contact": prob >= 0.5, "contact_valid": cvalid,
+             **({"pressure": pressure.astype(np.float64), "pressure_valid": pvalid} if has_p else {})}]
+    verts, faces, joints = template_mesh(mano_dir, "right")
+    unit = dataset.info.pressure_unit or "kPa"
+    return label_figure(path, verts, faces, rows, joints=joints, pressure_unit=unit,
+                        title=f"{name}: clip {i}, frame {t}, step {step}")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -538,6 +747,7 @@ def train(cfg: Config, *, datasets: list | None = None, resume: str | Path | Non
         raise HopeError(f"train.lr_schedule: {cfg.train.lr_schedule!r}, expected one of {', '.join(LR_SCHEDULES)}")
     if cfg.train.force_gradient not in FORCE_GRADIENTS:
         raise HopeError(f"train.force_gradient: {cfg.train.force_gradient!r}, expected one of {', '.join(FORCE_GRADIENTS)}")
+    check_loggers(cfg)
     rank, world = distributed_context()
     device = resolve_device(cfg.train.device)
     torch.manual_seed(cfg.train.seed)
@@ -545,8 +755,11 @@ def train(cfg: Config, *, datasets: list | None = None, resume: str | Path | Non
     out = Path(cfg.train.out)
 
     entries = store_sources(cfg)
-    sources = datasets if datasets is not None else build_datasets(cfg)
+    if cfg.data.mixture:  # the run folder's config.yaml records every store and setting the mixture gave
+        cfg.data.stores = copy.deepcopy(entries)
+    sources = datasets if datasets is not None else build_datasets(cfg, entries)
     infos = [s.info for s in sources]
+    records = source_records(sources)
     specs = [e.unit_scale for e in entries] if len(entries) == len(sources) else [None] * len(sources)
     plan = plan_units(infos, specs)
     unit = plan.model_unit
@@ -653,7 +866,7 @@ def train(cfg: Config, *, datasets: list | None = None, resume: str | Path | Non
         import yaml
 
         (out / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
-        log = RunLog(out, append=resume is not None, tensorboard=cfg.train.tensorboard)
+        log = RunLog(out, append=resume is not None, tensorboard=cfg.train.tensorboard, cfg=cfg)
 
     def unit_record() -> tuple[dict, dict]:
         """checkpoint['unit_scales'][source] (model units per label unit) and how each was reconciled."""
@@ -684,10 +897,24 @@ def train(cfg: Config, *, datasets: list | None = None, resume: str | Path | Non
     done = cfg.train.max_steps is not None and step >= cfg.train.max_steps
     last_validated = None
     train_time, clips_seen = 0.0, 0
+    validations = 0
+
+    def draw_figure() -> None:
+        """train.tb_figures_every: one validation clip's labels and prediction, every N validations."""
+        every = cfg.train.tb_figures_every
+        if not every or validations % every or poser is None or not val_sets:
+            return
+        name, dataset = val_sets[0]
+        scale = unit_record()[0].get(dataset.info.name, 1.0) if dataset.info.has_pressure else 1.0
+        path = validation_figure(model, name, dataset, out / "figures" / f"{name}_step{step:07d}.png", cfg=cfg,
+                                 poser=poser, backbone=backbone, device=device, scale=scale, mano_dir=mano_dir,
+                                 step=step)
+        if path is not None:
+            log.figure(step, f"val/{name}/labels_and_prediction", path)
 
     def run_validation() -> None:
         """Validate on rank 0, keep checkpoint_best.pt; every rank takes part in the save."""
-        nonlocal last_validated
+        nonlocal last_validated, validations
         last_validated = step
         improved = torch.zeros(1, dtype=torch.int64)
         if rank == 0 and val_sets:
@@ -695,6 +922,8 @@ def train(cfg: Config, *, datasets: list | None = None, resume: str | Path | Non
                                scale_of=unit_record()[0])
             log.validation(step, results)
             validation.append({"step": step, "results": results})
+            validations += 1
+            draw_figure()
             score = _val_score(results, cfg.train.val_metric)
             if score is not None and (best["value"] is None or (score > best["value"] if higher_is_better(cfg.train.val_metric)
                                                                else score < best["value"])):
@@ -703,7 +932,7 @@ def train(cfg: Config, *, datasets: list | None = None, resume: str | Path | Non
         if world > 1:
             dist.broadcast(improved, 0)
         if improved.item():
-            _save(best_path, ddp_model, optimizer, cfg, step, *position, infos, prior, unit, rank, world, checkpoint_extra())
+            _save(best_path, ddp_model, optimizer, cfg, step, *position, records, prior, unit, rank, world, checkpoint_extra())
 
     tick, tick_step = time.perf_counter(), step
     epochs = itertools.count(start_epoch) if cfg.train.max_steps is not None else range(start_epoch, cfg.train.epochs)
@@ -764,7 +993,7 @@ def train(cfg: Config, *, datasets: list | None = None, resume: str | Path | Non
                     log.train(row)
                     bar.set_postfix(loss=f"{row['loss']:.4f}")
             if cfg.train.save_every and step % cfg.train.save_every == 0:
-                _save(ckpt_path, ddp_model, optimizer, cfg, step, *position, infos, prior, unit, rank, world, checkpoint_extra())
+                _save(ckpt_path, ddp_model, optimizer, cfg, step, *position, records, prior, unit, rank, world, checkpoint_extra())
             if cfg.train.max_steps is not None and step >= cfg.train.max_steps:
                 done = True
             if cfg.train.val_every and step % cfg.train.val_every == 0 and not done:
@@ -782,7 +1011,7 @@ def train(cfg: Config, *, datasets: list | None = None, resume: str | Path | Non
     bar.close()
     if last_validated != step:
         run_validation()
-    _save(ckpt_path, ddp_model, optimizer, cfg, step, *position, infos, prior, unit, rank, world, checkpoint_extra())
+    _save(ckpt_path, ddp_model, optimizer, cfg, step, *position, records, prior, unit, rank, world, checkpoint_extra())
     scales, how = unit_record()
     summary = {
         "steps": step, "epochs": position[0], "time_s": time.perf_counter() - started, "train_time_s": train_time,
@@ -794,21 +1023,27 @@ def train(cfg: Config, *, datasets: list | None = None, resume: str | Path | Non
         "checkpoint": str(ckpt_path), "best_checkpoint": str(best_path) if best["step"] is not None else None,
     }
     if log is not None:
+        log.finish(cfg, step, summary["final_validation"], best)
         log.close()
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     return {"checkpoint": str(ckpt_path), "best_checkpoint": summary["best_checkpoint"], "step": step,
             "epoch": position[0], "history": history, "validation": validation, "summary": summary, "out": str(out)}
 
 
-def _save(path, model, optimizer, cfg, step, epoch, batch_in_epoch, infos, prior, unit, rank, world, extra=None):
+def _save(path, model, optimizer, cfg, step, epoch, batch_in_epoch, records, prior, unit, rank, world, extra=None):
     totals = prior.totals(world)  # collective: every rank takes part
     if rank == 0:
         save_checkpoint(
             path, model=model, optimizer=optimizer, cfg=cfg, step=step, epoch=epoch, batch_in_epoch=batch_in_epoch,
-            sources=describe_sources(infos), prior={k: v.float() for k, v in totals.items()}, unit=unit, extra=extra,
+            sources=records, prior={k: v.float() for k, v in totals.items()}, unit=unit, extra=extra,
         )
     if world > 1:
         dist.barrier()
+
+
+def _fmt(value) -> str:
+    """A metric for people: n/a where there was nothing to measure."""
+    return "n/a" if value is None else f"{value:.4f}"
 
 
 def format_summary(summary: dict) -> str:
@@ -819,7 +1054,10 @@ def format_summary(summary: dict) -> str:
     if best.get("step") is not None:
         lines.append(f"best validation {best['metric']} = {best['value']:.4f} at step {best['step']}")
         for store, m in best["metrics"].items():
-            lines.append(f"  {store}: vertex_f1 {m.get('vertex_f1', 0):.4f}, mae_all {m.get('mae_all', 0):.4f}")
+            lines.append(f"  {store}: vertex_f1 {_fmt(m.get('vertex_f1'))}, mae_all {_fmt(m.get('mae_all'))}")
+    elif summary.get("final_validation"):
+        metric = best.get("metric", "vertex_f1")
+        lines.append(f"no best checkpoint: validation {metric} is n/a on every validation store (nothing to measure)")
     for name, rec in (summary.get("unit_reconciliation") or {}).items():
         if rec["how"] != "native":
             lines.append(f"unit scale {name}: {rec['scale']:.6g} {rec['model_unit']} per {rec['store_unit']} unit ({rec['how']})")

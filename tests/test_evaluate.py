@@ -59,14 +59,16 @@ def test_tables_follow_the_results_and_say_na_for_contact_only(tmp_path):
                "stores": [{"store": "s/pvdb", "source": "pvdb", "pressure_unit": "kPa", "has_pressure": True,
                            "hand_input": "hawor", "clips": 2, "results": {"vertexformer": metrics}},
                           {"store": "s/dexycb", "source": "dexycb", "pressure_unit": None, "has_pressure": False,
-                           "hand_input": "gt", "clips": 2, "results": {"vertexformer": contact_only}}]}
+                           "hand_input": "gt", "mano_origin": "ground_truth", "clips": 2,
+                           "results": {"vertexformer": contact_only}}]}
     other = {**results, "checkpoint": "run2/ckpt.pt", "model": {"use_rgb": True, "use_pose": False, "use_temporal": True}}
     write_report(results, tmp_path)
     text = (tmp_path / "tables.md").read_text()
     assert "| pvdb | hawor | vertexformer | 1.0000 | 0.5000 | 0.6667 | 0.2500 | 0.1250 | 0.1667 |" in text
     assert "| pvdb | kPa | hawor | vertexformer | 0.7500 | 1.0000 | 2.0000 | 0.5000 | n/a | n/a |" in text
     assert "| dexycb | contact only" not in text  # contact-only stores have no Table 2 row
-    assert "| dexycb | gt | vertexformer | 0.3000 | 0.2000 | 0.2400 | 7 | 1 |" in text
+    # the MANO input is named by its origin (the store's mano_origin), not by the hand_input setting "gt"
+    assert "| dexycb | ground_truth | vertexformer | 0.3000 | 0.2000 | 0.2400 | 7 | 1 |" in text
     assert "Not run (pass `--robustness`" in text
     assert "pressure unit: contact only" in (tmp_path / "metrics.md").read_text()
     assert read_results(tmp_path / "metrics.json")["stores"][1]["results"]["vertexformer"]["mae_all"] is None

@@ -61,16 +61,46 @@ def test_all_positive_and_empty_edge_cases():
     r = m.compute()
     for k in ("frame", "vertex", "haco"):
         assert (r[f"{k}_precision"], r[f"{k}_recall"], r[f"{k}_f1"]) == (1.0, 1.0, 1.0)
-    assert r["pressure_vertices_all"] == 0 and r["mae_all"] == 0.0  # no pressure label: 0, count 0
+    # no pressure label: nothing to measure is None (n/a), never a plausible 0; the count says 0
+    assert r["pressure_vertices_all"] == 0
+    assert all(r[f"{e}_{s}"] is None for e in ("mae", "rmse") for s in ("all", "contact", "non_contact"))
 
     empty = ContactPressureMetrics()
     empty.update(np.ones((2, 5)), np.ones((2, 5)), ones[:2], ~ones[:2], np.zeros((2, 5)), ~ones[:2])
     r = empty.compute()
-    assert r["contact_samples"] == 2 and r["contact_frames_labelled"] == 0  # two samples, each scoring 0
-    assert all(r[k] == 0.0 for k in r if k.endswith(("precision", "recall", "f1")))
+    assert r["contact_samples"] == 2 and r["contact_frames_labelled"] == 0  # two samples, nothing labelled
+    assert all(r[k] is None for k in r if k.endswith(("precision", "recall", "f1")))
     # HACO's rule for one sample without any GT contact and nothing predicted: all three count 0
     assert haco_sample_prf(np.zeros((1, 4), bool), np.zeros((1, 4), bool), np.ones((1, 4), bool)).tolist() == [[0, 0, 0]]
-    assert precision_recall_f1(0, 0, 0) == {"precision": 0.0, "recall": 0.0, "f1": 0.0}
+    assert precision_recall_f1(0, 0, 0) == {"precision": None, "recall": None, "f1": None}
+
+
+def test_na_only_where_there_is_nothing_to_measure():
+    """precision n/a without a predicted contact, recall and F1 n/a without a labelled one; a total miss
+    of labelled contact is F1 0, false alarms on a contact-free split are precision 0."""
+    # tp, fp, fn by hand: nothing predicted, 4 labelled -> P n/a, R 0, F1 0
+    assert precision_recall_f1(0, 0, 4) == {"precision": None, "recall": 0.0, "f1": 0.0}
+    # 3 false alarms, nothing labelled -> P 0, R n/a, F1 n/a
+    assert precision_recall_f1(0, 3, 0) == {"precision": 0.0, "recall": None, "f1": None}
+    # tp 2, fp 2, fn 6 -> P 1/2, R 1/4, F1 = 2 * 2 / (2 * 2 + 2 + 6) = 1/3
+    r = precision_recall_f1(2, 2, 6)
+    assert (r["precision"], r["recall"]) == (0.5, 0.25) and r["f1"] == pytest.approx(1 / 3)
+
+    # a split without contact: every frame labelled, no vertex in contact, pressure labelled (all 0)
+    contact = np.zeros((3, 4), bool)
+    valid = np.ones((3, 4), bool)
+    prob = np.zeros((3, 4))
+    prob[1, 2] = 0.8  # one false alarm
+    pressure_pred = np.full((3, 4), 0.5)
+    m = ContactPressureMetrics()
+    m.update(prob, pressure_pred, contact, valid, np.zeros((3, 4)), valid)
+    r = m.compute()
+    assert (r["vertex_precision"], r["vertex_recall"], r["vertex_f1"]) == (0.0, None, None)
+    assert (r["frame_precision"], r["frame_recall"], r["frame_f1"]) == (0.0, None, None)
+    assert (r["haco_precision"], r["haco_recall"], r["haco_f1"]) == (None, None, None)
+    # pressure: all 12 vertices are non-contact, each off by 0.5; no contact vertex -> mae_contact n/a
+    assert (r["mae_all"], r["mae_non_contact"], r["rmse_all"]) == (0.5, 0.5, 0.5)
+    assert (r["mae_contact"], r["rmse_contact"], r["pressure_vertices_contact"]) == (None, None, 0)
 
 
 def test_pressure_errors_split_by_contact():

@@ -418,6 +418,9 @@ def test_mixture_replaces_the_stores_and_max_steps_beats_epochs(plane_store, tmp
     write_mixture(mixture, [str(path)], [1.0])
     cfg = tiny_config("stores/not-there", tmp_path / "run", max_steps=7, epochs=1)  # one epoch = 2 steps
     cfg.data.mixture = str(mixture)
+    with pytest.raises(HopeError, match=r"data.stores\[0\]: stores/not-there is not in data.mixture"):
+        store_sources(cfg)  # a config store the mixture would drop is named, never dropped silently
+    cfg.data.stores = []
     entries = store_sources(cfg)
     assert [Path(e.path).resolve() for e in entries] == [Path(path).resolve()]
     result = train(cfg)
