@@ -133,11 +133,14 @@ def _complete_store_report(out: Path, attrs: dict, units: list[str]) -> Conversi
     path = out / MANIFEST
     if not path.is_file():
         return None
+    from hope_data.store import read_manifest
+
     try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
+        manifest = read_manifest(out)  # bounded and type-checked, as every manifest read
         published = manifest["attrs"]
-    except (OSError, ValueError, KeyError, TypeError):
-        raise HopeError(f"{path}: not a readable HOPE manifest; pass --overwrite to convert again") from None
+    except (HopeError, KeyError, TypeError) as e:
+        raise HopeError(f"{path}: not a readable HOPE manifest ({' '.join(str(e).split())[:200]}); pass --overwrite "
+                        "to convert again") from None
     if _plain_json(_resume_key(published)) != _plain_json(_resume_key({"schema_version": SCHEMA_VERSION, **attrs})):
         raise HopeError(f"{path}: a complete store made with other arguments exists (field 'attrs' differs); "
                         "pass --overwrite to replace it")

@@ -126,7 +126,10 @@ def _dense(value: Any, path: Path, key: str) -> np.ndarray:
 
 
 def _read_raw(path: Path) -> tuple[dict[str, np.ndarray], bool, str]:
-    data = path.read_bytes()
+    from hope_data.bounded import read_bytes
+    from hope_data.safe_pickle import MAX_PICKLE_BYTES
+
+    data = read_bytes(path, max_bytes=MAX_PICKLE_BYTES, what="a MANO pickle")  # a FIFO or /dev/zero is refused
     obj = restricted_load(io.BytesIO(data), MANO_ALLOWED, label=str(path))
     if not isinstance(obj, dict):
         raise HopeError(f"{path}: pickle holds {type(obj).__name__}, expected a dict of MANO arrays")

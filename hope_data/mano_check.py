@@ -58,7 +58,10 @@ def _kind(value) -> str:
 
 
 def _quirks(path: Path) -> list[str]:
-    data = path.read_bytes()
+    from hope_data.bounded import read_bytes
+    from hope_data.safe_pickle import MAX_PICKLE_BYTES
+
+    data = read_bytes(path, max_bytes=MAX_PICKLE_BYTES, what="a MANO pickle")
     obj = restricted_load(io.BytesIO(data), MANO_ALLOWED, label=str(path))
     proto = data[1] if data[:1] == b"\x80" else 0
     kinds = ", ".join(f"{k} {_kind(obj[k])}" for k in ("shapedirs", "J_regressor", "f", "kintree_table") if k in obj)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hope_data.checks import check_jpeg
+from hope_data.checks import check_jpeg, value_defects
 from hope_data.errors import HopeError
 from hope_data.schema import FRAME_FIELDS, NUM_VERTICES, check_attrs, check_frames, distance_threshold
 from hope_data.store import FRAMES, MANIFEST, open_store, sha256_file
@@ -284,6 +284,7 @@ def _validate_one(store, decode_images: bool = True) -> tuple[list[str], dict[st
             check_frames(frames, store.attrs, f"{where}: frames {a}..{b - 1}")
         except HopeError as e:
             defects.append(str(e))
+        defects += [f"{where}: {d}" for d in value_defects(frames, a)]  # the writer's and readers' value rules
         for side, indices in tracks_of_side.items():
             valid_counts[side] += frames["pressure_valid"][np.isin(track[a:b], indices)].sum(0)
         wrong, first = _label_defects(frames, store.attrs)
