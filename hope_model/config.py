@@ -341,17 +341,33 @@ def apply_overrides(raw: dict, overrides: list[str], where: str = "overrides") -
     return raw
 
 
+TOOLKIT_CONFIGS = Path(__file__).resolve().parents[1] / "configs"  # the checkout's configs/ (an editable install)
+
+
+def find_config(path: str | Path) -> Path:
+    """The config file: ``path`` as given, else, for a path under ``configs/`` that the current folder lacks,
+    the toolkit's own copy (so `hope-train configs/cpu_small.yaml` works from any folder)."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    parts = path.parts
+    if not path.is_absolute() and parts and parts[0] == "configs" and (TOOLKIT_CONFIGS.joinpath(*parts[1:])).is_file():
+        return TOOLKIT_CONFIGS.joinpath(*parts[1:])
+    shipped = ", ".join(sorted(p.relative_to(TOOLKIT_CONFIGS.parent).as_posix() for p in TOOLKIT_CONFIGS.rglob("*.yaml"))
+                        ) if TOOLKIT_CONFIGS.is_dir() else "none"
+    raise HopeError(f"{path}: config file not found (the toolkit's own: {shipped})")
+
+
 def load_config(path: str | Path | None, overrides: list[str] | None = None) -> Config:
     raw: Any = {}
     if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise HopeError(f"{path}: config file not found")
-        if path.stat().st_size > MAX_CONFIG_BYTES:
-            raise HopeError(f"{path}: {path.stat().st_size} bytes, more than a config may hold ({MAX_CONFIG_BYTES})")
+        path = find_config(path)
+        from hope_data.bounded import read_bytes
+
+        data = read_bytes(path, max_bytes=MAX_CONFIG_BYTES, what="a config")  # a FIFO or /dev/zero is refused
         try:
-            text = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as exc:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as exc:
             raise HopeError(f"{path}: cannot read config ({type(exc).__name__}: {exc})") from None
         raw = safe_yaml(text, str(path)) or {}
         if not isinstance(raw, dict):

@@ -702,7 +702,8 @@ def prepare_batch(batch: dict, *, poser: HandPoser | None, backbone=None, device
         out["source_token"] = tokens[out["source"]] if "source" in out else tokens[:1].expand(len(out["transl"]))
     if "verts_local" not in out and use_pose:
         if poser is None:
-            raise HopeError("data.mano_dir: a MANO directory is needed to pose the hand vertices")
+            raise HopeError("data.mano_dir: a MANO directory is needed to pose the hand vertices (the folder the "
+                            "stores were converted with: data.mano_dir=DIR on the command line, or HOPE_MANO_DIR=DIR)")
         out["verts_local"] = poser(out["hand_pose"], out["betas"], out["is_left"], out.get("left_as_released"))
         out["rest_wrist"] = poser.rest_wrist(out["betas"], out["is_left"], out.get("left_as_released"))
     if SCALE in out:

@@ -133,6 +133,20 @@ def store_sources(cfg: Config) -> list[StoreSource]:
     return list(cfg.data.stores)
 
 
+def check_clip_length(sources, clip_len: int) -> None:
+    """Say which tracks are too short before a sampler says only that no clip exists."""
+    if any(len(s) > 0 for s in sources):
+        return
+    longest = {s.path: max((t.length for t in s.tracks), default=0) for s in sources}
+    if not any(longest.values()):
+        raise HopeError("data.stores: no store has a track in the split given (split: train, val, test; "
+                        "see hope-convert info STORE)")
+    raise HopeError(f"data.clip_len is {clip_len}, but no training track is that long (longest per store: "
+                    + ", ".join(f"{p} {n}" for p, n in longest.items())
+                    + f" frames): set data.clip_len={max(max(longest.values()), 1)} or lower (and data.stride), "
+                    "or convert longer sequences")
+
+
 def build_datasets(cfg: Config, entries: list[StoreSource] | None = None) -> list:
     """Datasets of `entries` (default: the training stores, store_sources(cfg)), one per store.
 
@@ -774,6 +788,7 @@ def train(cfg: Config, *, datasets: list | None = None, resume: str | Path | Non
         sampler = None
         dataset = StreamMixture(sources, [i.weight for i in infos], seed=cfg.train.seed + rank)
     else:
+        check_clip_length(sources, cfg.data.clip_len)
         dataset = ConcatDataset(sources)
         # given the datasets (not their lengths), the sampler orders windows by block: each track block is
         # read once per epoch (docs/data_pipeline.md)

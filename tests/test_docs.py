@@ -1,9 +1,11 @@
-"""The documented commands run: README.md, docs/sources.md and docs/cluster.md cannot drift from the CLI.
+"""The documented commands run: README.md, docs/sources.md, docs/training.md and docs/cluster.md cannot drift
+from the CLI. The run blocks of all pages run as a reader runs them: one page after another, in reading
+order, in one fresh folder (no configs/ copied in), each block after the ones before it.
 
 Convention (docs/sources.md, "How the commands here are checked"): every fenced `sh` or `python`
 block is preceded by a marker comment, invisible on GitHub,
 
-    <!-- docs-test: run -->                         executed by this test, in order, in one folder per page
+    <!-- docs-test: run -->                         executed by this test, in order, in one folder
     <!-- docs-test: not run: <the reason> -->       shown only (real datasets, weights, a GPU, a scheduler)
 
 Run blocks use concrete relative paths (no placeholders) and only the toolkit's own commands; a
@@ -17,7 +19,6 @@ import glob
 import importlib
 import re
 import shlex
-import shutil
 import sys
 import tomllib
 from dataclasses import dataclass
@@ -26,7 +27,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PAGES = ["README.md", "docs/sources.md", "docs/cluster.md"]
+PAGES = ["README.md", "docs/sources.md", "docs/training.md", "docs/cluster.md"]  # reading order
 MARKER = re.compile(r"^<!--\s*docs-test:\s*(run|not run:\s*(?P<why>\S.*?))\s*-->$")
 CHECKED_LANGS = {"sh", "bash", "shell", "console", "python"}
 # Documented options that wait on another part of this round's work: name -> who wires it.
@@ -151,8 +152,8 @@ def run_argv(argv: list[str]) -> None:
 
 
 def run_page(page: str, tmp_path: Path, monkeypatch) -> list[str]:
-    """Every run block of a page, in order, in one folder; returns the awaited commands that were skipped."""
-    shutil.copytree(ROOT / "configs", tmp_path / "configs")
+    """Every run block of a page, in order, in the folder tmp_path (which may hold what earlier pages wrote);
+    returns the awaited commands that were skipped."""
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("HOPE_PROGRESS", "off")
     skipped = []
@@ -179,11 +180,13 @@ def run_page(page: str, tmp_path: Path, monkeypatch) -> list[str]:
     return skipped
 
 
-@pytest.mark.parametrize("page", PAGES)
-def test_documented_commands_run_in_order(page, tmp_path, monkeypatch):
-    if not any(b.run for b in blocks(page)):
-        pytest.skip(f"{page} has no run block")
-    skipped = run_page(page, tmp_path, monkeypatch)
+def test_documented_commands_run_in_order_as_a_reader_runs_them(tmp_path, monkeypatch):
+    """A fresh folder, then every page's run blocks in reading order: no block may depend on a file the
+    reader does not have (configs/ included) or overwrite what an earlier block made."""
+    assert not (tmp_path / "configs").exists()
+    skipped = []
+    for page in PAGES:
+        skipped += run_page(page, tmp_path, monkeypatch)
     if skipped:
         pytest.xfail("; ".join(skipped))
 

@@ -347,6 +347,16 @@ def test_relative_store_in_a_kpa_config_is_refused_before_anything_is_written(pl
     assert not (tmp_path / "run").exists()
 
 
+def test_clip_longer_than_every_track_names_the_lengths(plane_store, tmp_path):
+    path, _ = plane_store  # tracks of 23 and 12 frames
+    cfg = tiny_config(path, tmp_path / "run", max_steps=1)
+    cfg.data.clip_len = 30
+    with pytest.raises(HopeError) as e:
+        train(cfg)
+    assert str(e.value) == (f"data.clip_len is 30, but no training track is that long (longest per store: {path} 23 "
+                            "frames): set data.clip_len=23 or lower (and data.stride), or convert longer sequences")
+
+
 def _contact_medians(store_path, windows, clip_len=10):
     """Median label over contact vertices of the given (track, start) windows, straight from the store."""
     from hope_data.store import open_store
@@ -814,3 +824,18 @@ def test_contact_prior_starts_at_each_sources_training_contact_rates(mano, tmp_p
         logits = [model(prepare_batch(batch, poser=HandPoser(mano), source_tokens=source_token_ids(cfg.model, [name], "test")))
                   ["contact_logit"].double() for name in ("tapping", "quiet")]
     torch.testing.assert_close(logits[0] - logits[1], (prior[rows[0]] - prior[rows[1]]).expand_as(logits[0]), atol=1e-4, rtol=0)
+
+
+def test_configs_are_found_from_any_folder(tmp_path, monkeypatch):
+    """A reader in a fresh folder runs `hope-train configs/cpu_small.yaml`: the toolkit's own copy is used; a
+    local configs/ file wins; an unknown name lists the shipped ones."""
+    from hope_model.config import TOOLKIT_CONFIGS, load_config
+
+    monkeypatch.chdir(tmp_path)
+    assert load_config("configs/cpu_small.yaml").model.dim == 32
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "configs" / "cpu_small.yaml").write_text("model: {dim: 8}\n")
+    assert load_config("configs/cpu_small.yaml").model.dim == 8
+    with pytest.raises(HopeError, match=r"configs/nope.yaml: config file not found \(the toolkit's own: .*configs/paper.yaml"):
+        load_config("configs/nope.yaml")
+    assert (TOOLKIT_CONFIGS / "paper.yaml").is_file()
