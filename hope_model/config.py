@@ -164,6 +164,50 @@ class _Mismatch(Exception):
     pass
 
 
+@dataclass(frozen=True)
+class Range:
+    """A numeric option's declared range: low <= x (low < x when ``above``) and x <= high; None: unbounded."""
+
+    low: float | None = None
+    high: float | None = None
+    above: bool = False
+
+    def holds(self, x: float) -> bool:
+        return ((self.low is None or (x > self.low if self.above else x >= self.low))
+                and (self.high is None or x <= self.high))
+
+    def text(self) -> str:
+        num = lambda v: str(int(v)) if float(v).is_integer() else f"{v:g}"  # noqa: E731
+        low = "" if self.low is None else f"{'>' if self.above else '>='} {num(self.low)}"
+        high = "" if self.high is None else f"<= {num(self.high)}"
+        return "a value " + " and ".join(t for t in (low, high) if t)
+
+
+POSITIVE, NON_NEGATIVE, COUNT = Range(0, above=True), Range(0), Range(1)
+# Every numeric option's range (None values, where a field allows them, are not checked).
+RANGES: dict[type, dict[str, Range]] = {
+    ModelConfig: {"dim": Range(1, 4096), "layers": Range(1, 64), "heads": Range(1, 256), "mlp_ratio": Range(0, 64, True),
+                  "patch_dim": Range(1, 65536), "max_frames": Range(1, 1_000_000), "vertex_scale": POSITIVE,
+                  "force_scale": POSITIVE, "motion_scale": POSITIVE, "pressure_gate_shift": Range(-50, 50)},
+    StoreSource: {"weight": NON_NEGATIVE},
+    DataConfig: {"clip_len": Range(1, 100_000), "stride": Range(1, 100_000), "num_workers": Range(0, 1024),
+                 "samples_per_epoch": COUNT, "block_frames": COUNT, "block_cache_mb": NON_NEGATIVE,
+                 "shuffle_blocks": COUNT},
+    TrainConfig: {"batch_size": Range(1, 1 << 20), "epochs": COUNT, "max_steps": COUNT, "lr": POSITIVE,
+                  "weight_decay": NON_NEGATIVE, "lambda_c": NON_NEGATIVE, "lambda_p": NON_NEGATIVE,
+                  "contact_pos_weight": POSITIVE, "unit_scale_lr": POSITIVE, "grad_clip": POSITIVE,
+                  "warmup_steps": NON_NEGATIVE, "log_every": COUNT, "save_every": COUNT, "val_every": COUNT,
+                  "val_batch_size": COUNT, "tb_figures_every": COUNT},
+}
+
+
+def _check_ranges(obj, where: str) -> None:
+    for key, rule in RANGES.get(type(obj), {}).items():
+        value = getattr(obj, key)
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and not rule.holds(value):
+            raise HopeError(f"{where}: key '{key}' is {value!r}, expected {rule.text()}")
+
+
 def _type_name(tp) -> str:
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):
@@ -251,6 +295,7 @@ def _build(cls, values: dict, where: str):
             raise HopeError(f"{where}: unknown key '{key}' (known: {', '.join(sorted(known))})")
         kwargs[key] = _checked(value, hints[key], where, key)
     obj = cls(**kwargs)
+    _check_ranges(obj, where)
     return obj
 
 
@@ -263,6 +308,9 @@ def config_from_dict(raw: dict, where: str = "config") -> Config:
     if unknown:
         raise HopeError(f"{where}: unknown section '{sorted(unknown, key=str)[0]}' (expected model, data, train)")
     model = _build(ModelConfig, raw.get("model"), f"{where}: model")
+    if model.dim % model.heads:
+        raise HopeError(f"{where}: model: key 'heads' is {model.heads}, which does not divide key 'dim' ({model.dim}): "
+                        "each head takes dim / heads channels")
     if model.motion_input and not model.use_pose:
         raise HopeError(f"{where}: model.motion_input needs model.use_pose (the vertices' motion shows the pose)")
     data_raw = raw.get("data")

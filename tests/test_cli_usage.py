@@ -207,7 +207,7 @@ def test_yaml_bombs_are_refused(tmp_path):
     lines += [f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 10) + "]" for i in range(1, 9)]
     with pytest.raises(HopeError, match=r"cfg\.yaml: YAML aliases expand to more than 100000 values; refused"):
         _load(tmp_path, "\n".join(lines) + "\n")
-    with pytest.raises(HopeError, match=r"cfg\.yaml: 2097152 bytes, more than a config may hold"):
+    with pytest.raises(HopeError, match=r"cfg\.yaml: 2097152 bytes, more than the 1048576 bytes a config may hold"):
         _load(tmp_path, "#" * 2**21)
     with pytest.raises(HopeError, match=r"cfg\.yaml: YAML nested too deeply|cfg\.yaml: not valid YAML"):
         _load(tmp_path, "[" * 10000 + "]" * 10000)
@@ -220,3 +220,27 @@ def test_bad_config_through_hope_train_is_one_line(tmp_path, capsys):
     path.write_text("train: {lr: 1e-3, epochs: twenty}\n")
     code, lines = _run("hope-train", [str(path)], capsys)
     assert code == 1 and lines == [f"error: {path}: train: key 'epochs' is 'twenty', expected an integer"]
+
+
+@pytest.mark.attack("numeric training options outside their range (max_steps=-5, batch_size=0, lr=-1, heads=0, "
+                    "heads=3 with dim 32, clip_len=-1, stride=0, num_workers=-3, dim=10**9)",
+                    "exit 1 before anything is written, one line naming the key and its declared range")
+@pytest.mark.parametrize("override, message", [
+    ("train.max_steps=-5", "key 'max_steps' is -5, expected a value >= 1"),
+    ("train.batch_size=0", "key 'batch_size' is 0, expected a value >= 1 and <= 1048576"),
+    ("train.lr=-1", "key 'lr' is -1.0, expected a value > 0"),
+    ("model.heads=0", "key 'heads' is 0, expected a value >= 1 and <= 256"),
+    ("model.heads=3", "key 'heads' is 3, which does not divide key 'dim' (32)"),
+    ("data.clip_len=-1", "key 'clip_len' is -1, expected a value >= 1 and <= 100000"),
+    ("data.stride=0", "key 'stride' is 0, expected a value >= 1 and <= 100000"),
+    ("data.num_workers=-3", "key 'num_workers' is -3, expected a value >= 0 and <= 1024"),
+    ("model.dim=1000000000", "key 'dim' is 1000000000, expected a value >= 1 and <= 4096"),
+])
+def test_training_options_out_of_range(override, message, tmp_path, capsys):
+    from hope_model.train import main as train_main
+
+    with pytest.raises(SystemExit) as exc:
+        train_main(["configs/cpu_small.yaml", override, "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 1 and message in err and len(err.splitlines()) == 1 and "unexpected" not in err
+    assert not (tmp_path / "run").exists()
