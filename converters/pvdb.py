@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 from collections.abc import Iterator
@@ -44,6 +45,7 @@ from converters.estimates import LEFT_MODEL as ESTIMATES_LEFT_MODEL
 from hope_data.cli_common import (Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with,
                                   run_cli)
 from hope_data.convert import Converter
+from hope_data.bounded import read_bytes
 from hope_data.errors import HopeError
 from hope_data.pad import (PAD_ARRAY, PAD_COLS, PAD_PLANE_Y, PAD_ROWS, PadCamera, mano_for, pad_splat_weights, splat,
                            world_pad_coords)
@@ -55,6 +57,10 @@ LEFT_MODEL = ESTIMATES_LEFT_MODEL
 COUNTS_PER_NEWTON = 1736.0
 SENSEL_PITCH_M = 0.00125
 IMAGE_SIZE = (1920, 1080)  # PV's reader assumes it instead of reading it
+MAX_METADATA_BYTES = 1 << 20  # a sequence's metadata.json is a few KB
+KPA_TO_COUNTS = COUNTS_PER_NEWTON * SENSEL_PITCH_M ** 2 * 1000.0  # 2.7125 counts per kPa (PV's conversion)
+MAX_PLAUSIBLE_KPA = 10_000.0  # 10 MPa on one sensel: far above a hand on the pad, far below garbage
+MAX_JPEG_BYTES = 64 << 20  # a 1920x1080 JPEG is well under 2 MB
 CONTACT_KPA = 1.0
 EXCLUDE_ACTIONS = ("type_sentence", "calibration", "type_ipad")
 SPLIT_OF_FOLDER = {"train_fold_1": "train", "train_fold_2": "train", "train_fold_3": "train",
@@ -144,6 +150,8 @@ def camera_from_calibration(entry: dict, where: str) -> PadCamera:
         raise HopeError(f"{where}: field 'ModelViewMatrix' has shape {mv.shape}, expected (4, 4)")
     if not (np.isfinite(mv).all() and np.isfinite([fx, fy, cx, cy]).all()):
         raise HopeError(f"{where}: field 'ModelViewMatrix'/'fx..cy' holds NaN or infinite values")
+    if not (fx > 0 and fy > 0):
+        raise HopeError(f"{where}: field 'fx'/'fy' is {fx:g}/{fy:g}, expected positive focal lengths in pixels")
     R = mv[:3, :3]
     if np.abs(R @ R.T - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
         raise HopeError(f"{where}: field 'ModelViewMatrix' rotation is not orthonormal with det +1")
@@ -257,6 +265,12 @@ def read_force(path: Path) -> np.ndarray:
                         "(rows x columns of the Sensel Morph)")
     if not np.issubdtype(arr.dtype, np.number) or not np.isfinite(arr).all():
         raise HopeError(f"{path}: force array is not finite numbers (dtype {arr.dtype})")
+    peak = float(np.abs(arr).max()) if arr.size else 0.0
+    if peak > MAX_PLAUSIBLE_KPA * KPA_TO_COUNTS:
+        r, c = np.unravel_index(int(np.abs(arr).argmax()), arr.shape)
+        raise HopeError(f"{path}: force array holds {float(arr[r, c]):.4g} counts at row {r}, column {c} "
+                        f"({float(arr[r, c]) / KPA_TO_COUNTS:.4g} kPa), beyond any hand's {MAX_PLAUSIBLE_KPA:g} kPa: "
+                        "not raw Sensel counts")
     return arr
 
 
@@ -283,10 +297,11 @@ def read_metadata(seq_dir: Path) -> dict:
     path = seq_dir / "metadata.json"
     if not path.exists():
         raise HopeError(f"{path}: metadata.json missing")
-    try:
-        meta = json.loads(path.read_text())
-    except ValueError as e:
-        raise HopeError(f"{path}: not valid JSON ({e})") from None
+    from hope_data.bounded import read_json
+
+    meta = read_json(path, max_bytes=MAX_METADATA_BYTES, what="metadata.json")[0]  # a FIFO or a 1 GB file is refused
+    if not isinstance(meta, dict):
+        raise HopeError(f"{path}: holds {type(meta).__name__}, expected an object")
     for key in ("num_frames", "camera_calibrations"):
         if key not in meta:
             raise HopeError(f"{path}: field '{key}' missing")
@@ -489,7 +504,10 @@ class PVDBConverter(Converter):
         check_estimates_layout(self.estimates, self.fmt)
         self.mano_dir = str(resolve_mano_dir(a.get("mano_dir")))
         self.max_height_m = None if a.get("max_height_mm") is None else float(a["max_height_mm"]) / 1000.0
-        self.fps = float(a.get("fps") or 15.0)
+        fps = 15.0 if a.get("fps") is None else a["fps"]
+        if not isinstance(fps, (int, float)) or not (math.isfinite(fps) and fps > 0):
+            raise HopeError(f"--fps: expected a positive, finite frame rate, got {fps!r}")
+        self.fps = float(fps)
         self.split = a.get("split")
         self.views = a.get("views") or "fused"
         self.lift = a.get("lift") or "sample"
@@ -587,7 +605,7 @@ class PVDBConverter(Converter):
             p = seq_dir / f"camera_{c}" / f"{t:05d}.jpg"
             if not p.exists():
                 raise HopeError(f"{p}: image missing (num_frames {n})")
-            data = p.read_bytes()
+            data = read_bytes(p, max_bytes=MAX_JPEG_BYTES, what="a camera frame")
             why = jpeg_problem(data, decode=self.jpeg_check == "decode")
             if why is not None:
                 problems[t] = why

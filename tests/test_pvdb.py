@@ -421,3 +421,29 @@ def test_wrong_estimates_format_names_what_the_folder_holds(tmp_path, mano_dir, 
                                       "mano_dir": str(mano_dir)})
     assert str(e.value).startswith(f"{tmp_path / 'estimates'}: --estimates-format {fmt} reads ")
     assert str(e.value).endswith(found)
+
+
+@pytest.mark.attack("PVDB input with implausible values: a force pickle of 3e38 counts, a calibration with fx 0, "
+                    "--fps 0 and --fps nan", "a one-line error naming the file and field (the sequence fails, the "
+                    "others convert) or the option; nothing becomes a 'valid' label or a zero-focal camera")
+def test_implausible_pvdb_values_are_refused(tmp_path, mano_dir):
+    import math
+
+    force = tmp_path / "00000.pkl"
+    bad = np.zeros((105, 185), np.float32)
+    bad[3, 7] = 3e38
+    force.write_bytes(pickle.dumps(bad))
+    with pytest.raises(HopeError, match=r"00000.pkl: force array holds 3e\+38 counts at row 3, column 7 \(1.106e\+38 kPa\), "
+                                         r"beyond any hand's 10000 kPa"):
+        pvdb.read_force(force)
+    ok = np.full((105, 185), 5.0 * pvdb.KPA_TO_COUNTS, np.float32)
+    force.write_bytes(pickle.dumps(ok))
+    np.testing.assert_allclose(pvdb.read_force(force) / 2.7125, 5.0, rtol=1e-6)  # PV's counts / 2.7125
+    cal = {"ModelViewMatrix": np.eye(4).tolist(), "fx": 0, "fy": 1400.0, "cx": 960.0, "cy": 540.0}
+    cal["ModelViewMatrix"][2][3] = 600.0
+    with pytest.raises(HopeError, match=r"field 'fx'/'fy' is 0/1400, expected positive focal lengths"):
+        pvdb.camera_from_calibration(cal, "metadata.json camera 0")
+    (tmp_path / "est").mkdir()
+    for fps in (0, -3.0, math.nan, math.inf):
+        with pytest.raises(HopeError, match=r"--fps: expected a positive, finite frame rate"):
+            pvdb.PVDBConverter(tmp_path, {"estimates": str(tmp_path / "est"), "mano_dir": str(mano_dir), "fps": fps})
