@@ -418,7 +418,7 @@ def parse_json(raw: bytes | str, where: str, *, max_depth: int = MAX_JSON_DEPTH)
     except MemoryError:
         raise HopeError(f"{where}: JSON needs more memory than this machine has free") from None
     if value is _TOO_DEEP or (isinstance(value, (dict, list)) and json_depth(value, max_depth) > max_depth):
-        raise HopeError(f"{where}: JSON nested too deeply; not a HOPE file (more than {max_depth} levels)")
+        raise HopeError(f"{where}: JSON nested too deeply (more than {max_depth} levels); refused")
     return value
 
 

@@ -232,7 +232,7 @@ def test_hawor_gzip_bomb_is_refused(tmp_path, mano_dir, monkeypatch):
     ('{"init_root_orient": [["a"]]}', "field 'init_root_orient' is not a nested list of numbers"),
     ('{"init_root_orient": [[1, 2], [3]]}', "field 'init_root_orient' is not a nested list of numbers"),
     ("[1, 2]", "holds a JSON list, expected an object of init_\\* fields"),
-    ("[" * 100000 + "]" * 100000, "not valid JSON \\(RecursionError"),
+    ("[" * 100000 + "]" * 100000, "JSON nested too deeply"),
     ("\xff\xfe", "not valid JSON"),
 ])
 def test_hawor_chunk_json_defects_are_one_line_errors(tmp_path, text, message):

@@ -352,7 +352,7 @@ def test_deeply_nested_json_is_a_one_line_error(tmp_path, capsys):
 
     folder = _crafted(tmp_path / "a", lambda add, tf: None)
     (folder / "index.json").write_bytes(DEEP)
-    with pytest.raises(HopeError, match=r"index\.json: JSON nested too deeply; not a HOPE file"):
+    with pytest.raises(HopeError, match=r"index\.json: JSON nested too deeply \(more than 64 levels\); refused"):
         ClipStream([folder])
     clip = _crafted(tmp_path / "b", lambda add, tf: None, json_member=DEEP)
     _refused(clip, "json member: JSON nested too deeply")

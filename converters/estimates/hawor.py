@@ -12,7 +12,6 @@ read instead (observed frames only). HaWoR's camera: focal `img_focal` (else `es
 """
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 
@@ -26,6 +25,7 @@ from hope_data.safe_pickle import load_plain_npz, restricted_joblib_load
 
 HAND_INDEX = {"left": 0, "right": 1}
 DEFAULT_FOCAL = 600.0
+MAX_CHUNK_JSON_BYTES = 64 << 20  # one chunk of per-frame MANO parameters
 CHUNK_NAME = re.compile(r"^(\d+)_(\d+)\.json$")
 
 
@@ -45,9 +45,11 @@ def _camera_K(folder: Path, slam: dict | None, notes: list[str]) -> np.ndarray |
         focal = float(value[0]) if value.size and value.dtype.kind in "iuf" else float("nan")
         where = "SLAM npz field 'img_focal'"
     elif (folder / "est_focal.txt").exists():
+        from hope_data.bounded import read_bytes
+
         try:
-            focal = float((folder / "est_focal.txt").read_text().split()[0])
-        except (ValueError, IndexError):
+            focal = float(read_bytes(folder / "est_focal.txt", max_bytes=4096, what="est_focal.txt").decode().split()[0])
+        except (ValueError, IndexError, UnicodeDecodeError):
             raise HopeError(f"{folder / 'est_focal.txt'}: not a number") from None
         where = f"{folder / 'est_focal.txt'}"
     else:
@@ -130,12 +132,9 @@ def _load_world(world: Path, slam_path: Path, side, num_frames, mano_dir) -> Est
 
 
 def _read_chunk_json(f: Path) -> dict:
-    try:
-        d = json.loads(f.read_bytes())
-    except (ValueError, RecursionError) as e:  # RecursionError: nesting deeper than the parser's stack
-        raise HopeError(f"{f}: not valid JSON ({type(e).__name__}: {str(e)[:120]})") from None
-    except OSError as e:
-        raise HopeError(f"{f}: cannot read ({e.strerror or e})") from None
+    from hope_data.bounded import parse_json, read_bytes
+
+    d = parse_json(read_bytes(f, max_bytes=MAX_CHUNK_JSON_BYTES, what="a HaWoR chunk"), str(f))  # bounded, depth-capped
     if not isinstance(d, dict):
         raise HopeError(f"{f}: holds a JSON {type(d).__name__}, expected an object of init_* fields")
     return d
