@@ -363,8 +363,13 @@ class StoreClips(Dataset):
         self._touched.clear()
 
     def _read(self, track: int, start: int, length: int) -> dict[str, np.ndarray]:
+        from hope_data.checks import check_values
+
         first = self.store.tracks[track].start + start
-        return {key: self.store.read(array, first, first + length) for key, array in self.arrays.items()}
+        out = {key: self.store.read(array, first, first + length) for key, array in self.arrays.items()}
+        # the store's value rules where data leaves it (a sound digest says nothing of NaN labels)
+        check_values(out, f"{self.path} track {self.store.tracks[track].track_id}", start)
+        return out
 
     def _frames(self, track: int, start: int, length: int) -> dict[str, np.ndarray]:
         """Frames start..start+length of a track, from a cached block when its windows come together."""
