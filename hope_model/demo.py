@@ -369,12 +369,24 @@ def evaluate_pooled(checkpoint: str, stores: list[str], mano_dir: Path) -> dict:
     return {"pooled": pooled_metrics, "pooled_clips": len(pooled)}
 
 
+def _n(value, spec: str) -> str:
+    """A number as `spec`, or n/a where there was nothing to measure (None)."""
+    return "n/a" if value is None else format(value, spec)
+
+
+def _verdict(ok, yes: str, no: str) -> str:
+    return "n/a (nothing to measure)" if ok is None else yes if ok else no
+
+
 def baseline_checks(pooled: dict) -> list[dict]:
     model = pooled["vertexformer"]
     checks = []
     for metric, better in (("vertex_f1", "higher"), ("mae_all", "lower")):
         for base in ("baseline_zero", "baseline_prior"):
             m, b = model[metric], pooled[base][metric]
+            if m is None or b is None:  # n/a: nothing to measure on this split (no contact, no pressure label)
+                checks.append({"metric": metric, "baseline": base, "model": m, "value": b, "better": better, "ok": None})
+                continue
             ok = m > b if better == "higher" else m < b
             checks.append({"metric": metric, "baseline": base, "model": m, "value": b, "better": better, "ok": bool(ok)})
     return checks
@@ -424,8 +436,9 @@ def within_peak_bar(ratio) -> bool:
 
 
 def check_targets(summary: dict) -> list[dict]:
-    rows = [{"target": f"vertex contact F1 >= {TARGETS['vertex_f1']:g}", "value": summary["vertex_f1"],
-             "ok": summary["vertex_f1"] >= TARGETS["vertex_f1"]}]
+    f1 = summary["vertex_f1"]
+    rows = [{"target": f"vertex contact F1 >= {TARGETS['vertex_f1']:g}", "value": f1,
+             "ok": None if f1 is None else f1 >= TARGETS["vertex_f1"]}]
     if summary.get("mae_contact") is not None and summary.get("baseline_zero_mae_contact"):
         ratio = summary["mae_contact"] / summary["baseline_zero_mae_contact"]
         rows.append({"target": f"MAE on contact vertices <= {TARGETS['mae_contact_vs_zero']:g} x all-zero baseline's",
@@ -684,9 +697,10 @@ def write_report(root: Path, *, size_name: str, size: DemoSize, timer: Timer, re
         L += ["## Targets (issue 18) on the pooled held-out split", "",
               "| target | value | result |", "|---|---|---|"]
         for t in summary["targets"]:
-            L.append(f"| {t['target']} | {t['value']:.3f} | {'met' if t['ok'] else '**not met**'} |")
-        L += ["", f"Machine-readable: `summary.json` (vertex_f1 {summary['vertex_f1']:.3f}, mae_contact "
-              f"{summary['mae_contact']:.3f} kPa against the all-zero baseline's {summary['baseline_zero_mae_contact']:.3f}"
+            L.append(f"| {t['target']} | {_n(t['value'], '.3f')} | {_verdict(t['ok'], 'met', '**not met**')} |")
+        L += ["", f"Machine-readable: `summary.json` (vertex_f1 {_n(summary['vertex_f1'], '.3f')}, mae_contact "
+              f"{_n(summary['mae_contact'], '.3f')} kPa against the all-zero baseline's "
+              f"{_n(summary['baseline_zero_mae_contact'], '.3f')}"
               + (f", peak force {summary['peak_force_pred_n']:.3g} N against {summary['peak_force_gt_n']:.3g} N"
                  if summary.get("peak_force_gt_n") else "") + ").", ""]
         if summary.get("peak_force_tracks"):
@@ -772,8 +786,8 @@ def write_report(root: Path, *, size_name: str, size: DemoSize, timer: Timer, re
             L.append(f"| {name} | " + " | ".join(_f(m.get(c)) for c in COLUMNS) + " |")
         L += ["", "| check | model | baseline | result |", "|---|---|---|---|"]
         for c in baseline_checks(pooled):
-            L.append(f"| {c['metric']} ({c['better']} is better) vs {c['baseline']} | {c['model']:.4f} | {c['value']:.4f} | "
-                     f"{'beats it' if c['ok'] else '**does not beat it**'} |")
+            L.append(f"| {c['metric']} ({c['better']} is better) vs {c['baseline']} | {_n(c['model'], '.4f')} | "
+                     f"{_n(c['value'], '.4f')} | {_verdict(c['ok'], 'beats it', '**does not beat it**')} |")
         L += ["", "### Every metric hope-eval produces, per store", "",
               "The same as `hope-eval run/checkpoint_last.pt stores/<source> --split test` (also in `eval/metrics.md` "
               "and `eval/metrics.json`). Pad IoUs are absent: hope-eval computes them only when given a pad projector.", ""]
@@ -919,10 +933,10 @@ def cli(
         typer.echo(f"sources that failed (reported): {', '.join(failed)}", err=True)
     if result["evaluation"]:
         for c in baseline_checks(result["evaluation"]["pooled"]):
-            typer.echo(f"{c['metric']}: model {c['model']:.4f} vs {c['baseline']} {c['value']:.4f} "
-                       f"-> {'beats it' if c['ok'] else 'DOES NOT beat it'}")
+            typer.echo(f"{c['metric']}: model {_n(c['model'], '.4f')} vs {c['baseline']} {_n(c['value'], '.4f')} "
+                       f"-> {_verdict(c['ok'], 'beats it', 'DOES NOT beat it')}")
     for t in (result["summary"] or {}).get("targets", []):
-        typer.echo(f"target: {t['target']}: {t['value']:.3f} -> {'met' if t['ok'] else 'NOT met'}")
+        typer.echo(f"target: {t['target']}: {_n(t['value'], '.3f')} -> {_verdict(t['ok'], 'met', 'NOT met')}")
     typer.echo(f"wrote {result['report']} and summary.json in {time.perf_counter() - t0:.0f} s")
 
 

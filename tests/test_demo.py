@@ -160,3 +160,15 @@ def test_zero_baseline_matches_the_stores(demo_run):
     zero = result["evaluation"]["pooled"]["baseline_zero"]
     assert count > 0 and zero["pressure_vertices_all"] == count
     assert zero["mae_all"] == pytest.approx(total / count, rel=1e-6)
+
+
+def test_checks_say_n_a_where_a_split_has_nothing_to_measure():
+    from hope_model.demo import _n, _verdict, baseline_checks, check_targets
+
+    pooled = {"vertexformer": {"vertex_f1": None, "mae_all": 0.1}, "baseline_zero": {"vertex_f1": 0.0, "mae_all": 0.2},
+              "baseline_prior": {"vertex_f1": None, "mae_all": 0.05}}
+    checks = {(c["metric"], c["baseline"]): c["ok"] for c in baseline_checks(pooled)}
+    assert checks == {("vertex_f1", "baseline_zero"): None, ("vertex_f1", "baseline_prior"): None,
+                      ("mae_all", "baseline_zero"): True, ("mae_all", "baseline_prior"): False}
+    assert check_targets({"vertex_f1": None}) == [{"target": "vertex contact F1 >= 0.6", "value": None, "ok": None}]
+    assert (_n(None, ".3f"), _n(0.25, ".3f"), _verdict(None, "met", "not met")) == ("n/a", "0.250", "n/a (nothing to measure)")
