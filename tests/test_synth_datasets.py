@@ -255,3 +255,15 @@ def test_fixed_image_sizes_are_kept_at_their_aspect(tmp_path, mano_dir):
     assert (example / "estimates.npz").read_bytes() == est.read_bytes()
     assert f"  hope-predict {example / 'video.mp4'} --estimates {example / 'estimates.npz'} --estimates-format hope " \
            "--checkpoint CHECKPOINT" in res.output
+
+
+def test_printed_command_writes_the_store_where_the_docs_put_it(tmp_path, mano_dir, monkeypatch):
+    from typer.testing import CliRunner
+
+    from hope_data.synth.cli import app
+
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(app, ["mow", "raw/mow_x", "--sequences", "1", "--width", "32", "--height", "24",
+                                   "--mano-dir", str(mano_dir)])
+    assert res.exit_code == 0, res.output
+    assert any(line.strip().startswith("hope-convert mow raw/mow_x stores/mow_x ") for line in res.stdout.splitlines())

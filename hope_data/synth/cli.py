@@ -131,7 +131,8 @@ def synth(
                               "over frames): none | low (10 mm, 5 deg, joints 2 deg, shape 0.5) | medium (20 mm, "
                               "10 deg, 5 deg, 1) | high (50 mm, 20 deg, 10 deg, 2).")] = "none",
     store: Annotated[Optional[Path], typer.Option("--store", help="Store folder the printed hope-convert command "
-                     "writes (default: OUT-store beside OUT).", show_default=False)] = None,
+                     "writes (default: stores/NAME, NAME being OUT's folder name, as the docs lay them out).",
+                     show_default=False)] = None,
 ) -> None:
     """Generate synthetic hand-object sequences and write them in SOURCE's raw file layout, with
     train/val/test splits stated as the real dataset states them and hand-reconstructor estimates;
@@ -175,7 +176,7 @@ def synth(
         for note in ds.notes:
             typer.echo(f"note: {note}")
         typer.echo("convert it with:")
-        for line in ds.shell_lines(store if store is not None else Path(f"{out}-store")):
+        for line in ds.shell_lines(store if store is not None else Path("stores") / out.name):
             typer.echo(f"  {line}")
         example = out / datasets.EXAMPLE
         if ds.example is not None and fmt is not None:
