@@ -389,26 +389,11 @@ def test_store_reads_refuse_values_the_writer_would_not_write(store):
 def _server(folder, *, trickle=(), endless=(), redirect=None, stall=False):
     """A static server on `folder`: paths in `trickle` answer one byte every 0.2 s, `endless` never end,
     every path redirects to `redirect` when given; `stall` accepts connections and never answers."""
-    if stall:
-        sock = socket.socket()
-        sock.bind(("127.0.0.1", 0))
-        sock.listen(16)
-        held = []
+    if stall:  # the same stalled server as the sharing tests
+        from test_sharing import serve_with
 
-        def accept():
-            while True:
-                try:
-                    held.append(sock.accept()[0])
-                except OSError:
-                    return
-
-        threading.Thread(target=accept, daemon=True).start()
-        try:
-            yield f"http://127.0.0.1:{sock.getsockname()[1]}"
-        finally:
-            sock.close()
-            for c in held:
-                c.close()
+        with serve_with(folder, stall=True) as url:
+            yield url
         return
 
     class Handler(http.server.SimpleHTTPRequestHandler):

@@ -11,27 +11,17 @@ import torch
 from typer.testing import CliRunner
 
 from hope_data.errors import HopeError
-from hope_data.store import StoreWriter
 from hope_model.evaluate import app as eval_app
 from hope_model.evaluate import cli as eval_cli
 from hope_model.evaluate import evaluate_checkpoint, mano_input_label, write_report
 from hope_model.train import train
-from test_train import mano, plane_track, tiny_config  # noqa: F401  (mano: a fixture)
+from test_train import mano, plane_track, tiny_config, write_store  # noqa: F401  (mano: a fixture)
 from test_train_mixture import attach_offset_estimates
 
 
 def write_origin_store(path, tracks, mano_origin, source="pvdb"):
     """A kPa store whose own MANO came from `mano_origin` (PVDB's converter records the estimates' format)."""
-    attrs = {"source": source, "source_release": "test", "pressure_unit": "kPa",
-             "contact_rule": {"kind": "force", "threshold": 1.0, "unit": "kPa"}, "mano_origin": mano_origin,
-             "image_mode": "none", "licence": {"name": "test", "redistribution": "allowed"},
-             "converter": {"name": "test", "version": "0"}}
-    writer = StoreWriter(path, attrs)
-    for track in tracks:
-        writer.add_track(track)
-    writer.mark_unit_done("all", len(tracks))
-    writer.publish()
-    return path
+    return write_store(path, tracks, source=source, mano_origin=mano_origin)
 
 
 @pytest.fixture(scope="module")

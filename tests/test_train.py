@@ -73,10 +73,10 @@ def plane_track(mano_dir, track_id, side, n, rng, *, unit="kPa", pressure_labell
     return Track(track_id, split, side, "cam0", track_id, f, [b""] * n), verts
 
 
-def write_store(path, tracks, unit="kPa", source=None):
+def write_store(path, tracks, unit="kPa", source=None, mano_origin="ground_truth"):
     threshold = 1.0 if unit == "kPa" else 0.025
     attrs = {"source": source or f"plane_{unit}", "source_release": "test", "pressure_unit": unit,
-             "contact_rule": {"kind": "force", "threshold": threshold, "unit": unit}, "mano_origin": "ground_truth",
+             "contact_rule": {"kind": "force", "threshold": threshold, "unit": unit}, "mano_origin": mano_origin,
              "image_mode": "none", "licence": {"name": "test", "redistribution": "allowed"},
              "converter": {"name": "test", "version": "0"}}
     writer = StoreWriter(path, attrs)
