@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.hope-installed
 
-.PHONY: setup test fuzz demo demo-ablation train ablations bench clean
+.PHONY: setup test fuzz demo demo-ablation train paper ablations robustness tables bench clean
 
 setup: $(STAMP)
 
@@ -41,15 +41,48 @@ demo-ablation: $(STAMP)
 train: $(STAMP)
 	$(VENV)/bin/hope-train configs/paper.yaml
 
-# Tables 3 and 4: train every row of configs/ablations/ (a GPU job), score each on the test split of
-# ABLATION_STORES; the last row's eval/tables.md compares all rows (hope-eval --compare).
-ABLATION_STORES ?= stores/opentouch stores/pvdb stores/dexycb stores/arctic
-ablations: $(STAMP)
-	set -e; compare=""; last=""; for c in configs/ablations/*.yaml; do \
-	  n=$$(basename $$c .yaml); $(VENV)/bin/hope-train $$c; \
-	  $(VENV)/bin/hope-eval runs/$$n/checkpoint_last.pt $(ABLATION_STORES) --out runs/$$n/eval $$compare; \
-	  compare="$$compare --compare runs/$$n/eval/metrics.json"; last=runs/$$n/eval/tables.md; done; \
-	echo "all rows: $$last"
+# The paper's tables (docs/training.md, "Reproducing the paper's tables"). A GPU job on the real stores:
+#   make paper        train configs/paper.yaml (runs/paper), score it, print Tables 1-5a (configs/paper_tables.yaml)
+#   make ablations    make paper, then every other row of Tables 3 and 4 (ABLATION_ROWS), each trained and scored
+#   make robustness   Table 5a: the full model under test-time hand-input noise (runs/paper/eval_robustness)
+#   make tables       print the tables again from what runs/ holds
+# Each source is scored on the splits it has: EVAL_STORES gives STORE@SPLIT where a source lacks a test part
+# (ARCTIC's test subject is not released: val, and the tables say so). A checkpoint scores a store in another
+# pressure unit through the scale it recorded (learned or given); without one that store's pressure is n/a.
+# Small runs (the test suite): CONFIGS, RUNS, EVAL_STORES, TRAIN_ARGS (hope-train overrides) and EVAL_ARGS.
+CONFIGS ?= configs
+RUNS ?= runs
+STORES ?= stores
+EVAL_STORES ?= $(STORES)/opentouch $(STORES)/pvdb $(STORES)/dexycb $(STORES)/arctic@val
+ABLATION_ROWS ?= table3_ot table3_ot_pv table4_pose_only table4_rgb_only table4_rgb_pose_no_temporal \
+	table4_pose_sequence table4_video
+TRAIN_ARGS ?=
+EVAL_ARGS ?=
+TABLES_SPEC ?= configs/paper_tables.yaml
+HOPE_TRAIN = $(VENV)/bin/hope-train
+HOPE_EVAL = $(VENV)/bin/hope-eval
+TABLES = $(PY) -m hope_model.tables $(RUNS) --spec $(TABLES_SPEC) --out $(RUNS)/tables.md
+
+paper: $(STAMP)
+	$(HOPE_TRAIN) $(CONFIGS)/paper.yaml $(TRAIN_ARGS) --out $(RUNS)/paper
+	$(HOPE_EVAL) $(RUNS)/paper/checkpoint_last.pt $(EVAL_STORES) --out $(RUNS)/paper/eval $(EVAL_ARGS) > $(RUNS)/paper/eval.log
+	$(TABLES)
+
+ablations: paper
+	set -e; for n in $(ABLATION_ROWS); do \
+	  $(HOPE_TRAIN) $(CONFIGS)/ablations/$$n.yaml $(TRAIN_ARGS) --out $(RUNS)/$$n; \
+	  $(HOPE_EVAL) $(RUNS)/$$n/checkpoint_last.pt $(EVAL_STORES) --out $(RUNS)/$$n/eval $(EVAL_ARGS) > $(RUNS)/$$n/eval.log; \
+	done
+	$(TABLES)
+
+robustness: $(STAMP)
+	test -f $(RUNS)/paper/checkpoint_last.pt || $(MAKE) paper
+	$(HOPE_EVAL) $(RUNS)/paper/checkpoint_last.pt $(EVAL_STORES) --robustness --no-baselines \
+	  --out $(RUNS)/paper/eval_robustness $(EVAL_ARGS) > $(RUNS)/paper/eval_robustness.log
+	$(TABLES)
+
+tables: $(STAMP)
+	$(TABLES)
 
 bench: $(STAMP)
 	$(PY) benchmarks/run_all.py --out bench_out

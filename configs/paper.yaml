@@ -19,6 +19,7 @@ model:
   use_rgb: true
   use_pose: true
   use_temporal: true
+  use_global_transform: true   # phi, tau in every vertex token (eq. 1)
   force_scale: null       # set from the training labels (median contact pressure, kPa)
 data:
   stores:
@@ -26,7 +27,8 @@ data:
     - {path: stores/pvdb, weight: 130, split: train, hand_input: hawor}
     - {path: stores/dexycb, weight: 30, split: train, hand_input: hawor}
     - {path: stores/arctic, weight: 187, split: train, hand_input: hawor}
-  val_stores:
+  val_stores:   # the val part of every source that has one (OpenTouch: 5 % of clips, converters/opentouch.py)
+    - {path: stores/opentouch, split: val, hand_input: hawor}
     - {path: stores/pvdb, split: val, hand_input: hawor}
     - {path: stores/dexycb, split: val, hand_input: hawor}
     - {path: stores/arctic, split: val, hand_input: hawor}

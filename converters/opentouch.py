@@ -13,9 +13,10 @@ constant value below rest through the whole scene file (DEAD_TAXEL_RULE); its ve
 `pressure_valid` unless another live taxel covers them. One glove's bad data costs its track only.
 
 Splits: `--split-file` (JSON {"train": ["scene::clip", ...], "val": [...], ...}); otherwise a
-deterministic 80/10/10 split by clip (sorted `scene::clip` keys shuffled with random.Random(42),
-first 10% val, next 10% test). This is NOT the authors' split, whose order depends on their own
-preprocessed frame table.
+deterministic split by clip in the paper's proportions (1,637 / 190 training / test clips: sorted
+`scene::clip` keys shuffled with random.Random(42), the first 5 % val, the next 190/1,827 = 10.4 % test,
+the rest train; the rule is recorded in the store's attributes under `split`). This is NOT the
+authors' split, whose order depends on their own preprocessed frame table.
 """
 from __future__ import annotations
 
@@ -181,12 +182,30 @@ def _normal_key(key: str) -> tuple[str, int | str]:
     return scene, (n if n is not None else clip)  # demo_5 and demo_05 are the same clip
 
 
-def default_splits(keys: list[str], seed: int = 42) -> dict[str, str]:
+# The paper's OpenTouch split: 1,637 training and 190 test clips (190 / 1,827 = 10.4 % test). The paper
+# states no validation part; ours is 5 % of the clips, taken from the paper's training part, so that the
+# paper's test share holds and validation (configs/paper.yaml data.val_stores) never sees a test clip.
+PAPER_TEST_FRACTION = 190 / 1827
+DEFAULT_VAL_FRACTION = 0.05
+DEFAULT_SPLIT_SEED = 42
+
+
+def default_splits(keys: list[str], seed: int = DEFAULT_SPLIT_SEED, *, test_fraction: float = PAPER_TEST_FRACTION,
+                   val_fraction: float = DEFAULT_VAL_FRACTION) -> dict[str, str]:
+    """Deterministic split by clip: sorted keys shuffled with random.Random(seed); the first
+    round(val_fraction n) are val, the next round(test_fraction n) test, the rest train. The defaults are
+    the paper's test share (190 / 1,827) and a 5 % val part carved from its training part
+    (`test_fraction=0.1, val_fraction=0.1` is the toolkit's earlier 80/10/10)."""
     order = sorted(keys)
     random.Random(seed).shuffle(order)
-    n_val = round(0.1 * len(order))
-    n_test = round(0.1 * len(order))
+    n_val = round(val_fraction * len(order))
+    n_test = round(test_fraction * len(order))
     return {k: ("val" if i < n_val else "test" if i < n_val + n_test else "train") for i, k in enumerate(order)}
+
+
+def default_split_rule() -> str:
+    return (f"deterministic by clip, seed {DEFAULT_SPLIT_SEED}: val {DEFAULT_VAL_FRACTION:.0%}, test "
+            f"{PAPER_TEST_FRACTION:.4f} (the paper's 190 of 1,827 clips), train the rest (not the authors' order)")
 
 
 def read_split_file(path: Path, keys: list[str]) -> dict[str, str]:
@@ -333,7 +352,7 @@ class OpenTouchConverter(Converter):
         self.annotations_dir = Path(ann) if ann is not None else None
         self.labels, self.label_join = self._join_labels(read_annotations(self.annotations_dir))
         self.splits = read_split_file(split_file, self.clips) if split_file else default_splits(self.clips)
-        self.split_source = str(split_file) if split_file else "deterministic 80/10/10 by clip, seed 42 (not the authors' order)"
+        self.split_source = str(split_file) if split_file else default_split_rule()
         self.only_split = only_split
 
     # ------------------------------------------------------------------ labels

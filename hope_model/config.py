@@ -28,6 +28,10 @@ class ModelConfig:
     use_rgb: bool = True
     use_pose: bool = True
     use_temporal: bool = True
+    # phi and tau (W_phi 6D orientation, W_tau translation) in every vertex token. The paper's "RGB only"
+    # row (Table 4) leaves only e_v: model.use_pose=false with model.use_global_transform=false
+    # (use_pose=false alone keeps the global orientation and translation, which are hand input too).
+    use_global_transform: bool = True
     vertex_scale: float = 10.0  # hand-local vertices are ~0.1 m; scaled to ~unit before W_v
     # pressure = sigmoid(contact_logit - pressure_gate_shift) * force. Training the contact head with
     # BCE pos_weight w raises its logits by about ln w; a shift of ln w keeps the pressure gate the

@@ -263,6 +263,107 @@ def _store_source_name(store_path) -> str:
     return str(open_store(store_path).attrs.get("source"))
 
 
+PREDICTIONS_LAYOUT = (
+    "A predictions file is one .npz per store (`hope-eval --predictions FILE STORE`): `pressure` float (N, 778) in "
+    "the store's pressure unit and `contact_prob` float (N, 778) in [0, 1] (or `contact` bool (N, 778)), row i for "
+    "the store's frame i (N = the store's frame count; frame i is `frames.zarr` row i, tracks in the store's order); "
+    "or the same arrays for a subset of frames with `frame` int (M,) giving each row's store frame. A frame without "
+    "a row, or a row with NaN, counts as predicting no contact and zero pressure (HACO's rule: every sample counts). "
+    "`pressure` may be left out for a contact-only method (pressure n/a)."
+)
+
+
+def predictions_predictor(path: str | Path, store) -> tuple[Predictor, bool]:
+    """(predictor over StoreClips batches, whether the file has pressure) for a predictions .npz (PREDICTIONS_LAYOUT).
+
+    Every labelled frame of the chosen split is scored, whether or not the store holds a hand input for it."""
+    path = Path(path)
+    try:
+        data = dict(np.load(path, allow_pickle=False))
+    except (OSError, ValueError) as e:
+        raise HopeError(f"{path}: not a readable .npz ({type(e).__name__})") from None
+    n = int(store.num_frames)
+    if "contact_prob" in data:
+        prob = np.asarray(data["contact_prob"], dtype=np.float32)
+    elif "contact" in data:
+        prob = np.asarray(data["contact"]).astype(np.float32)
+    else:
+        raise HopeError(f"{path}: field 'contact_prob' (or 'contact') missing")
+    has_pressure = "pressure" in data
+    pressure = np.asarray(data["pressure"], dtype=np.float32) if has_pressure else np.zeros_like(prob)
+    rows = np.asarray(data["frame"], dtype=np.int64) if "frame" in data else np.arange(len(prob))
+    for name, a in (("contact_prob", prob), ("pressure", pressure)):
+        if a.ndim != 2 or a.shape[1] != 778 or len(a) != len(rows):
+            raise HopeError(f"{path}: field '{name}' has shape {a.shape}, expected ({len(rows)}, 778)")
+    if "frame" not in data and len(prob) != n:
+        raise HopeError(f"{path}: {len(prob)} rows but the store has {n} frames; give 'frame' for a subset")
+    if len(rows) and (rows.min() < 0 or rows.max() >= n):
+        raise HopeError(f"{path}: field 'frame' holds indices outside the store's {n} frames")
+    full_p, full_c = np.zeros((n, 778), np.float32), np.zeros((n, 778), np.float32)
+    ok = np.isfinite(prob).all(1) & np.isfinite(pressure).all(1)
+    full_c[rows[ok]], full_p[rows[ok]] = np.clip(prob[ok], 0.0, 1.0), pressure[ok]
+    starts = np.array([t.start for t in store.tracks], dtype=np.int64)
+
+    def predict(batch: dict) -> dict:
+        ti = batch["track_index"].cpu().numpy().reshape(-1)
+        cs = batch["clip_start"].cpu().numpy().reshape(-1)
+        t = batch["contact"].shape[1]
+        frames = starts[ti][:, None] + cs[:, None] + np.arange(t)[None, :]
+        batch["mano_valid"] = torch.ones_like(batch["mano_valid"])  # a method's own inputs: every frame counts
+        return {"contact_prob": torch.from_numpy(full_c[frames]), "pressure": torch.from_numpy(full_p[frames])}
+
+    return predict, has_pressure
+
+
+def evaluate_predictions(files: list[str | Path], stores: list[str | Path], *, split: str | None = "test",
+                         batch_size: int = 8, clip_len: int = 10, method: str = "predictions",
+                         baselines: bool = True) -> dict:
+    """Score prediction files (one per store, PREDICTIONS_LAYOUT) with hope-eval's protocol: same windows,
+    same metrics, same report. No model, hand or backbone is needed."""
+    from hope_data.store import open_store
+
+    if len(files) != len(stores):
+        raise HopeError(f"--predictions: {len(files)} file(s) for {len(stores)} store(s); give one per store, in order")
+    results = {"checkpoint": f"predictions: {', '.join(str(f) for f in files)}", "checkpoint_step": 0, "split": split,
+               "model": {}, "trained_on": [], "mano_standin": False, "backbone": {"id": None, "standin": False},
+               "protocol": list(PROTOCOL) + [PREDICTIONS_LAYOUT], "stores": [], "method": method}
+    for file, spec in zip(files, stores):
+        store_path, store_split = parse_store_spec(spec, split)
+        dataset = StoreClips(store_path, clip_len=clip_len, split=store_split, use_rgb=False, cover_all=True,
+                             hand_input="gt")
+        if len(dataset) == 0:
+            raise HopeError(f"{store_path}: no track in split {store_split!r}")
+        info = dataset.info
+        predict, file_pressure = predictions_predictor(file, open_store(store_path))
+        predictors = {method: predict}
+        if baselines:
+            predictors["baseline_zero"] = zero_predictor
+        scores = evaluate_dataset(dataset, predictors, poser=None, use_pose=False, batch_size=batch_size)
+        pressure_scored = info.has_pressure and file_pressure
+        if not pressure_scored:
+            for metrics in scores.values():
+                metrics.update({k: None for k in PRESSURE_METRICS})
+        results["stores"].append({
+            "store": str(store_path), "source": info.name, "split": store_split,
+            "pressure_unit": info.pressure_unit if info.has_pressure else None, "has_pressure": info.has_pressure,
+            "pressure_scoring": "the file's values, in the store's unit" if pressure_scored else None,
+            "hand_input": "gt", "mano_origin": "the method's own", "clips": len(dataset), "results": scores,
+            "mano_standin": bool(info.mano_standin), "notes": [f"predictions from {file}"]})
+    return results
+
+
+def parse_store_spec(spec, default_split: str | None) -> tuple[Path, str | None]:
+    """`PATH` or `PATH@SPLIT` (a per-store split: ARCTIC has no released test subject, so `stores/arctic@val`);
+    `@all` scores every track. Returns (path, split or None for all)."""
+    text = str(spec)
+    if "@" in text and not Path(text).exists():
+        path, _, split = text.rpartition("@")
+        if not path or not split or "/" in split:
+            raise HopeError(f"{text}: expected STORE or STORE@SPLIT (e.g. stores/arctic@val)")
+        return Path(path), None if split == "all" else split
+    return Path(text), default_split
+
+
 def evaluate_checkpoint(
     checkpoint: str | Path,
     stores: list[str | Path],
@@ -277,6 +378,7 @@ def evaluate_checkpoint(
     backbone_weights: str | None = None,
     hand_input: str | None = None,
     progress: bool = False,
+    allow_unscaled: bool = True,
 ) -> dict:
     """Metrics per store: model, baselines (zero, per-vertex prior) and, optionally, the robustness sweep.
 
@@ -299,7 +401,7 @@ def evaluate_checkpoint(
         backbone = load_backbone(cfg.data.backbone_id, weights, device=device)
     trained_inputs = checkpoint_hand_inputs(ckpt)
     results = {"checkpoint": str(checkpoint), "checkpoint_step": int(ckpt["step"]), "split": split,
-               "model": {k: cfg.model.__dict__[k] for k in ("use_rgb", "use_pose", "use_temporal")},
+               "model": {k: cfg.model.__dict__[k] for k in ("use_rgb", "use_pose", "use_temporal", "use_global_transform")},
                "trained_on": [{"name": s.get("name"), "path": s.get("path"), "weight": s.get("weight"),
                                "hand_input": s.get("hand_input") or trained_inputs.get(str(s.get("name")), "gt"),
                                "mano_origin": s.get("mano_origin")}
@@ -308,27 +410,36 @@ def evaluate_checkpoint(
                "backbone": {"id": cfg.data.backbone_id if cfg.model.use_rgb else None,
                             "standin": any(bool(s.get("backbone_standin")) for s in ckpt.get("sources", []))},
                "protocol": list(PROTOCOL), "stores": []}
-    for store_path in stores:
+    for spec in stores:
+        store_path, store_split = parse_store_spec(spec, split)
         chosen = hand_input or trained_inputs.get(_store_source_name(store_path), "gt")
         dataset = StoreClips(
-            store_path, clip_len=cfg.data.clip_len, split=split, use_rgb=cfg.model.use_rgb,
+            store_path, clip_len=cfg.data.clip_len, split=store_split, use_rgb=cfg.model.use_rgb,
             backbone_id=cfg.data.backbone_id, decode_if_uncached=backbone is not None, cover_all=True,
             hand_input=chosen, block_frames=cfg.data.block_frames, cache_mb=cfg.data.block_cache_mb,
         )
         info = dataset.info
         to_store_unit, notes = 1.0, []
+        pressure_scored, pressure_scoring = info.has_pressure, "native"
         if info.has_pressure and ckpt.get("pressure_unit") and info.pressure_unit != ckpt["pressure_unit"]:
             scale = (ckpt.get("unit_scales") or {}).get(info.name)
-            if not scale:
+            if scale:
+                # predictions are in the model's unit: scored in the store's through the scale training recorded
+                to_store_unit = 1.0 / float(scale)
+                how = (ckpt.get("unit_reconciliation") or {}).get(info.name, {}).get("how", "recorded")
+                pressure_scoring = f"{how} scale"
+                notes.append(f"pressure scored in the store's unit {info.pressure_unit!r}: predictions divided by the "
+                             f"checkpoint's {how} scale {float(scale):.6g} {ckpt['pressure_unit']} per {info.pressure_unit}")
+            elif not allow_unscaled:
                 raise HopeError(f"{store_path}: field 'pressure_unit' is {info.pressure_unit!r}, the checkpoint predicts "
                                 f"{ckpt['pressure_unit']!r} and has no unit scale for source {info.name!r}")
-            # predictions are in the model's unit: scored in the store's through the scale training recorded
-            to_store_unit = 1.0 / float(scale)
-            how = (ckpt.get("unit_reconciliation") or {}).get(info.name, {}).get("how", "recorded")
-            notes.append(f"pressure scored in the store's unit {info.pressure_unit!r}: predictions divided by the "
-                         f"checkpoint's {how} scale {float(scale):.6g} {ckpt['pressure_unit']} per {info.pressure_unit}")
+            else:  # a model that never met this source's unit: contact is scored, pressure is n/a (never a guess)
+                pressure_scored, pressure_scoring = False, "not scored (no unit scale)"
+                notes.append(f"pressure not scored: the store is {info.pressure_unit!r}, the checkpoint predicts "
+                             f"{ckpt['pressure_unit']!r} and recorded no scale for source {info.name!r} (it did not "
+                             "train on it); contact is scored")
         if len(dataset) == 0:
-            raise HopeError(f"{store_path}: no track in split {split!r}")
+            raise HopeError(f"{store_path}: no track in split {store_split!r}")
         predictors = {"vertexformer": rescaled_pressure(model_predictor(model), to_store_unit)}
         if baselines:
             predictors["baseline_zero"] = zero_predictor
@@ -352,12 +463,13 @@ def evaluate_checkpoint(
                       source_tokens=source_token_ids(cfg.model, [info.name], str(store_path)))
         where = f"eval {info.name}"
         scores = evaluate_dataset(dataset, predictors, progress_desc=where if progress else None, **common)
-        if not info.has_pressure:  # a contact-only source has no pressure to score: n/a, not 0
+        if not pressure_scored:  # a contact-only source has no pressure to score: n/a, not 0
             for metrics in scores.values():
                 metrics.update({k: None for k in PRESSURE_METRICS})
-        entry = {"store": str(store_path), "source": info.name,
+        entry = {"store": str(store_path), "source": info.name, "split": store_split,
                  "pressure_unit": info.pressure_unit if info.has_pressure else None,
-                 "has_pressure": info.has_pressure, "hand_input": chosen,
+                 "has_pressure": info.has_pressure, "pressure_scoring": pressure_scoring if info.has_pressure else None,
+                 "hand_input": chosen,
                  "mano_origin": mano_origin_of(dataset.store, chosen), "clips": len(dataset), "results": scores,
                  "mano_standin": bool(info.mano_standin), "notes": notes}
         if robustness:
@@ -367,7 +479,7 @@ def evaluate_checkpoint(
                 for level in levels:
                     m = evaluate_dataset(dataset, {"vertexformer": predictors["vertexformer"]}, noise=(kind, float(level)),
                                          progress_desc=f"{where} {kind}={level}" if progress else None, **common)
-                    if not info.has_pressure:
+                    if not pressure_scored:
                         m["vertexformer"].update({k: None for k in PRESSURE_METRICS})
                     entry["robustness"][kind][str(level)] = m["vertexformer"]
         results["stores"].append(entry)
@@ -387,6 +499,12 @@ def _table(header: list[str], rows: list[list]) -> list[str]:
         "| " + " | ".join(_fmt(v) for v in row) + " |" for row in rows]
 
 
+def _src(entry: dict, results: dict) -> str:
+    """A store's source name, with its split where it differs from the run's (ARCTIC: val)."""
+    split = entry.get("split", results.get("split"))
+    return entry["source"] if split == results.get("split") else f"{entry['source']} ({split or 'all'} split)"
+
+
 def paper_tables(results: dict, compare: list[dict] | None = None) -> str:
     """The paper's table layouts: Table 1 (contact), Table 2 (pressure, PVDB pad IoUs), HACO's
     C-Pre/C-Rec/C-F1 (MOW's protocol), Tables 3/4 (one row per run: training data and inputs;
@@ -397,7 +515,7 @@ def paper_tables(results: dict, compare: list[dict] | None = None) -> str:
     L += ["Protocol of every number:", ""] + [f"- {line}" for line in results.get("protocol", PROTOCOL)] + [""]
     L += ["## Table 1 — contact estimation", ""]
     L += _table(["source", "MANO input", "method", "frame P", "frame R", "frame F1", "vertex P", "vertex R", "vertex F1"],
-                [[e["source"], mano_input_label(e), name] + [m.get(f"{lvl}_{k}") for lvl in ("frame", "vertex")
+                [[_src(e, results), mano_input_label(e), name] + [m.get(f"{lvl}_{k}") for lvl in ("frame", "vertex")
                                                                    for k in ("precision", "recall", "f1")]
                  for e in stores for name, m in e["results"].items()]) + [""]
     L += ["## Table 2 — pressure estimation", ""]
@@ -406,13 +524,13 @@ def paper_tables(results: dict, compare: list[dict] | None = None) -> str:
         if not e.get("has_pressure", True):
             continue
         for name, m in e["results"].items():
-            rows.append([e["source"], _unit(e), mano_input_label(e), name, m.get("mae_all"), m.get("rmse_all"),
+            rows.append([_src(e, results), _unit(e), mano_input_label(e), name, m.get("mae_all"), m.get("rmse_all"),
                          m.get("mae_contact"), m.get("mae_non_contact"), m.get("pad_contact_iou"), m.get("pad_volumetric_iou")])
     L += (_table(["source", "unit", "MANO input", "method", "MAE", "RMSE", "MAE contact", "MAE non-contact",
                   "pad contact IoU", "pad volumetric IoU"], rows) if rows else ["No pressure-labelled store was scored."]) + [""]
     L += ["## HACO metrics (MOW protocol: per-sample C-Pre / C-Rec / C-F1)", ""]
     L += _table(["source", "MANO input", "method", "C-Pre", "C-Rec", "C-F1", "samples", "without input"],
-                [[e["source"], mano_input_label(e), name, m.get("haco_precision"), m.get("haco_recall"),
+                [[_src(e, results), mano_input_label(e), name, m.get("haco_precision"), m.get("haco_recall"),
                   m.get("haco_f1"), m.get("contact_samples"), m.get("frames_without_input")]
                  for e in stores for name, m in e["results"].items()]) + [""]
     runs = [results] + list(compare or [])
@@ -532,16 +650,24 @@ def cli(
     compare: Annotated[Optional[list[Path]], typer.Option(help="Another run's metrics.json: adds its row to "
                                                           "tables.md's Tables 3/4 (repeatable).")] = None,
     progress: Annotated[bool, typer.Option(help="Show progress.")] = True,
+    predictions: Annotated[Optional[list[Path]], typer.Option(help="Score a method's predictions instead of "
+                                                              "CHECKPOINT (pass '-' as CHECKPOINT): one .npz per "
+                                                              "STORE, in order (layout: docs/training.md).")] = None,
 ) -> None:
     """Score CHECKPOINT on each STORE: contact F1/P/R (frame, vertex, HACO), pressure MAE/RMSE, pad IoUs.
 
     Writes OUT/metrics.json, OUT/metrics.md and OUT/tables.md (the paper's table layouts)."""
     try:
         others = [read_results(p) for p in compare or []]
-        results = evaluate_checkpoint(
-            checkpoint, stores, split=None if split == "all" else split, mano_dir=mano_dir, device=device,
-            batch_size=batch_size, robustness=robustness, baselines=baselines, hand_input=hand_input, progress=progress,
-        )
+        if predictions:
+            results = evaluate_predictions(predictions, stores, split=None if split == "all" else split,
+                                           batch_size=batch_size or 8, baselines=baselines)
+        else:
+            results = evaluate_checkpoint(
+                checkpoint, stores, split=None if split == "all" else split, mano_dir=mano_dir, device=device,
+                batch_size=batch_size, robustness=robustness, baselines=baselines, hand_input=hand_input,
+                progress=progress,
+            )
         json_path, md_path = write_report(results, out, others)
     except HopeError as exc:
         typer.echo(f"error: {exc}", err=True)

@@ -139,7 +139,9 @@ class VertexFormer(nn.Module):
 
     use_pose=False replaces the posed vertices by the fixed `canonical_vertices` buffer (the
     flat, zero-shape template; set it with `set_canonical_vertices`) and keeps phi and tau, which
-    are the global transform, not the hand pose.
+    are the global transform, not the hand pose; use_global_transform=False drops phi and tau. With
+    both off a token is e_v + W_v(template vertex), a fixed vector per vertex: only e_v (Table 4's
+    "RGB only").
     """
 
     def __init__(self, cfg: ModelConfig, self_attention=SelfAttention, cross_attention=CrossAttention):
@@ -180,7 +182,8 @@ class VertexFormer(nn.Module):
         else:
             verts = self.canonical_vertices.expand(b, t, NUM_VERTICES, 3)
         z = self.vertex_embed + self.vertex_proj(verts * self.cfg.vertex_scale)
-        z = z + (self.orient_proj(rotation_6d(orient)) + self.transl_proj(transl)).unsqueeze(2)
+        if self.cfg.use_global_transform:
+            z = z + (self.orient_proj(rotation_6d(orient)) + self.transl_proj(transl)).unsqueeze(2)
         if self.cfg.source_embedding:
             if "source_token" not in batch:
                 raise HopeError("model.source_embedding: the batch names no source (source_token)")

@@ -421,12 +421,18 @@ def test_splits_deterministic_and_file(tmp_path, world, mano_dir):
     a = ot.default_splits(keys)
     assert a == ot.default_splits(list(reversed(keys)))
     counts = {s: sum(v == s for v in a.values()) for s in ("train", "val", "test")}
-    assert counts == {"train": 80, "val": 10, "test": 10}
+    # the paper's proportions: 190 of 1,827 clips test (10.4 of 100), 5 % val out of the training part
+    assert counts == {"train": 85, "val": 5, "test": 10}
     import random
 
     order = sorted(keys)
     random.Random(42).shuffle(order)
-    assert all(a[k] == "val" for k in order[:10]) and all(a[k] == "test" for k in order[10:20])
+    assert all(a[k] == "val" for k in order[:5]) and all(a[k] == "test" for k in order[5:15])
+    real = ot.default_splits([f"s::demo_{i:04d}" for i in range(1827)])
+    real_counts = {s: sum(v == s for v in real.values()) for s in ("train", "val", "test")}
+    assert real_counts == {"train": 1637 - 91, "val": 91, "test": 190}
+    old = ot.default_splits(keys, test_fraction=0.1, val_fraction=0.1)  # the earlier 80/10/10, still available
+    assert sorted(old.values()).count("train") == 80
     info, _, _ = world
     split_file = tmp_path / "split.json"
     split_file.write_text(json.dumps({"train": ["fablab_ml_p1::demo_0"], "test": [["office_ml_p1", "demo_000"]]}))

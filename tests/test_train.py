@@ -492,20 +492,38 @@ def test_paper_config_and_one_config_per_ablation_row():
     assert all(s.hand_input == "hawor" for s in paper.data.stores + paper.data.val_stores)
     assert paper.train.loss_normalisation == "frame" and (paper.model.dim, paper.model.layers, paper.model.heads) == (64, 2, 4)
     base = yaml.safe_load((root / "paper.yaml").read_text())
+    no_ev = {"use_pose": False, "use_global_transform": False}  # only e_v: the paper's RGB only / Video
     expected = {
-        "table3_pv": ({"pvdb"}, {}), "table3_pv_hoi": ({"pvdb", "dexycb", "arctic"}, {}),
-        "table3_ot_pv": ({"opentouch", "pvdb"}, {}), "table3_ot_pv_hoi": (set(stores), {}),
-        "table4_pose_only": (set(stores), {"use_rgb": False}), "table4_rgb_only": (set(stores), {"use_pose": False}),
-        "table4_rgb_pose_no_temporal": (set(stores), {"use_temporal": False}), "table4_rgb_pose_temporal": (set(stores), {}),
+        "table3_ot": ({"opentouch"}, {}), "table3_ot_pv": ({"opentouch", "pvdb"}, {}),
+        "table3_ot_pv_hoi": (set(stores), {}),
+        "table3_pv": ({"pvdb"}, {}), "table3_pv_hoi": ({"pvdb", "dexycb", "arctic"}, {}),  # not paper rows, kept
+        "table4_pose_only": (set(stores), {"use_rgb": False, "use_temporal": False}),
+        "table4_rgb_only": (set(stores), {**no_ev, "use_temporal": False}),
+        "table4_rgb_pose_no_temporal": (set(stores), {"use_temporal": False}),
+        "table4_pose_sequence": (set(stores), {"use_rgb": False}),
+        "table4_video": (set(stores), no_ev),
+        "table4_rgb_pose_temporal": (set(stores), {}),
     }
     assert sorted(p.stem for p in (root / "ablations").glob("*.yaml")) == sorted(expected)
     for name, (names, flags) in expected.items():
         raw = yaml.safe_load((root / "ablations" / f"{name}.yaml").read_text())
         load_config(root / "ablations" / f"{name}.yaml")  # valid
         assert {Path(s["path"]).name for s in raw["data"]["stores"]} == names
-        assert [s for s in raw["data"]["stores"]] == [s for s in base["data"]["stores"] if Path(s["path"]).name in names]
+        # a relative-only run (OT) trains in relative units: no learned scale without a kPa store
+        want = [{k: v for k, v in s.items() if not (names == {"opentouch"} and k == "unit_scale")}
+                for s in base["data"]["stores"] if Path(s["path"]).name in names]
+        assert raw["data"]["stores"] == want
+        assert raw["data"]["val_stores"] == [s for s in base["data"]["val_stores"] if Path(s["path"]).name in names]
         assert raw["model"] == {**base["model"], **flags} and raw["train"] == {**base["train"], "out": f"runs/{name}"}
-        assert {k: v for k, v in raw["data"].items() if k != "stores"} == {k: v for k, v in base["data"].items() if k != "stores"}
+        assert {k: v for k, v in raw["data"].items() if k not in ("stores", "val_stores")} == \
+            {k: v for k, v in base["data"].items() if k not in ("stores", "val_stores")}
+    # the paper's val parts: every source that has one, OpenTouch's included
+    assert {Path(s.path).name for s in paper.data.val_stores} == {"opentouch", "pvdb", "dexycb", "arctic"}
+    # the Makefile's rows are the paper's (Table 3's OT+PV+HOI and Table 4's Full are runs/paper)
+    make = (root.parent / "Makefile").read_text()
+    rows = make.split("ABLATION_ROWS ?=")[1].split("\nTRAIN_ARGS")[0].replace("\\", " ").split()
+    assert rows == ["table3_ot", "table3_ot_pv", "table4_pose_only", "table4_rgb_only", "table4_rgb_pose_no_temporal",
+                    "table4_pose_sequence", "table4_video"]
 
 
 def test_force_head_rises_toward_the_labels_instead_of_collapsing(tmp_path):
