@@ -64,7 +64,8 @@ def _arctic(root: Path, mano_dir: Path, quick: bool):
     from hope_data.synth.writers import arctic as writer
 
     seqs = [make_sequence("articulated_box", "palm_press", 8 if quick else 30, 4 + i, mano_dir, num_cameras=3,
-                          camera_style="ego+orbit", two_hands=True, render=False, sequence_id=f"box_grab_{i:02d}")
+                          camera_style="ego+orbit", two_hands=True, render=False, sequence_id=f"box_grab_{i:02d}",
+                          left_model="as-released")  # ARCTIC's fits: the left file as released
             for i in range(3)]
     writer.write(root, seqs, mano_dir=mano_dir)
     _replace_files(root.rglob("images/**/*.jpg"), _base_jpeg("arctic"))
@@ -73,13 +74,13 @@ def _arctic(root: Path, mano_dir: Path, quick: bool):
 
 def _dexycb(root: Path, mano_dir: Path, quick: bool):
     from converters.dexycb import DexYCBConverter
-    from hope_data.synth.world import SOURCE_PLANS, make_sequence, release_constraints
+    from hope_data.synth.world import make_sequence, release_constraints
     from hope_data.synth.writers import dexycb as writer
 
     n = 8 if quick else 30
     # what the release fixes (intrinsics per camera serial, the left model of its fits), as hope-synth does
     seqs = [make_sequence(kind, grasp, n, i, mano_dir, side=side, num_cameras=4, render=False,
-                          left_model=SOURCE_PLANS["dexycb"]["left_model"], **release_constraints("dexycb", i))
+                          **release_constraints("dexycb", i))
             for i, (kind, grasp, side) in enumerate([("box", "wrap", "right"), ("cylinder", "pinch", "left"),
                                                       ("box", "pinch", "right"), ("cylinder", "wrap", "right")])]
     writer.write(root, seqs, mano_dir=mano_dir)

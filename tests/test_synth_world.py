@@ -319,3 +319,22 @@ def test_scripted_fingertip_direction_follows_the_finger_alone(mano_dir):
     np.testing.assert_allclose(scripted[0], unit((1 - middle) * pad_n + middle * distal), atol=1e-9)
     assert reach(scripted[0]) > 0.004
     assert len({tuple(np.round(u, 6)) for u in drawn}) >= 2  # drawn: the random state chooses
+
+
+def test_release_constraints_pose_left_hands_with_the_sources_left_model(mano_dir):
+    """Every caller of release_constraints (hope-synth, the demo, the benchmarks) poses DexYCB's and ARCTIC's
+    left hands with the left file as released, the model their converters pose them with."""
+    from converters import arctic, dexycb
+    from hope_data.synth.world import make_sequence, release_constraints
+
+    assert release_constraints("dexycb", 0)["left_model"] == dexycb.LEFT_MODEL == "as-released"
+    assert release_constraints("arctic", 1)["left_model"] == arctic.LEFT_MODEL == "as-released"
+    assert "left_model" not in release_constraints("pvdb", 0)  # PVDB's hands are reconstructor estimates: fixed
+    seq = make_sequence("cylinder", "pinch", 2, 1, mano_dir, side="left", render=False, num_cameras=1,
+                        **{**release_constraints("dexycb", 0), "camera_fovs": None})
+    from hope_data.mano import get_layer, mano_vertices
+
+    h = seq.hand
+    want = mano_vertices(get_layer(mano_dir, "left", left_model="as-released"), h.global_orient, h.hand_pose, h.betas,
+                         h.transl)
+    np.testing.assert_allclose(h.vertices, want, atol=1e-6)

@@ -582,15 +582,17 @@ def release_constraints(source: str, index: int, width: int = 640, height: int =
     """make_sequence options for a source's sequence ``index`` that keep what its release holds fixed,
     as the source's writer assigns them: ARCTIC one allocentric rig per subject and one shape per
     object, DexYCB one set of intrinsics per camera serial, OpenTouch one head camera per scene file,
-    MOW its renderer's intrinsics for a width x height image."""
+    MOW its renderer's intrinsics for a width x height image; and the left MANO model the release's fits
+    use (SOURCE_PLANS' left_model: DexYCB and ARCTIC pose left hands with the file as released)."""
     if source == "arctic":
         from hope_data.synth.writers.arctic import object_index, subject_index
 
-        return {"rig_seed": subject_index(index), "object_seed": object_index(index)}
+        return {"rig_seed": subject_index(index), "object_seed": object_index(index),
+                "left_model": SOURCE_PLANS["arctic"]["left_model"]}
     if source == "dexycb":
         from hope_data.synth.writers.dexycb import CAMERA_FOVS_DEG
 
-        return {"camera_fovs": CAMERA_FOVS_DEG}
+        return {"camera_fovs": CAMERA_FOVS_DEG, "left_model": SOURCE_PLANS["dexycb"]["left_model"]}
     if source == "opentouch":
         from hope_data.synth.writers.opentouch import SCENE_FOVS_DEG, SCENES
 
@@ -622,7 +624,7 @@ def make_sequences(source: str, n: int, frames: int, seed: int, mano_dir=None, *
             kind, grasp, frames, int(rng.integers(2**31)), mano_dir, side=side,
             num_cameras=num_cameras or plan["cameras"], width=width, height=height, fps=fps, render=render,
             two_hands=(source == "arctic" and i % 2 == 1), camera_style=plan["style"],
-            sequence_id=f"{source}_{i:03d}_{kind}_{grasp}", left_model=plan.get("left_model", "fixed"), **kwargs))
+            sequence_id=f"{source}_{i:03d}_{kind}_{grasp}", **kwargs))
         if progress is not None:
             progress(1)
     return out
