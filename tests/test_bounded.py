@@ -149,9 +149,22 @@ def test_special_files_in_a_store_are_not_read(store, target, kind, capsys):
         return s.read("contact", 0, 20)
 
     _one_line_error(read, target.split("/")[-1], why, "not read")
-    for command in ("info", "validate"):
-        finished, _ = _bounded(lambda: _cli([command, str(store)], capsys))
-        assert finished, f"{command} hung"
+    def run(command):
+        from hope_data.cli import main
+
+        capsys.readouterr()
+        try:
+            main([command, str(store)])
+            code = 0
+        except SystemExit as e:
+            code = e.code
+        return code, capsys.readouterr().err
+
+    finished, got = _bounded(lambda: run("validate"))  # exit 1 listing the defect, one line each
+    assert finished and got[0] == 1 and why in got[1] and "not read" in got[1], got
+    assert "Traceback" not in got[1] and "unexpected" not in got[1]
+    finished, got = _bounded(lambda: run("info"))  # info reads the manifest and attributes: it finishes or refuses
+    assert finished and got[0] in (0, 1) and "Traceback" not in got[1] and "unexpected" not in got[1], got
 
 
 @pytest.mark.attack("manifest.json, zarr.json and a track table nested 100000 levels deep; manifest 'files: \"abc\"'"
