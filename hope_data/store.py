@@ -406,14 +406,13 @@ def _wrappers():
             return _chunk_allowance(MAX_CHUNK_BYTES if info is None else info[0])
 
         def _read(self, key: str, cap: int) -> bytes | None:
-            from hope_data import bounded
+            from hope_data.bounded import read_bytes
 
             if self.root is None:  # no location known: the wrapped store reads (tests of other stores)
                 return None
             if isinstance(self.root, Path):
-                return bounded.read_bytes(self.root / key, max_bytes=cap, what="this key", missing_ok=True,
-                                          root=self.root.parent)
-            return bounded.read_bytes(_join(self.root, key), max_bytes=cap, what="this key", missing_ok=True)
+                return read_bytes(self.root / key, max_bytes=cap, what="this key", missing_ok=True, root=self.root.parent)
+            return read_bytes(_join(self.root, key), max_bytes=cap, what="this key", missing_ok=True)
 
         async def get(self, key, prototype, byte_range=None):
             from hope_data.bounded import TooLarge
