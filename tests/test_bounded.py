@@ -31,18 +31,9 @@ DEEP = b"[" * 100000 + b"]" * 100000
 
 def _bounded(fn, seconds=30):
     """fn() in a thread: (finished, result or exception); a hang fails the test instead of the suite."""
-    out = {}
+    from test_sharing import _run_bounded
 
-    def target():
-        try:
-            out["value"] = fn()
-        except BaseException as e:  # noqa: BLE001 - handed back to the test
-            out["value"] = e
-
-    t = threading.Thread(target=target, daemon=True)
-    t.start()
-    t.join(seconds)
-    return not t.is_alive(), out.get("value")
+    return _run_bounded(fn, seconds)
 
 
 def _one_line_error(fn, *texts, seconds=30):

@@ -333,7 +333,7 @@ def _run_bounded(fn, seconds=60):
     def target():
         try:
             out["value"] = fn()
-        except Exception as e:  # noqa: BLE001 - handed back to the test
+        except BaseException as e:  # noqa: BLE001 - handed back to the test (a failed assertion too)
             out["value"] = e
 
     t = threading.Thread(target=target, daemon=True)

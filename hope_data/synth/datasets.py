@@ -180,11 +180,11 @@ def _camera_hand(hand, world_to_cam, mano_dir, left_model: str = "fixed") -> est
     if hand.side == "left" and left_model == "as-released":
         from dataclasses import replace
 
-        from hope_data.mano import load_mano_arrays, rest_wrist_joint
+        from hope_data.mano import get_layer, rest_wrist_joint
 
-        betas = np.asarray(hand.betas, np.float64)
-        shift = (rest_wrist_joint(load_mano_arrays(mano_dir, "left", "as-released"), betas)
-                 - rest_wrist_joint(load_mano_arrays(mano_dir, "left", "fixed"), betas))
+        betas = np.asarray(hand.betas, np.float64)  # the layers are cached: no MANO file read per video
+        shift = (rest_wrist_joint(get_layer(mano_dir, "left", left_model="as-released"), betas)
+                 - rest_wrist_joint(get_layer(mano_dir, "left", left_model="fixed"), betas))
         hand = replace(hand, transl=np.asarray(hand.transl, np.float64) + shift)
     return est.hand_in_camera(hand, np.asarray(world_to_cam, np.float64), mano_dir)
 
