@@ -32,11 +32,11 @@ fuzz: $(STAMP)
 	$(PY) tests/test_fuzz_readers.py --examples $(FUZZ_EXAMPLES) --random --memory 4
 
 demo: $(STAMP)
-	$(PY) -m hope_model.demo --out demo_out
+	$(PY) -m hope_apps.demo --out demo_out
 
 # the demo plus Table 4 in miniature: MANO-only and image-only models on the same data and steps
 demo-ablation: $(STAMP)
-	$(PY) -m hope_model.demo --out demo_out --ablation
+	$(PY) -m hope_apps.demo --out demo_out --ablation
 
 train: $(STAMP)
 	$(VENV)/bin/hope-train configs/paper.yaml

@@ -1,7 +1,7 @@
 """Conversion throughput per source at realistic image sizes, with 1 and 2 workers, the store size, and
 the projected wall time for the paper's 536k frames and the full releases on 16 cores, disk included.
 
-Raw data: each source's fixture writer (hope_data.synth.writers, the release's layout) on the
+Raw data: each source's fixture writer (converters/<source>/synth.py, the release's layout) on the
 generated stand-in hand, then every JPEG replaced by a distinct photo-like JPEG of the release's size
 (a comment segment makes each frame's bytes unique, so only images the source itself shares are
 deduplicated). Per-core figures are CPU seconds: the parent's own CPU (the store writer and the pool)
@@ -59,9 +59,9 @@ def _replace_files(files, base: bytes) -> int:
 
 
 def _arctic(root: Path, mano_dir: Path, quick: bool):
-    from converters.arctic import ArcticConverter
+    from converters.arctic.convert import ArcticConverter
     from hope_data.synth.world import make_sequence
-    from hope_data.synth.writers import arctic as writer
+    from converters.arctic import synth as writer
 
     seqs = [make_sequence("articulated_box", "palm_press", 8 if quick else 30, 4 + i, mano_dir, num_cameras=3,
                           camera_style="ego+orbit", two_hands=True, render=False, sequence_id=f"box_grab_{i:02d}",
@@ -73,9 +73,10 @@ def _arctic(root: Path, mano_dir: Path, quick: bool):
 
 
 def _dexycb(root: Path, mano_dir: Path, quick: bool):
-    from converters.dexycb import DexYCBConverter
-    from hope_data.synth.world import make_sequence, release_constraints
-    from hope_data.synth.writers import dexycb as writer
+    from converters.dexycb.convert import DexYCBConverter
+    from converters.synth_datasets import release_constraints
+    from hope_data.synth.world import make_sequence
+    from converters.dexycb import synth as writer
 
     n = 8 if quick else 30
     # what the release fixes (intrinsics per camera serial, the left model of its fits), as hope-synth does
@@ -89,9 +90,9 @@ def _dexycb(root: Path, mano_dir: Path, quick: bool):
 
 
 def _pvdb(root: Path, mano_dir: Path, quick: bool):
-    from converters.pvdb import PVDBConverter
-    from hope_data.synth.writers import estimates as est_writer
-    from hope_data.synth.writers import pvdb as writer
+    from converters.pvdb.convert import PVDBConverter
+    from converters.pvdb import synth as pvdb_synth
+    from converters.pvdb import synth as writer
     from test_synth_writer_pvdb import pad_sequence, rect_map
 
     n = 4 if quick else 15
@@ -99,7 +100,7 @@ def _pvdb(root: Path, mano_dir: Path, quick: bool):
             pad_sequence(mano_dir, side="left", frames=n, tilt_deg=12.0, lift_m=0.002, seq_id="tilt"),
             pad_sequence(mano_dir, frames=n, tilt_deg=6.0, seq_id="tilt6")]
     records = writer.write(root, seqs, split="test")
-    est_writer.write(root / "estimates", [seqs[r["index"]] for r in records], fmt="hope", mano_dir=mano_dir,
+    pvdb_synth.write_camera_estimates(root / "estimates", [seqs[r["index"]] for r in records], fmt="hope", mano_dir=mano_dir,
                      names=[r["name"] for r in records])
     _replace_files(root.rglob("camera_*/*.jpg"), _base_jpeg("pvdb"))
     return PVDBConverter(root, {"estimates": str(root / "estimates"), "estimates_format": "hope",
@@ -110,8 +111,8 @@ def _opentouch(root: Path, mano_dir: Path, quick: bool):
     import h5py
 
     from bench_store import distinct_jpeg
-    from converters.opentouch import OpenTouchConverter
-    from hope_data.synth.writers import opentouch as writer
+    from converters.opentouch.convert import OpenTouchConverter
+    from converters.opentouch import synth as writer
 
     n = 10 if quick else 60
     seqs = [writer.press_sequence(mano_dir, frames=n, seed=i, seq_id=f"s{i}", width=640, height=480) for i in range(3)]
@@ -190,7 +191,7 @@ def _raw_bytes(root: Path) -> int:
 def run(quick: bool) -> list[dict]:
     import torch
 
-    from hope_data.convert import run_conversion
+    from converters.conversion import run_conversion
     from hope_data.standin import write_standin_mano
     from hope_data.store import open_store
 

@@ -14,7 +14,7 @@ a source are split into FOLDS groups, and each group is predicted by MLPs fitted
 
 The difference between the two rows is what the pixels add that the pose does not, to a learner that
 is told where each vertex lands in the image (VertexFormer's cross-attention has to learn that too).
-Builds the demo's world (`hope_model.demo`, without image features) unless --stores names a demo
+Builds the demo's world (`hope_apps.demo`, without image features) unless --stores names a demo
 output's `stores/` folder; `--quick` uses the demo's tiny size. On the demo's stores it takes about
 14 minutes on 2 cores (the colour sampling and 32 MLP fits).
 """
@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import bench_pose_lookup as pose_lookup  # noqa: E402
-from hope_model.metrics import precision_recall_f1  # noqa: E402
+from hope_data.metrics import precision_recall_f1  # noqa: E402
 
 SOURCES = pose_lookup.SOURCES
 FOLDS = 4

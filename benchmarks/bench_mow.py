@@ -23,8 +23,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def _fixture(root: Path, n: int, big_model: bool):
-    from hope_data.synth.world import make_sequences, standin_dir
-    from hope_data.synth.writers import mow as writer
+    from converters.synth_datasets import make_sequences
+    from hope_data.synth.world import standin_dir
+    from converters.mow import synth as writer
 
     seqs = make_sequences("mow", n, 1, 3, standin_dir(), render=False, width=320, height=240)
     if big_model:  # swap every object for a dense sphere of the same size
@@ -38,7 +39,7 @@ def _fixture(root: Path, n: int, big_model: bool):
 
 
 def run(quick: bool) -> list[dict]:
-    from converters import mow
+    from converters.mow import convert as mow
 
     rows = []
     n = 2 if quick else 6

@@ -20,8 +20,8 @@ sys.path.insert(0, str(ROOT))
 _MEMORY_CHILD = r"""
 import json, resource, sys, tempfile
 from pathlib import Path
-from converters.opentouch import OpenTouchConverter
-from hope_data.convert import run_conversion
+from converters.opentouch.convert import OpenTouchConverter
+from converters.conversion import run_conversion
 raw, mano = Path(sys.argv[1]), Path(sys.argv[2])
 conv = OpenTouchConverter(raw, mano_dir=mano, layout=raw / "assets/handLayoutNewest_meshid.json",
                           subdiv_mesh=raw / "assets/mano_right_neutral_subdiv.obj")
@@ -34,7 +34,7 @@ print(json.dumps({"clips": rep.units_converted, "frames": rep.frames, "growth_kb
 
 
 def _world(tmp: Path, mano_dir: Path, clips: int, frames: int, tag: str) -> dict:
-    from hope_data.synth.writers.opentouch import press_sequence, write
+    from converters.opentouch.synth import press_sequence, write
 
     seqs = [press_sequence(mano_dir, frames=frames, seed=i, seq_id=f"{tag}{i}", width=640, height=480)
             for i in range(clips)]
@@ -45,8 +45,8 @@ def _world(tmp: Path, mano_dir: Path, clips: int, frames: int, tag: str) -> dict
 def run(quick: bool) -> list[dict]:
     import torch
 
-    from converters.opentouch import OpenTouchConverter
-    from hope_data.convert import run_conversion
+    from converters.opentouch.convert import OpenTouchConverter
+    from converters.conversion import run_conversion
     from hope_data.standin import write_standin_mano
 
     torch.set_num_threads(1)

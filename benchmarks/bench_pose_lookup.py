@@ -8,7 +8,7 @@ training split, leaving out the query's own sequence, shows how stable that figu
 image, no motion and no camera frame, so it says what the pose determines given this many training
 sequences, which is what VertexFormer's contact has to beat (docs/training.md).
 
-Builds the demo's world (`hope_model.demo`, without image features) unless --stores names a demo
+Builds the demo's world (`hope_apps.demo`, without image features) unless --stores names a demo
 output's `stores/` folder; `--quick` uses the demo's tiny size.
 """
 from __future__ import annotations
@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hope_model.metrics import precision_recall_f1  # noqa: E402
+from hope_data.metrics import precision_recall_f1  # noqa: E402
 
 SOURCES = ("pvdb", "opentouch", "dexycb", "arctic")
 

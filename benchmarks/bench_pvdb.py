@@ -21,7 +21,7 @@ def run(quick: bool) -> list[dict]:
     import cv2
     import torch
 
-    from converters import pvdb
+    from converters.pvdb import convert as pvdb
     from hope_data import pad as pad_geometry
     from hope_data.mano import get_layer, load_mano_arrays, palm_side
     from hope_data.standin import write_standin_mano

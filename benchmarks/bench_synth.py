@@ -19,7 +19,7 @@ BUDGET_S = 30.0
 
 def _writer(source: str):
     try:
-        return importlib.import_module(f"hope_data.synth.writers.{source}")
+        return importlib.import_module(f"converters.{source}.synth")
     except ModuleNotFoundError:
         return None
 
@@ -32,6 +32,7 @@ def run(quick: bool) -> list[dict]:
     from hope_data.standin import write_standin_mano
     from hope_data import raster
     from hope_data.synth import render as rnd
+    from converters import synth_datasets
     from hope_data.synth import world
 
     torch.set_num_threads(1)
@@ -74,7 +75,7 @@ def run(quick: bool) -> list[dict]:
                 continue
             out = Path(tmp) / source
             t0, c0 = time.perf_counter(), time.process_time()
-            seqs = world.make_sequences(source, n_seq, frames, 0, mano_dir)
+            seqs = synth_datasets.make_sequences(source, n_seq, frames, 0, mano_dir)
             t_make = time.perf_counter() - t0
             kwargs = {"mano_dir": mano_dir} if "mano_dir" in inspect.signature(module.write).parameters else {}
             module.write(out, seqs, **kwargs)

@@ -27,7 +27,7 @@ data:
     - {path: stores/pvdb, weight: 130, split: train, hand_input: hawor}
     - {path: stores/dexycb, weight: 30, split: train, hand_input: hawor}
     - {path: stores/arctic, weight: 187, split: train, hand_input: hawor}
-  val_stores:   # the val part of every source that has one (OpenTouch: 5 % of clips, converters/opentouch.py)
+  val_stores:   # the val part of every source that has one (OpenTouch: 5 % of clips, converters/opentouch/convert.py)
     - {path: stores/opentouch, split: val, hand_input: hawor}
     - {path: stores/pvdb, split: val, hand_input: hawor}
     - {path: stores/dexycb, split: val, hand_input: hawor}

@@ -1,3 +1,1 @@
-"""Per-source adapters. Each module exposes a `command` (typer) and a Converter subclass."""
-
-SOURCES = ["opentouch", "pvdb", "dexycb", "arctic", "mow"]
+"""Per-source adapters on shared conversion machinery: one folder per source (see registry.py)."""

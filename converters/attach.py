@@ -37,7 +37,7 @@ def attach_mano(out: str | Path, estimates: str | Path, fmt: str, name: str, *, 
     """Load every track's estimates, then write them all; returns the new manifest."""
     import re
 
-    from converters.estimates import LEFT_MODEL, load_estimates
+    from hope_data.hand_estimates import LEFT_MODEL, load_estimates
     from hope_data.store import open_store, republish
 
     if not re.fullmatch(r"[a-z0-9_]+", name):
@@ -103,7 +103,7 @@ def attach_command(
                                             "folder without .npz); `hope-convert info STORE --tracks` lists the ids.")],
     estimates_format: Annotated[str, typer.Option("--estimates-format", help="Which reconstructor wrote them: hawor "
                                                   "(a HaWoR video folder) | hamer | wilor (their stacked output npz) | "
-                                                  "hope (the plain npz of converters/estimates/hope_npz.py).")],
+                                                  "hope (the plain npz of hope_data/hand_estimates/hope_npz.py).")],
     name: Annotated[str, typer.Option("--name", help="Name under frames.zarr/estimates/ (a-z, 0-9, _); a training "
                                       "config selects it with hand_input.")],
     mano_dir: Annotated[Optional[Path], typer.Option("--mano-dir", help="MANO folder (HaWoR and re-targeted "

@@ -1,5 +1,5 @@
 """The one way every HOPE command runs (`hope-convert`, `hope-synth`, `hope-train`, `hope-eval`,
-`hope-predict`, `hope-features`, `python -m hope_model.demo`): whatever goes wrong ends in one line
+`hope-predict`, `hope-features`, `python -m hope_apps.demo`): whatever goes wrong ends in one line
 on stderr and a non-zero exit, never a traceback.
 
 - `HopeError` (bad input): `error: <message>`, exit 1.
@@ -9,7 +9,7 @@ on stderr and a non-zero exit, never a traceback.
 - anything else is a bug: `error: unexpected <Type>: <message> (...)`, exit 1; set
   `HOPE_TRACEBACK=1` to get the traceback instead.
 
-Kept apart from `hope_data.cli` so that a command imports it without importing every converter.
+Kept apart from `converters.cli` so that a command imports it without importing every converter.
 """
 from __future__ import annotations
 

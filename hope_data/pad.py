@@ -5,7 +5,7 @@ pressure onto the pad and read the measured maps a PVDB store keeps (`pad/pressu
 It lives beside the store reader, not in the PVDB converter, because evaluation needs it and the
 model package depends only on hope_data (DESIGN: never on a source's raw format). What the
 converter reads from PVDB's own files (metadata.json's camera calibrations, force pickles) stays
-in converters/pvdb.py; the track meta `world_to_camera_m` and the per-frame `camera_K` that the
+in converters/pvdb/convert.py; the track meta `world_to_camera_m` and the per-frame `camera_K` that the
 hooks use are store fields.
 """
 from __future__ import annotations

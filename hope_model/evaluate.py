@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader
 from hope_data.errors import HopeError
 from hope_model.data import HandPoser, StoreClips, length_grouped_batches, prepare_batch
 from hope_model.model import source_token_ids
-from hope_model.metrics import ContactPressureMetrics, PadMapIoU
+from hope_data.metrics import ContactPressureMetrics, PadMapIoU
 from hope_model.train import load_checkpoint, model_from_checkpoint, resolve_device
 
 ROBUSTNESS_LEVELS = {

@@ -201,7 +201,7 @@ def predict_video(video_path, estimates_path, estimates_format: str, checkpoint,
     """Run the model over a video; returns {paths..., 'force', 'force_unit', 'notes'}.
 
     `source`: whose labelling protocol to predict, for a model trained with model.source_embedding."""
-    from converters.estimates import load_estimates
+    from hope_data.hand_estimates import load_estimates
     from hope_data.mano import resolve_mano_dir
     from hope_data.render import faces_for, force_figure, force_label, frame_forces, posed_vertices
     from hope_model.data import HandPoser

@@ -23,7 +23,8 @@ PLAN = {
 
 
 def build_stores(root: Path, mano_dir: Path, seed: int = 0, sources=tuple(PLAN), features: bool = True) -> dict[str, Path]:
-    from hope_data.synth.datasets import OPENTOUCH_FULL_SCALE_KPA, plan_splits, write_dataset
+    from converters.opentouch.synth import FULL_SCALE_KPA as OPENTOUCH_FULL_SCALE_KPA
+    from converters.synth_datasets import plan_splits, write_dataset
 
     out = {}
     for source in sources:

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from converters import arctic as ac
-from hope_data.convert import run_conversion
+from converters.arctic import convert as ac
+from converters.conversion import run_conversion
 from hope_data.errors import HopeError
 from hope_data.synth.world import make_sequence
-from hope_data.synth.writers import arctic as writer
+from converters.arctic import synth as writer
 
 IOI = 3
 N = 6

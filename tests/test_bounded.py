@@ -48,7 +48,7 @@ def _one_line_error(fn, *texts, seconds=30):
 
 
 def _cli(argv, capsys):
-    from hope_data.cli import main
+    from converters.cli import main
 
     capsys.readouterr()
     with pytest.raises(SystemExit) as e:
@@ -141,7 +141,7 @@ def test_special_files_in_a_store_are_not_read(store, target, kind, capsys):
 
     _one_line_error(read, target.split("/")[-1], why, "not read")
     def run(command):
-        from hope_data.cli import main
+        from converters.cli import main
 
         capsys.readouterr()
         try:

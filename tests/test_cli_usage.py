@@ -15,13 +15,13 @@ from hope_data.errors import HopeError
 
 REPO = Path(__file__).resolve().parent.parent
 ENTRY_POINTS = {  # program name -> module with `app` and `main(argv)`
-    "hope-convert": "hope_data.cli",
-    "hope-synth": "hope_data.synth.cli",
+    "hope-convert": "converters.cli",
+    "hope-synth": "converters.synthesize",
     "hope-train": "hope_model.train",
     "hope-eval": "hope_model.evaluate",
     "hope-predict": "hope_model.predict",
     "hope-features": "hope_model.backbone",
-    "python -m hope_model.demo": "hope_model.demo",
+    "python -m hope_apps.demo": "hope_apps.demo",
 }
 
 
@@ -60,7 +60,7 @@ def _run(prog: str, argv: list[str], capsys, *, with_stdout: bool = False) -> tu
 def test_every_entry_point_and_subcommand_is_covered():
     names = {(p, tuple(s)) for p, s, _ in COMMANDS}
     assert {("hope-convert", ("pack",)), ("hope-convert", ("validate",)), ("hope-convert", ("arctic",)),
-            ("hope-features", ("extract",)), ("hope-train", ()), ("python -m hope_model.demo", ())} <= names
+            ("hope-features", ("extract",)), ("hope-train", ()), ("python -m hope_apps.demo", ())} <= names
     assert {p for p, _, _ in COMMANDS} == set(ENTRY_POINTS)
 
 
@@ -105,7 +105,7 @@ def test_missing_argument_is_one_line(prog, sub, required, capsys):
     ("hope-eval", ["{tmp}/nope.pt", "{tmp}/store"], "error: {tmp}/nope.pt"),
     ("hope-predict", ["{tmp}/v.mp4", "--estimates", "{tmp}/e.npz", "--checkpoint", "{tmp}/c.pt"], "error: {tmp}/"),
     ("hope-features", ["extract", "{tmp}/store", "--weights", "{tmp}/w"], "error: {tmp}/store"),
-    ("python -m hope_model.demo", ["--size", "huge", "--out", "{tmp}/demo"], "error: --size: expected one of"),
+    ("python -m hope_apps.demo", ["--size", "huge", "--out", "{tmp}/demo"], "error: --size: expected one of"),
 ])
 def test_hope_error_is_one_line_exit_1(prog, argv, message, capsys, tmp_path):
     code, lines = _run(prog, [a.format(tmp=tmp_path) for a in argv], capsys)
@@ -148,7 +148,7 @@ def test_escaped_oserror_and_bugs_are_one_line(capsys, monkeypatch):
                     "one line on stderr, exit 2, no 'Traceback' anywhere in the output")
 def test_standing_check_in_a_subprocess():
     code = ("import sys; sys.modules['click'] = None; sys.argv = ['hope-convert'] + sys.argv[1:]; "
-            "from hope_data.cli import main; main()")
+            "from converters.cli import main; main()")
     run = subprocess.run([sys.executable, "-c", code, "pack", "--no-such-option"], cwd=REPO, capture_output=True,
                          text=True, timeout=300, env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"})
     out = run.stdout + run.stderr

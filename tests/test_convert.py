@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hope_data.convert import Converter, in_part, run_conversion
+from converters.conversion import Converter, in_part, run_conversion
 from hope_data.errors import HopeError
 from hope_data.store import MANIFEST, STAGING, Track, open_store
 from hope_data.validate import validate_store
@@ -186,12 +186,12 @@ def test_parts_partition_the_units_and_open_as_one(tmp_path):
 
 
 def _cli(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "hope_data.cli", *map(str, args)], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "converters.cli", *map(str, args)], capture_output=True, text=True,
                           timeout=120)
 
 
 def test_cli_validate_and_info(tmp_path, capsys):
-    from hope_data.cli import main
+    from converters.cli import main
 
     raw = _raw(tmp_path, n_units=2, bad=False)
     out = tmp_path / "out"
@@ -247,14 +247,14 @@ _TOY_CLI = textwrap.dedent("""
     sys.path[:0] = [{root!r}, {tests!r}]
     import typer
     from test_convert import ToyConverter
-    from hope_data.cli_common import fail, run_cli
+    from converters.options import fail, run_cli
     from hope_data.errors import HopeError
 
     def toy(raw: Path, out: Path, workers: int = 1, resume: bool = False, images: bool = False,
             checkpoint: float = 30.0) -> None:
         import os
         os.environ["HOPE_CHECKPOINT_SECONDS"] = str(checkpoint)
-        try:  # what hope-convert does with a HopeError (hope_data.cli.run_app), without loading every source
+        try:  # what hope-convert does with a HopeError (converters.cli.run_app), without loading every source
             code = run_cli(ToyConverter(raw, {{"images": images}}), out, workers=workers, resume=resume)
         except HopeError as e:
             fail(str(e))
@@ -455,8 +455,8 @@ def test_corrupt_progress_is_one_line(tmp_path, content, message):
 
 def test_start_up_imports_stay_light():
     """`hope-convert --help` and a worker's start load neither zarr nor torch (seconds of start-up each)."""
-    code = ("import sys\nimport hope_data.convert, hope_data.cli_common, hope_data.store\n"
-            "import os\nhope_data.convert._worker_init(os.getppid())\n"
+    code = ("import sys\nimport converters.conversion, converters.options, hope_data.store\n"
+            "import os\nconverters.conversion._worker_init(os.getppid())\n"
             "print(sorted(m for m in ('zarr', 'torch', 'fsspec', 'tqdm') if m in sys.modules))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert res.stdout.strip() == "[]", res.stderr

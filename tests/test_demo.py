@@ -163,7 +163,7 @@ def test_zero_baseline_matches_the_stores(demo_run):
 
 
 def test_checks_say_n_a_where_a_split_has_nothing_to_measure():
-    from hope_model.demo import _n, _verdict, baseline_checks, check_targets
+    from hope_apps.demo import _n, _verdict, baseline_checks, check_targets
 
     pooled = {"vertexformer": {"vertex_f1": None, "mae_all": 0.1}, "baseline_zero": {"vertex_f1": 0.0, "mae_all": 0.2},
               "baseline_prior": {"vertex_f1": None, "mae_all": 0.05}}

@@ -9,11 +9,12 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from converters import dexycb as dx
-from hope_data.convert import run_conversion
+from converters.dexycb import convert as dx
+from converters.conversion import run_conversion
 from hope_data.store import open_store
-from hope_data.synth.world import SOURCE_PLANS, make_sequence
-from hope_data.synth.writers import dexycb as writer
+from converters.dexycb.synth import PLAN as DEXYCB_PLAN
+from hope_data.synth.world import make_sequence
+from converters.dexycb import synth as writer
 
 SENTINEL = 2
 
@@ -111,7 +112,7 @@ LEFT_FRAMES = 14  # dex-ycb-toolkit issue 28 measured 438 of 10,892 (14 x 778) v
 def left_world(tmp_path_factory, mano_dir):
     """A left-handed DexYCB sequence posed as DexYCB's annotations are (the world's DexYCB plan)."""
     seq = make_sequence("cylinder", "wrap", LEFT_FRAMES, 3, mano_dir, side="left", num_cameras=2, render=False,
-                        camera_fovs=writer.CAMERA_FOVS_DEG, left_model=SOURCE_PLANS["dexycb"]["left_model"])
+                        camera_fovs=writer.CAMERA_FOVS_DEG, left_model=DEXYCB_PLAN["left_model"])
     root = tmp_path_factory.mktemp("dexycb_left")
     unit = writer.write(root, [seq], mano_dir=mano_dir)[0]["unit"]
     return seq, root, unit
@@ -119,7 +120,7 @@ def left_world(tmp_path_factory, mano_dir):
 
 def test_left_model_is_the_one_dexycb_was_fitted_with():
     # dex-ycb-toolkit issue 28: manopth's left model, without the shapedirs fix
-    assert dx.LEFT_MODEL == "as-released" == SOURCE_PLANS["dexycb"]["left_model"] == writer.left_model()
+    assert dx.LEFT_MODEL == "as-released" == DEXYCB_PLAN["left_model"] == writer.left_model()
 
 
 def test_left_hand_labels_equal_the_worlds_and_the_fixed_model_disagrees(left_world, mano_dir, monkeypatch):
@@ -287,7 +288,7 @@ def test_stored_distances_reproduce_the_stored_contact(world):
 
 
 def test_incomplete_subject_is_warned_once_before_the_workers(world, tmp_path, mano_dir, capfd, monkeypatch):
-    from hope_data.convert import run_conversion
+    from converters.conversion import run_conversion
 
     _, root, records, _, _ = world
     monkeypatch.setattr(dx, "_WARNED_SUBJECTS", set())

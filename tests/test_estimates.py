@@ -8,10 +8,10 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from converters.estimates import load_estimates
-from converters.estimates.hamer import cam_crop_to_full
+from hope_data.hand_estimates import load_estimates
+from hope_data.hand_estimates.hamer import cam_crop_to_full
 from hope_data.errors import HopeError
-from hope_data.synth.writers import estimates as w
+from hope_data.synth import estimates_writer as w
 
 K_REAL = np.array([[1400.0, 0, 941.3], [0, 1395.0, 552.7], [0, 0, 1]])
 
@@ -107,7 +107,7 @@ def test_hamer_cam_t_and_sides_checked(tmp_path, mano_dir):
 def test_hawor_world_result_to_camera(tmp_path, mano_dir, side, monkeypatch):
     """Posing MANO in the SLAM world and moving vertices by the inverse camera pose equals posing in camera,
     with the fixed left model HaWoR fits (run_mano_left(fix_shapedirs=True)); the as-released one would not."""
-    from converters.estimates import hawor
+    from hope_data.hand_estimates import hawor
     from hope_data.mano import get_layer, load_mano_arrays, rest_wrist_joint
 
     h = known_hand(side, n=8)
@@ -262,7 +262,7 @@ def test_hamer_npz_object_and_header_bombs(tmp_path):
 @pytest.mark.attack("HOPE/HaMeR estimate npz whose numeric fields hold strings or a single 0-d value",
                     "one-line HopeError naming the file and the field, before any cast")
 def test_string_and_scalar_fields_are_named(tmp_path, mano_dir):
-    from converters.estimates.hope_npz import write_hope_npz
+    from hope_data.hand_estimates.hope_npz import write_hope_npz
 
     n = 3
     path = tmp_path / "est.npz"

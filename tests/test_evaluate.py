@@ -98,4 +98,4 @@ def test_model_package_imports_no_converter_but_the_demos_and_the_estimate_impor
             names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
                 [node.module or ""] if isinstance(node, ast.ImportFrom) else []
             found.update((path.name, n) for n in names if n.split(".")[0] == "converters")
-    assert found == {("demo.py", "converters.dexycb"), ("predict.py", "converters.estimates")}
+    assert found == set()

@@ -173,8 +173,8 @@ def _differing_frames(a, b) -> int:
 def test_fuzz_hawor_joblib(tmp_path, mano_dir, compress, monkeypatch):
     joblib = pytest.importorskip("joblib")
     import hope_data.mano
-    from converters.estimates import load_estimates
-    from hope_data.synth.writers import estimates as w
+    from hope_data.hand_estimates import load_estimates
+    from hope_data.synth import estimates_writer as w
 
     rng = np.random.default_rng(0)
     n = 5

@@ -8,7 +8,7 @@ import pytest
 import zarr
 
 from converters.attach import attach_mano
-from converters.estimates.hope_npz import write_hope_npz
+from hope_data.hand_estimates.hope_npz import write_hope_npz
 from hope_data.errors import HopeError
 from hope_data.store import open_store, republish
 from hope_model.config import config_from_dict

@@ -272,7 +272,7 @@ def test_export_refuses_to_overwrite_and_replaces_atomically(tmp_path, monkeypat
 
 
 def test_the_command_line(tmp_path, capsys):
-    from hope_data.cli import app, main
+    from converters.cli import app, main
 
     write_store(tmp_path / "s", [6, 4], ["train", "test"])
     runner = CliRunner()

@@ -6,7 +6,7 @@ import pytest
 from typer.testing import CliRunner
 
 from hope_data import mano
-from hope_data.cli import app
+from converters.cli import app
 from hope_data.standin import mano_pickle_bytes, standin_arrays
 
 
@@ -83,7 +83,7 @@ def test_already_fixed_left_file_is_said(tmp_path):
     (("--mano", "x"), "No such option: --mano"),
 ])
 def test_usage_errors(args, message, capsys, monkeypatch):
-    from hope_data.cli import main
+    from converters.cli import main
 
     monkeypatch.delenv("HOPE_MANO_DIR", raising=False)
     with pytest.raises(SystemExit) as exc:

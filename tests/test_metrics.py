@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from hope_model.metrics import ContactPressureMetrics, PadMapIoU, haco_sample_prf, precision_recall_f1
+from hope_data.metrics import ContactPressureMetrics, PadMapIoU, haco_sample_prf, precision_recall_f1
 
 
 def _example():

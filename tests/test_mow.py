@@ -10,12 +10,12 @@ import torch
 import trimesh
 from typer.testing import CliRunner
 
-from converters import mow
-from hope_data.convert import run_conversion
+from converters.mow import convert as mow
+from converters.conversion import run_conversion
 from hope_data.errors import HopeError
 from hope_data.store import open_store
-from hope_data.synth.world import make_sequences
-from hope_data.synth.writers import mow as writer
+from converters.synth_datasets import make_sequences
+from converters.mow import synth as writer
 
 THR = 0.035
 
@@ -266,7 +266,7 @@ def test_watertight_options(tmp_path):
 
 
 def test_cli_with_watertight_and_threshold(world, mano_dir, tmp_path):
-    from hope_data.cli import app
+    from converters.cli import app
 
     root = world[0]
     out = tmp_path / "cli_store"
@@ -296,7 +296,7 @@ def haco_by_hand(gt_rows, pred_rows):
 
 
 def test_haco_per_image_metrics_hand_computed():
-    from hope_model.metrics import ContactPressureMetrics
+    from hope_data.metrics import ContactPressureMetrics
 
     gt = np.array([[1, 1, 1, 0, 0, 0], [0, 0, 0, 0, 0, 0], [1, 1, 0, 0, 0, 0], [1, 0, 0, 0, 0, 0]], bool)
     prob = np.array([[0.9, 0.6, 0.1, 0.7, 0.2, 0.5], [0.9, 0.1, 0.1, 0.1, 0.1, 0.1],

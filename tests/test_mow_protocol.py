@@ -4,12 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from converters import mow
-from hope_data.convert import run_conversion
+from converters.mow import convert as mow
+from converters.conversion import run_conversion
 from hope_data.errors import HopeError
 from hope_data.store import open_store
-from hope_data.synth.world import make_sequences
-from hope_data.synth.writers import mow as writer
+from converters.synth_datasets import make_sequences
+from converters.mow import synth as writer
 
 FLIPS = 5
 

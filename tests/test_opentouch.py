@@ -10,11 +10,11 @@ import pytest
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
-from converters import opentouch as ot
-from converters.opentouch_lift import GRID, load_layout, load_subdiv_vertices
+from converters.opentouch import convert as ot
+from converters.opentouch.lift import GRID, load_layout, load_subdiv_vertices
 from hope_data.errors import HopeError
-from hope_data.synth.writers import opentouch as writer
-from hope_data.synth.writers.opentouch import press_sequence as toy_sequence
+from converters.opentouch import synth as writer
+from converters.opentouch.synth import press_sequence as toy_sequence
 
 
 def make_converter(info, mano_dir, **kw):
@@ -119,7 +119,7 @@ def test_lifted_pressure_exact(world, mano_dir):
 
 def test_support_rules_are_recorded_options(world, mano_dir):
     info, _, conv = world
-    from converters.opentouch_lift import LiftingOperator
+    from converters.opentouch.lift import LiftingOperator
 
     s = brute_force_smoothing(mano_dir)
     covered = (expected_bridge(info, mano_dir)[conv.layout.live] > 0).any(0)
@@ -298,7 +298,7 @@ def test_bridge_statistics_on_a_known_layout():
     {2, 3} (12, 13), taxel 2 {3, 4, 5, 6} (13, 14); palmar = {0..5}; taxel 3 is erased."""
     from pathlib import Path
 
-    from converters.opentouch_lift import TaxelLayout, bridge_statistics
+    from converters.opentouch.lift import TaxelLayout, bridge_statistics
 
     ids = [np.zeros(0, np.int64)] * 256
     ids[0], ids[1], ids[2] = np.array([10, 11, 12]), np.array([12, 13]), np.array([13, 14])
@@ -373,7 +373,7 @@ def test_keypoint_fit_recovers_known_pose(mano_dir):
 
 
 def test_estimates_attached(world, mano_dir, tmp_path):
-    from converters.estimates.hope_npz import write_hope_npz
+    from hope_data.hand_estimates.hope_npz import write_hope_npz
 
     info, _, _ = world
     rng = np.random.default_rng(1)
@@ -475,7 +475,7 @@ def test_mesh_off_the_template_is_refused(world, mano_dir, tmp_path):
 
 
 def test_bad_files_are_reported_and_strict_fails(tmp_path, mano_dir, capsys):
-    from hope_data.cli import main
+    from converters.cli import main
     from hope_data.store import open_store
 
     seqs = [toy_sequence(mano_dir, frames=6, seed=i, seq_id=f"b{i}") for i in range(3)]
@@ -704,7 +704,7 @@ def test_layout_disagreeing_with_one_glove_costs_that_track(world, mano_dir, tmp
 @pytest.mark.attack("OpenTouch reconstructor estimates with a NaN pose row and a 1e6 m translation row",
                     "those frames' MANO is masked (mano_valid false, zeros); pressure labels are unchanged")
 def test_nan_estimates_are_masked(world, mano_dir, tmp_path):
-    from converters.estimates.hope_npz import write_hope_npz
+    from hope_data.hand_estimates.hope_npz import write_hope_npz
 
     info, _, conv = world
     rng = np.random.default_rng(4)
@@ -727,7 +727,7 @@ def test_readme_command_gives_a_trainable_store(tmp_path, mano_dir):
     """The README's OpenTouch line, run as written (plus --limit and a short fit), gives MANO inputs."""
     from pathlib import Path
 
-    from hope_data.cli import main
+    from converters.cli import main
     from hope_data.validate import validate_report
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()

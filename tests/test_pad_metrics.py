@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hope_model.metrics import PadMapIoU, pad_map_terms
+from hope_data.metrics import PadMapIoU, pad_map_terms
 
 
 def test_pooled_terms_by_hand():

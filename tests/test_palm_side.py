@@ -101,8 +101,8 @@ def test_synth_rig_and_template_views_face_the_true_palm(variant_dirs):
 
 
 def test_opentouch_pressure_lands_on_the_palm_of_a_dorsal_heavy_hand(variant_dirs, tmp_path):
-    from converters import opentouch as ot
-    from hope_data.synth.writers import opentouch as writer
+    from converters.opentouch import convert as ot
+    from converters.opentouch import synth as writer
 
     d = variant_dirs["dorsal-heavy"]
     seqs = [writer.press_sequence(d, frames=6, seed=0, seq_id="s0")]
@@ -121,17 +121,17 @@ def test_opentouch_pressure_lands_on_the_palm_of_a_dorsal_heavy_hand(variant_dir
 
 @pytest.mark.parametrize("side", SIDES)
 def test_pvdb_pressure_lands_on_the_palm_of_a_dorsal_heavy_hand(variant_dirs, tmp_path, side):
-    from converters import pvdb
+    from converters.pvdb import convert as pvdb
     from hope_data.store import open_store
-    from hope_data.synth.writers import estimates as est_writer
-    from hope_data.synth.writers import pvdb as writer
+    from converters.pvdb import synth as pvdb_synth
+    from converters.pvdb import synth as writer
     from test_synth_writer_pvdb import pad_sequence
 
     d = variant_dirs["dorsal-heavy"]
     seqs = [pad_sequence(d, side=side, frames=2, seq_id="flat", n_cams=1)]
     raw = tmp_path / "raw"
     records = writer.write(raw, seqs, split="test")
-    est_writer.write(raw / "estimates", seqs, fmt="hope", mano_dir=d, names=[r["name"] for r in records])
+    pvdb_synth.write_camera_estimates(raw / "estimates", seqs, fmt="hope", mano_dir=d, names=[r["name"] for r in records])
     conv = pvdb.PVDBConverter(raw, {"estimates": str(raw / "estimates"), "estimates_format": "hope", "mano_dir": str(d)})
     pvdb.convert(conv, raw / "store", progress=False)
     store = open_store(raw / "store")

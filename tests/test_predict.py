@@ -10,7 +10,7 @@ import pytest
 import torch
 import trimesh
 
-from converters.estimates.hope_npz import write_hope_npz
+from hope_data.hand_estimates.hope_npz import write_hope_npz
 from hope_model.config import Config, ModelConfig
 from hope_model.data import HandPoser
 from hope_model.model import VertexFormer

@@ -8,12 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
-from converters import pvdb
+from converters.pvdb import convert as pvdb
 from hope_data import pad as pad_geometry
 from hope_data.errors import HopeError
 from hope_data.store import open_store
-from hope_data.synth.writers import estimates as est_writer
-from hope_data.synth.writers import pvdb as writer
+from converters.pvdb import synth as pvdb_synth
+from converters.pvdb import synth as writer
 from test_synth_writer_pvdb import pad_sequence, rect_map
 
 
@@ -52,7 +52,7 @@ def converted(tmp_path_factory, mano_dir):
                            no_side_name=True, retake=True, excluded_sequence=True, nan_force=True, truncated_jpeg=True)
     estimates = raw / "estimates"
     names = [r["name"] for r in records]
-    est_writer.write(estimates, [seqs[r["index"]] for r in records], fmt="hope", mano_dir=mano_dir, names=names,
+    pvdb_synth.write_camera_estimates(estimates, [seqs[r["index"]] for r in records], fmt="hope", mano_dir=mano_dir, names=names,
                      missing_frames=(1,))
     out = raw / "store"
     conv = pvdb.PVDBConverter(raw, {"estimates": str(estimates), "estimates_format": "hope", "mano_dir": str(mano_dir)})
@@ -184,7 +184,7 @@ def test_backprojection_reproduces_contact_region(converted, mano_dir):
     gt_c, bp_c = kpa > 1.0, back > 1.0
     iou = (gt_c & bp_c).sum() / (gt_c | bp_c).sum()
     assert iou >= 0.85, iou
-    from hope_model.metrics import PadMapIoU
+    from hope_data.metrics import PadMapIoU
 
     m = PadMapIoU()
     m.update(back, kpa)
@@ -259,7 +259,7 @@ def test_side_only_in_a_parent_folder(converted, mano_dir, tmp_path):
     written = writer.write(root, [seqs[1]], split="test", participant=participant, no_side_name=True)
     noside = next(r for r in written if r["case"] == "no_side")
     assert "left" not in noside["name"] and "right" not in noside["name"]
-    est_writer.write(root / "estimates", [seqs[1]] * len(written), fmt="hope", mano_dir=mano_dir,
+    pvdb_synth.write_camera_estimates(root / "estimates", [seqs[1]] * len(written), fmt="hope", mano_dir=mano_dir,
                      names=[r["name"] for r in written], participant=participant, missing_frames=(1,))
     c = pvdb.PVDBConverter(root, {"estimates": str(root / "estimates"), "estimates_format": "hope",
                                   "mano_dir": str(mano_dir)})
@@ -274,7 +274,7 @@ def test_side_only_in_a_parent_folder(converted, mano_dir, tmp_path):
     bare = tmp_path / "bare"
     written = writer.write(bare, [seqs[1]], split="test", no_side_name=True)
     unit = next(r for r in written if r["case"] == "no_side")["unit"]
-    est_writer.write(bare / "estimates", [seqs[1]] * len(written), fmt="hope", mano_dir=mano_dir,
+    pvdb_synth.write_camera_estimates(bare / "estimates", [seqs[1]] * len(written), fmt="hope", mano_dir=mano_dir,
                      names=[r["name"] for r in written])
     c = pvdb.PVDBConverter(bare, {"estimates": str(bare / "estimates"), "estimates_format": "hope",
                                   "mano_dir": str(mano_dir)})
@@ -285,7 +285,7 @@ def test_side_only_in_a_parent_folder(converted, mano_dir, tmp_path):
 def test_estimates_of_wrong_length_fail_the_sequence(converted, mano_dir, tmp_path):
     raw, seqs, records, out, report, conv = converted
     est = tmp_path / "est"
-    est_writer.write(est, [seqs[0]], fmt="hope", mano_dir=mano_dir, names=[records[0]["name"]], extra_frames=4)
+    pvdb_synth.write_camera_estimates(est, [seqs[0]], fmt="hope", mano_dir=mano_dir, names=[records[0]["name"]], extra_frames=4)
     c = pvdb.PVDBConverter(raw, {"estimates": str(est), "estimates_format": "hope", "mano_dir": str(mano_dir)})
     with pytest.raises(HopeError, match="cover 7 frames, the video has 3"):
         list(c.convert_unit(records[0]["unit"]))
@@ -295,7 +295,7 @@ def test_estimates_of_wrong_length_fail_the_sequence(converted, mano_dir, tmp_pa
 def test_reconstructor_formats_give_the_same_labels(converted, mano_dir, tmp_path, fmt):
     raw, seqs, records, out, report, conv = converted
     est = tmp_path / "est"
-    est_writer.write(est, [seqs[1]], fmt=fmt, mano_dir=mano_dir, names=[records[1]["name"]])
+    pvdb_synth.write_camera_estimates(est, [seqs[1]], fmt=fmt, mano_dir=mano_dir, names=[records[1]["name"]])
     c = pvdb.PVDBConverter(raw, {"estimates": str(est), "estimates_format": fmt, "mano_dir": str(mano_dir)})
     got = list(c.convert_unit(records[1]["unit"]))
     ref = list(conv.convert_unit(records[1]["unit"]))

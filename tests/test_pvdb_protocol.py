@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 import torch
 
-from converters import pvdb
+from converters.pvdb import convert as pvdb
 from hope_data import pad as pad_geometry
 from hope_data.errors import HopeError
 from hope_data.store import open_store
-from hope_data.synth.writers import pvdb as writer
-from hope_model.metrics import PadMapIoU
+from converters.pvdb import synth as writer
+from hope_data.metrics import PadMapIoU
 from test_synth_writer_pvdb import pad_sequence
 
 SMALL_NOISE = [(0.02, 0.004), (0.015, 0.003), (0.025, 0.005)]  # (rotation rad, translation m) per camera
@@ -316,7 +316,7 @@ def test_resume_after_a_crash_keeps_the_spooled_maps(tmp_path, mano_dir):
 def test_cli_records_the_options(ramp, mano_dir, tmp_path, capsys):
     from typer.testing import CliRunner
 
-    from hope_data.cli import app, main
+    from converters.cli import app, main
 
     root, seq, records, reports = ramp
     out = tmp_path / "cli"

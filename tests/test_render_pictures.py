@@ -119,11 +119,11 @@ def test_frame_forces_match_trimesh_areas(template):
 
 
 def test_render_command_on_a_converted_store(tmp_path, mano_dir, capsys):
-    from converters.dexycb import DexYCBConverter
-    from hope_data.cli import main
-    from hope_data.convert import run_conversion
+    from converters.dexycb.convert import DexYCBConverter
+    from converters.cli import main
+    from converters.conversion import run_conversion
     from hope_data.synth.world import make_sequence
-    from hope_data.synth.writers import dexycb as writer
+    from converters.dexycb import synth as writer
 
     seq = make_sequence("box", "wrap", 6, 0, mano_dir, num_cameras=1, width=96, height=72)
     writer.write(tmp_path / "raw", [seq], mano_dir=mano_dir)
@@ -261,7 +261,7 @@ def test_video_shows_every_frame_its_labels_and_a_moving_cursor(tmp_path, mano_d
     ("zero_k", "overlay skipped: camera_K of track 0 is unknown (stored as zeros, e.g. ARCTIC's cropped images)"),
 ])
 def test_render_says_why_it_skips_the_overlay(tmp_path, mano_dir, capsys, case, reason):
-    from hope_data.cli import main
+    from converters.cli import main
 
     labelled_store(tmp_path / "store", mano_dir, pressure=False, zero_k=case == "zero_k", no_mano=case == "no_mano")
     main(["render", str(tmp_path / "store"), "--out", str(tmp_path / "pics"), "--mano-dir", str(mano_dir)])
@@ -316,7 +316,7 @@ def test_rerun_recording_holds_the_frames_mesh_and_curve(tmp_path, mano_dir):
 def test_rerun_without_the_sdk_says_what_to_install(tmp_path, mano_dir, monkeypatch, capsys):
     import sys
 
-    from hope_data.cli import main
+    from converters.cli import main
 
     labelled_store(tmp_path / "store", mano_dir, pressure=False)
     monkeypatch.setitem(sys.modules, "rerun", None)  # import rerun now raises ImportError

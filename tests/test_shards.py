@@ -387,7 +387,7 @@ def test_pack_takes_the_store_lock(tmp_path):
 @pytest.mark.attack("a store chunk truncated after publishing, then packed",
                     "pack stops with one line naming the array; no index.json or pack.json, no temp shard; exit 1")
 def test_packing_a_damaged_store_fails_cleanly(tmp_path, capsys):
-    from hope_data.cli import main
+    from converters.cli import main
 
     write_store(tmp_path / "s", [40])
     pack_store(tmp_path / "s", clip_len=4, stride=2)
@@ -409,7 +409,7 @@ def test_packing_a_damaged_store_fails_cleanly(tmp_path, capsys):
 
 
 def test_packing_single_frames_warns_and_says_why(tmp_path, capsys):
-    from hope_data.cli import main
+    from converters.cli import main
 
     write_store(tmp_path / "s", [1, 1, 1])
     with pytest.warns(UserWarning, match=r"pack wrote 0 clips: all 3 tracks are shorter than --clip-len 10 "

@@ -95,7 +95,7 @@ def test_verify_finds_a_tampered_byte_in_one_shard(tmp_path):
     chunk.write_bytes(chunk.read_bytes()[:-1])
     problems = verify(tmp_path / "s")
     assert len(problems) == 2 and any("frames.zarr/mano_betas/c/0/0: size" in p for p in problems)
-    from hope_data.cli import app
+    from converters.cli import app
 
     result = CliRunner().invoke(app, ["verify", str(tmp_path / "s")])
     assert result.exit_code == 1 and "2 mismatch" in result.output
@@ -290,7 +290,7 @@ def test_mixture_weights_units_and_majors(tmp_path):
     with pytest.raises(HopeError, match="one per store"):
         write_mixture(tmp_path / "bad.json", [str(tmp_path / "kpa_a")], [1, 2])
 
-    from hope_data.cli import app
+    from converters.cli import app
 
     result = CliRunner().invoke(app, ["mix", str(tmp_path / "cli.json"), "--store", str(tmp_path / "kpa_a"),
                                       "--weight", "2", "--store", str(tmp_path / "kpa_b"), "--weight", "2"])
@@ -348,7 +348,7 @@ DEEP = b"[" * 100000 + b"]" * 100000
 @pytest.mark.attack("index.json, pack.json, manifest.json or a clip's json nested 100000 levels deep",
                     "one-line HopeError (for a clip: a warning and a skipped shard), never a RecursionError")
 def test_deeply_nested_json_is_a_one_line_error(tmp_path, capsys):
-    from hope_data.cli import main
+    from converters.cli import main
 
     folder = _crafted(tmp_path / "a", lambda add, tf: None)
     (folder / "index.json").write_bytes(DEEP)
@@ -584,7 +584,7 @@ def test_card_says_prominently_when_the_hand_is_the_stand_in(tmp_path):
 
 
 def test_contact_only_stores_are_not_shown_as_pressure(tmp_path):
-    from hope_data.cli import app
+    from converters.cli import app
     from hope_data.info import info_text
 
     write_store(tmp_path / "kpa", [6])

@@ -317,7 +317,7 @@ def test_minor_versions_of_this_major_are_read(tmp_path):
 
 
 def test_undecodable_chunk_is_a_one_line_error(tmp_path, capsys):
-    from hope_data.cli import main
+    from converters.cli import main
 
     write_store(tmp_path / "s", [40])
     chunk = tmp_path / "s" / "frames.zarr" / "pressure" / "c" / "1" / "0"

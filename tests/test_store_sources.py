@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import zarr
 
-from hope_data.convert import run_conversion
+from converters.conversion import run_conversion
 from hope_data.errors import HopeError
 from hope_data.schema import FRAME_FIELDS
 from hope_data.store import _plain, open_store
@@ -19,8 +19,8 @@ from hope_data.validate import validate_store
 
 
 def _opentouch(root, mano_dir):
-    from converters.opentouch import OpenTouchConverter
-    from hope_data.synth.writers import opentouch as writer
+    from converters.opentouch.convert import OpenTouchConverter
+    from converters.opentouch import synth as writer
 
     seqs = [writer.press_sequence(mano_dir, frames=6, seed=i, seq_id=f"s{i}") for i in range(2)]
     info = writer.write(root, seqs, mano_dir=mano_dir, left_hand=True)
@@ -28,24 +28,24 @@ def _opentouch(root, mano_dir):
 
 
 def _pvdb(root, mano_dir):
-    from converters.pvdb import PVDBConverter
-    from hope_data.synth.writers import estimates as est_writer
-    from hope_data.synth.writers import pvdb as writer
+    from converters.pvdb.convert import PVDBConverter
+    from converters.pvdb import synth as pvdb_synth
+    from converters.pvdb import synth as writer
     from test_synth_writer_pvdb import pad_sequence, rect_map
 
     seqs = [pad_sequence(mano_dir, frames=3, pressure=rect_map(3, (35, 70), (70, 115), 12.0), seq_id="flat"),
             pad_sequence(mano_dir, side="left", frames=3, tilt_deg=12.0, lift_m=0.002, seq_id="tilt")]
     records = writer.write(root, seqs, split="test")
-    est_writer.write(root / "estimates", [seqs[r["index"]] for r in records], fmt="hope", mano_dir=mano_dir,
+    pvdb_synth.write_camera_estimates(root / "estimates", [seqs[r["index"]] for r in records], fmt="hope", mano_dir=mano_dir,
                      names=[r["name"] for r in records])
     return PVDBConverter(root, {"estimates": str(root / "estimates"), "estimates_format": "hope",
                                 "mano_dir": str(mano_dir)})
 
 
 def _dexycb(root, mano_dir):
-    from converters.dexycb import DexYCBConverter
+    from converters.dexycb.convert import DexYCBConverter
     from hope_data.synth.world import make_sequence
-    from hope_data.synth.writers import dexycb as writer
+    from converters.dexycb import synth as writer
 
     seqs = [make_sequence("box", "wrap", 4, 0, mano_dir, num_cameras=2, render=False, camera_fovs=writer.CAMERA_FOVS_DEG),
             make_sequence("cylinder", "pinch", 4, 1, mano_dir, side="left", num_cameras=2, render=False,
@@ -55,9 +55,9 @@ def _dexycb(root, mano_dir):
 
 
 def _arctic(root, mano_dir):
-    from converters.arctic import ArcticConverter
+    from converters.arctic.convert import ArcticConverter
     from hope_data.synth.world import make_sequence
-    from hope_data.synth.writers import arctic as writer
+    from converters.arctic import synth as writer
 
     seq = make_sequence("articulated_box", "palm_press", 4, 4, mano_dir, num_cameras=2, camera_style="ego+orbit",
                         two_hands=True, width=64, height=48, left_model="as-released")
@@ -66,9 +66,9 @@ def _arctic(root, mano_dir):
 
 
 def _mow(root, mano_dir):
-    from converters.mow import MOWConverter
-    from hope_data.synth.world import make_sequences
-    from hope_data.synth.writers import mow as writer
+    from converters.mow.convert import MOWConverter
+    from converters.synth_datasets import make_sequences
+    from converters.mow import synth as writer
 
     writer.write(root, make_sequences("mow", 2, 1, 5, mano_dir, render=False, width=64, height=48), mano_dir=mano_dir)
     return MOWConverter(root, mano_dir)

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from converters.estimates import load_estimates
-from hope_data.synth import datasets, world
-from hope_data.synth.writers import estimates as est
+from hope_data.hand_estimates import load_estimates
+from converters import synth_datasets as datasets
+from hope_data.synth import world
+from hope_data.synth import estimates_writer as est
 
 
 def known_hand(n: int, seed: int = 0, side: str = "right") -> est.CameraHand:
@@ -99,12 +100,12 @@ def world_hands_in_cameras(seqs):
 
 @pytest.mark.parametrize("source", list(SIZES))
 def test_each_source_converts_with_the_printed_commands(tmp_path, mano_dir, source):
-    from hope_data.cli import main
+    from converters.cli import main
     from hope_data.mano import left_model_of
     from hope_data.render import posed_vertices
     from hope_data.store import open_store
 
-    seqs = world.make_sequences(source, SIZES[source], 4, 0, mano_dir, width=48, height=36,
+    seqs = datasets.make_sequences(source, SIZES[source], 4, 0, mano_dir, width=48, height=36,
                                 num_cameras={"arctic": 2, "mow": 1}.get(source, 1), render=False)
     ds = datasets.write_dataset(source, tmp_path / "raw", seqs, mano_dir, estimates="hope")
     assert {k: v for k, v in ds.splits.items() if v} == EXPECTED_SPLITS[source]
@@ -176,7 +177,7 @@ def test_hamer_file_without_the_requested_hand_reads_as_never_seen(tmp_path, man
 def test_cli_prints_progress_lines_when_not_a_terminal(tmp_path, mano_dir, monkeypatch):
     from typer.testing import CliRunner
 
-    from hope_data.synth.cli import app
+    from converters.synthesize import app
 
     monkeypatch.setenv("HOPE_PROGRESS_SECONDS", "0")
     monkeypatch.delenv("HOPE_PROGRESS", raising=False)
@@ -205,7 +206,7 @@ def test_cli_prints_progress_lines_when_not_a_terminal(tmp_path, mano_dir, monke
 def test_cli_refuses_unknown_choices_before_writing(tmp_path, mano_dir, option, value, message):
     from typer.testing import CliRunner
 
-    from hope_data.synth.cli import app
+    from converters.synthesize import app
 
     out = tmp_path / "pv"
     res = CliRunner().invoke(app, ["pvdb", str(out), "--mano-dir", str(mano_dir), option, value])
@@ -223,8 +224,9 @@ def test_fixed_image_sizes_are_kept_at_their_aspect(tmp_path, mano_dir):
     import cv2
     from typer.testing import CliRunner
 
-    from hope_data.synth import cli
-    from hope_data.synth.writers import dexycb, pvdb
+    from converters import synthesize as cli
+    from converters.dexycb import synth as dexycb
+    from converters.pvdb import synth as pvdb
 
     assert cli.render_size("pvdb", pvdb, None, None) == (640, 360)
     assert cli.render_size("dexycb", dexycb, None, None) == (640, 480)
@@ -260,7 +262,7 @@ def test_fixed_image_sizes_are_kept_at_their_aspect(tmp_path, mano_dir):
 def test_printed_command_writes_the_store_where_the_docs_put_it(tmp_path, mano_dir, monkeypatch):
     from typer.testing import CliRunner
 
-    from hope_data.synth.cli import app
+    from converters.synthesize import app
 
     monkeypatch.chdir(tmp_path)
     res = CliRunner().invoke(app, ["mow", "raw/mow_x", "--sequences", "1", "--width", "32", "--height", "24",

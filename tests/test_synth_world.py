@@ -8,6 +8,8 @@ from hope_data.geometry import point_triangle_distance
 from hope_data.synth import objects as obj
 from hope_data import raster
 from hope_data.synth import render as rnd
+from converters import registry, synth_datasets
+from converters.registry import NAMES
 from hope_data.synth import world
 from hope_data.synth.hand_rig import hand_rig
 
@@ -190,10 +192,10 @@ def test_blanching_lightens_loaded_fingertips_in_the_render(mano_dir):
     assert np.array_equal(imgs[0][pu[:, 1], pu[:, 0]], imgs[1][pu[:, 1], pu[:, 0]])
 
 
-@pytest.mark.parametrize("source", list(world.SOURCE_PLANS))
+@pytest.mark.parametrize("source", NAMES)
 def test_source_plans(mano_dir, source):
-    seqs = world.make_sequences(source, 2, 8, 1, mano_dir, width=64, height=48, render=False)
-    plan = world.SOURCE_PLANS[source]
+    seqs = synth_datasets.make_sequences(source, 2, 8, 1, mano_dir, width=64, height=48, render=False)
+    plan = registry.source(source).synth.PLAN
     assert [s.kind for s in seqs] == [plan["kinds"][i % len(plan["kinds"])] for i in range(2)]
     assert len({s.grasp for s in seqs}) == 2  # grasps vary
     for s in seqs:
@@ -277,7 +279,7 @@ def test_bad_kind_or_grasp_is_a_one_line_error(mano_dir):
 def test_cli_writes_the_layout_and_passes_writer_flags(tmp_path, mano_dir):
     from typer.testing import CliRunner
 
-    from hope_data.synth.cli import app
+    from converters.synthesize import app
 
     runner = CliRunner()
     out = tmp_path / "pv"
@@ -324,8 +326,10 @@ def test_scripted_fingertip_direction_follows_the_finger_alone(mano_dir):
 def test_release_constraints_pose_left_hands_with_the_sources_left_model(mano_dir):
     """Every caller of release_constraints (hope-synth, the demo, the benchmarks) poses DexYCB's and ARCTIC's
     left hands with the left file as released, the model their converters pose them with."""
-    from converters import arctic, dexycb
-    from hope_data.synth.world import make_sequence, release_constraints
+    from converters.arctic import convert as arctic
+    from converters.dexycb import convert as dexycb
+    from converters.synth_datasets import release_constraints
+    from hope_data.synth.world import make_sequence
 
     assert release_constraints("dexycb", 0)["left_model"] == dexycb.LEFT_MODEL == "as-released"
     assert release_constraints("arctic", 1)["left_model"] == arctic.LEFT_MODEL == "as-released"

@@ -10,7 +10,7 @@ import trimesh
 
 from hope_data.safe_pickle import load_saved_dict
 from hope_data.synth.world import make_sequence
-from hope_data.synth.writers import arctic as writer
+from converters.arctic import synth as writer
 
 N, IOI = 5, 4
 
@@ -200,7 +200,7 @@ def test_cropped_images_are_arctics_resizes(lens):
 
 
 def test_left_hands_are_written_for_arctics_left_model(tmp_path, mano_dir):
-    from converters.arctic import LEFT_MODEL
+    from converters.arctic.convert import LEFT_MODEL
 
     assert writer.left_model() == LEFT_MODEL == "as-released"  # the world's plan and the converter agree
     make = lambda model: make_sequence("articulated_box", "palm_press", 2, 4, mano_dir, num_cameras=1,  # noqa: E731

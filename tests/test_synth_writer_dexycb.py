@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from hope_data.synth.world import make_sequence
-from hope_data.synth.writers import dexycb as writer
+from converters.dexycb import synth as writer
 
 
 @pytest.fixture(scope="module")

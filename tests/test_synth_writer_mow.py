@@ -9,8 +9,8 @@ import pytest
 import torch
 import trimesh
 
-from hope_data.synth.world import make_sequences
-from hope_data.synth.writers import mow as writer
+from converters.synth_datasets import make_sequences
+from converters.mow import synth as writer
 
 KEYS = {"image_id", "obj_name", "obj_url", "hand_pose", "trans", "hand_R", "hand_t", "hand_s", "R", "t", "s", "state",
         "queue_id"}
@@ -89,7 +89,7 @@ def test_mow_pipeline_rebuilds_the_scaled_camera_frame_world(written, mano_dir):
 
 
 def test_flags_parse_for_hope_synth(written):
-    from hope_data.synth.cli import parse_writer_flags
+    from converters.synthesize import parse_writer_flags
 
     flags = parse_writer_flags(["--malformed-rotation", "--no-split-file", "--seed", "3"], writer.write)
     assert flags == {"malformed_rotation": True, "split_file": False, "seed": 3}

@@ -8,8 +8,8 @@ import h5py
 import numpy as np
 import pytest
 
-from hope_data.synth.writers import opentouch as writer
-from hope_data.synth.writers.opentouch import press_sequence as toy_sequence
+from converters.opentouch import synth as writer
+from converters.opentouch.synth import press_sequence as toy_sequence
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +52,7 @@ def test_hdf5_names_shapes_dtypes(written):
 
 
 def test_opaque_jpeg_storage_reads_back(tmp_path, mano_dir):
-    from converters.opentouch import jpeg_bytes
+    from converters.opentouch.convert import jpeg_bytes
 
     seq = toy_sequence(mano_dir, frames=4)
     writer.write(tmp_path, [seq], mano_dir=mano_dir, jpeg_storage="opaque", scenes=("fablab_ml_p1",))
@@ -193,7 +193,7 @@ def test_every_world_sequence_keeps_its_rendered_frames(tmp_path, mano_dir):
     scene's field of view, so every clip stores the frames the world rendered (before, clips other than
     a scene's first were drawn with their own field of view and written as grey frames with dots)."""
     from hope_data import raster
-    from hope_data.synth.world import make_sequences
+    from converters.synth_datasets import make_sequences
 
     seqs = make_sequences("opentouch", 4, 3, seed=5, mano_dir=mano_dir, width=64, height=48)
     info = writer.write(tmp_path, seqs, mano_dir=mano_dir, nan_landmark_frames=False)

@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from hope_data.raster import intrinsics, look_at
 from hope_data.synth.sequence import SynthCamera, SynthHand, SynthSequence
-from hope_data.synth.writers import pvdb as writer
+from converters.pvdb import synth as writer
 
 PITCH = 0.00125
 

@@ -13,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from converters.attach import attach_mano
-from converters.estimates.hope_npz import write_hope_npz
+from hope_data.hand_estimates.hope_npz import write_hope_npz
 from hope_data.errors import HopeError
 from hope_data.mixture import load_mixture, write_mixture
 from hope_data.store import open_store
@@ -51,7 +51,7 @@ def stores(mano, tmp_path_factory):
 
 
 def mix_cli(*args):
-    from hope_data.cli import app
+    from converters.cli import app
 
     return CliRunner().invoke(app, ["mix", *map(str, args)])
 

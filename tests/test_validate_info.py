@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from converters.distance_contact import stored_distance
-from hope_data.cli import main
-from hope_data.convert import Converter, run_conversion
+from converters.cli import main
+from converters.conversion import Converter, run_conversion
 from hope_data.errors import HopeError
 from hope_data.info import info_text
 from hope_data.mixture import load_mixture, write_mixture

@@ -39,17 +39,6 @@ GRASPS_FOR_KIND = {
     "articulated_box": PRESS_GRASPS,
     "pad": PRESS_GRASPS,
 }
-# What each source's sequences look like (kinds and grasps are cycled so that few sequences vary).
-SOURCE_PLANS = {
-    "pvdb": {"kinds": ("pad",), "grasps": PRESS_GRASPS, "cameras": 4, "style": "orbit", "left": 0.3},
-    "opentouch": {"kinds": ("box", "cylinder", "sphere"), "grasps": GRASPS, "cameras": 1, "style": "ego", "left": 0.0},
-    "dexycb": {"kinds": ("box", "sphere", "cylinder"), "grasps": ("wrap", "pinch"), "cameras": 4, "style": "orbit", "left": 0.25,
-               "left_model": "as-released"},
-    "arctic": {"kinds": ("articulated_box",), "grasps": PRESS_GRASPS, "cameras": 2, "style": "ego+orbit", "left": 0.0,
-               "left_model": "as-released"},
-    "mow": {"kinds": ("box", "sphere", "cylinder"), "grasps": GRASPS, "cameras": 1, "style": "orbit", "left": 0.0, "frames": 1},
-}
-# "left_model": the MANO left model the release's fits use (mano.LEFT_MODELS; "fixed" where absent)
 # how deep the deepest hand vertex sits inside the object during the hold, drawn per sequence
 CONTACT_DEPTH_M = (0.0008, 0.003)
 MAX_PENETRATION_M = 0.006  # a retried grasp never pushes any vertex deeper than this
@@ -578,44 +567,19 @@ def _label_checked(verts, parts_world, threshold, stiffness):
     return physics_labels(verts, parts_world, threshold, stiffness)
 
 
-def release_constraints(source: str, index: int, width: int = 640, height: int = 480) -> dict:
-    """make_sequence options for a source's sequence ``index`` that keep what its release holds fixed,
-    as the source's writer assigns them: ARCTIC one allocentric rig per subject and one shape per
-    object, DexYCB one set of intrinsics per camera serial, OpenTouch one head camera per scene file,
-    MOW its renderer's intrinsics for a width x height image; and the left MANO model the release's fits
-    use (SOURCE_PLANS' left_model: DexYCB and ARCTIC pose left hands with the file as released)."""
-    if source == "arctic":
-        from hope_data.synth.writers.arctic import object_index, subject_index
-
-        return {"rig_seed": subject_index(index), "object_seed": object_index(index),
-                "left_model": SOURCE_PLANS["arctic"]["left_model"]}
-    if source == "dexycb":
-        from hope_data.synth.writers.dexycb import CAMERA_FOVS_DEG
-
-        return {"camera_fovs": CAMERA_FOVS_DEG, "left_model": SOURCE_PLANS["dexycb"]["left_model"]}
-    if source == "opentouch":
-        from hope_data.synth.writers.opentouch import SCENE_FOVS_DEG, SCENES
-
-        return {"camera_fovs": (SCENE_FOVS_DEG[index % len(SCENES)],)}
-    if source == "mow":
-        from converters.mow import mow_intrinsics
-
-        return {"camera_K": mow_intrinsics(height, width).astype(np.float64)}
-    return {}
-
-
-def make_sequences(source: str, n: int, frames: int, seed: int, mano_dir=None, *, width: int = 640,
-                   height: int = 480, num_cameras: int | None = None, render: bool = True,
+def make_sequences(plan: dict, n: int, frames: int, seed: int, mano_dir=None, *, constraints=None,
+                   width: int = 640, height: int = 480, num_cameras: int | None = None, render: bool = True,
                    fps: float = 30, progress=None, **kwargs) -> list[SynthSequence]:
-    """``n`` sequences suited to ``source`` (see SOURCE_PLANS), deterministic for the seed."""
-    if source not in SOURCE_PLANS:
-        raise HopeError(f"make_sequences: field 'source' is {source!r}, expected one of {', '.join(SOURCE_PLANS)}")
-    plan = SOURCE_PLANS[source]
+    """``n`` sequences that follow a source's ``plan`` (its synth module's PLAN: name, kinds, grasps, cameras,
+    style, share of left hands, optional frames and two_hands), deterministic for the seed.
+    ``constraints(index, width, height)`` gives the make_sequence options its release keeps fixed."""
+    source = plan["name"]
     frames = plan.get("frames", frames)
     mano_dir = Path(mano_dir) if mano_dir is not None else standin_dir()
     out = []
     for i in range(n):
-        kwargs.update(release_constraints(source, i, width, height))
+        if constraints is not None:
+            kwargs.update(constraints(i, width, height))
         rng = np.random.default_rng([seed, 7919, i])
         kind = plan["kinds"][i % len(plan["kinds"])]
         grasp = plan["grasps"][(i // len(plan["kinds"]) + i % len(plan["kinds"])) % len(plan["grasps"])]
@@ -623,7 +587,7 @@ def make_sequences(source: str, n: int, frames: int, seed: int, mano_dir=None, *
         out.append(make_sequence(
             kind, grasp, frames, int(rng.integers(2**31)), mano_dir, side=side,
             num_cameras=num_cameras or plan["cameras"], width=width, height=height, fps=fps, render=render,
-            two_hands=(source == "arctic" and i % 2 == 1), camera_style=plan["style"],
+            two_hands=(plan.get("two_hands") == "odd" and i % 2 == 1), camera_style=plan["style"],
             sequence_id=f"{source}_{i:03d}_{kind}_{grasp}", **kwargs))
         if progress is not None:
             progress(1)

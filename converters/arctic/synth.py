@@ -27,13 +27,21 @@ from __future__ import annotations
 
 import json
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from hope_data.synth.dataset import SPLITS, SynthDataset, Video, camera_hand
 from hope_data.synth.sequence import SynthHand, SynthSequence
+from hope_data.synth.world import PRESS_GRASPS
+
+# what this release's synthetic sequences look like (hope_data.synth.world.make_sequences cycles kinds and grasps;
+# "left_model": the MANO left model the release's fits use, mano.LEFT_MODELS; "fixed" where absent)
+PLAN = {"name": "arctic", "kinds": ("articulated_box",), "grasps": PRESS_GRASPS, "cameras": 2, "style": "ego+orbit",
+        "left": 0.0, "left_model": "as-released", "two_hands": "odd"}
 
 SUBJECTS = ["s01", "s02", "s04", "s05", "s06", "s07", "s08", "s09", "s10"]
 OBJECTS = ["box", "laptop", "notebook", "ketchup", "mixer", "phone", "scissors", "waffleiron",
@@ -97,9 +105,7 @@ def _parked_hand(side: str, like: SynthHand, mean: np.ndarray) -> dict:
 
 def left_model() -> str:
     """The left MANO model ARCTIC's hands are posed with (hope_data.mano.LEFT_MODELS), as the world plans it."""
-    from hope_data.synth.world import SOURCE_PLANS
-
-    return SOURCE_PLANS["arctic"].get("left_model", "fixed")
+    return PLAN["left_model"]
 
 
 def _warn_other_left_model(seq: SynthSequence, mano_dir) -> None:
@@ -335,3 +341,46 @@ def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None, ioi_offset:
     for protocol in ("p1", "p2"):
         (data / "splits_json" / f"protocol_{protocol}.json").write_text(json.dumps(lists))
     return records
+
+
+def release_constraints(index: int, width: int = 640, height: int = 480) -> dict:
+    """One allocentric rig per subject, one shape per object; left hands posed with the file as released."""
+    return {"rig_seed": subject_index(index), "object_seed": object_index(index), "left_model": PLAN["left_model"]}
+
+
+# ------------------------------------------------------------------------------------------------
+# the dataset hope-synth writes: splits as the release states them, the videos that get estimates
+
+
+def write_dataset(raw, seqs, splits, mano_dir, flags):
+    """Write ``seqs`` as a dataset with the given splits, stated as the release states them; returns the
+    dataset's description and the videos that get estimates."""
+
+    records = write(raw, seqs, mano_dir=mano_dir, **flags)
+    data = raw / "arctic_data" / "data"
+    lists = {s: [] for s in SPLITS}
+    for r in records:
+        lists[splits[r["index"]]].append(r["unit"])
+    for protocol in ("p1", "p2"):  # the release's own split files, rewritten with this dataset's units
+        (data / "splits_json" / f"protocol_{protocol}.json").write_text(json.dumps(lists))
+    misc = json.loads((data / "meta" / "misc.json").read_text())
+    videos = []
+    for r in records:
+        seq = seqs[r["index"]]
+        sid = r["unit"].split("/")[0]
+        hands = {h.side: h for h in [seq.hand, *seq.other_hands]}
+        for view, cam in enumerate(seq.cameras):
+            if view == 0:  # egocentric: the sequence's own camera (egocam.dist.npy)
+                w2c, K = cam.world_to_cam, cam.K
+            else:  # allocentric: what misc.json says for the subject
+                w2c, K = misc[sid]["world2cam"][view - 1], misc[sid]["intris_mat"][view - 1]
+            for side in ("right", "left"):
+                h = hands.get(side)
+                if h is None:  # parked far away by the writer: an estimator never detects it
+                    ch = camera_hand(seq.hand, w2c, mano_dir, PLAN["left_model"])
+                    ch = replace(ch, side=side, present=np.zeros_like(ch.present), vertices=None)
+                else:
+                    ch = camera_hand(h, w2c, mano_dir, PLAN["left_model"])
+                videos.append(Video(f"{r['unit']}/{view}/{side}", ch, np.asarray(K, np.float64), (cam.width, cam.height)))
+    return SynthDataset("arctic", raw, mano_dir, {s: len(v) for s, v in lists.items()},
+                        ["arctic", raw, "STORE", "--mano-dir", mano_dir], records=records), videos

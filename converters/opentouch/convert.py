@@ -5,7 +5,7 @@ under `final_annotations/`, as the official reader finds them) as described in
 `shared/formats/opentouch.md`. One unit of work is one clip `scene::clip`; a clip gives one track
 per instrumented hand (`right_*`, and optional `left_*` datasets; a left grid finds its layout keys
 by `--left-grid`, recorded, since the official exporters disagree). Taxels are lifted onto the 778
-MANO vertices through the layout JSON and its subdivided mesh (see converters/opentouch_lift.py):
+MANO vertices through the layout JSON and its subdivided mesh (see converters/opentouch/lift.py):
 by default the paper's rules, a vertex is the uniform mean of the live taxels covering it (eq. 1),
 smoothed geodesically, and `pressure_valid` is the palmar vertices a live taxel covers. Raw 0 is
 the glove's full-scale pressure, so a taxel is dead only when the layout erases it or it reads one
@@ -32,12 +32,12 @@ from typing import Annotated, Optional
 import numpy as np
 import typer
 
-from converters.opentouch_lift import (DEFAULT_LEFT_GRID, GRID, LEFT_GRIDS, LiftingOperator, bridge_statistics,
+from converters.opentouch.lift import (DEFAULT_LEFT_GRID, GRID, LEFT_GRIDS, LiftingOperator, bridge_statistics,
                                        bridge_weights, left_grid_as_right, load_layout, load_subdiv_vertices)
 from hope_data.checks import check_jpeg, finite_mano_mask, mask_mano, unit_tracks
-from hope_data.cli_common import (Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with,
+from converters.options import (Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with,
                                   run_cli)
-from hope_data.convert import Converter
+from converters.conversion import Converter
 from hope_data.errors import HopeError
 from hope_data.store import Track
 
@@ -57,7 +57,7 @@ ANNOTATION_SUFFIXES = {".csv": ",", ".tsv": "\t"}
 KEY_COLUMNS = ("key", "scene_clip", "clip_id", "clip", "clip_name")
 # The left MANO model of every hand input this converter stores: keypoint fits go through our layer
 # with it, and the reconstructors (HaWoR, WiLoR, HaMeR) fit the same fixed left model
-# (hope_data.mano.LEFT_MODELS; converters.estimates.LEFT_MODEL).
+# (hope_data.mano.LEFT_MODELS; hope_data.hand_estimates.LEFT_MODEL).
 LEFT_MODEL = "fixed"
 # Raw 0 is full-scale pressure, so "reads 0" cannot mean dead on its own. Tracks carry the rule's
 # name, the store attributes its text.
@@ -735,7 +735,7 @@ class OpenTouchConverter(Converter):
                                  f"landmarks? (the official fit negates x)")
 
     def _attach_estimates(self, frames, meta, side, unit, n, K):
-        from converters.estimates import load_estimates
+        from hope_data.hand_estimates import load_estimates
         from hope_data.mano import get_layer, rest_wrist_joint
 
         scene, _, clip = unit.partition("::")

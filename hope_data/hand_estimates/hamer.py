@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from converters.estimates import Estimates, flip_to_left, require_numeric
+from hope_data.hand_estimates import Estimates, flip_to_left, require_numeric
 from hope_data.errors import HopeError
 from hope_data.safe_pickle import load_plain_npz
 
@@ -67,7 +67,7 @@ def load_hamer(path: Path, *, fmt: str, side: str | None, num_frames: int | None
                 "img_size")
     for key in required:
         if key not in d:
-            raise HopeError(f"{path}: field '{key}' missing ({fmt} output dictionary, see converters/estimates/hamer.py)")
+            raise HopeError(f"{path}: field '{key}' missing ({fmt} output dictionary, see hope_data/hand_estimates/hamer.py)")
     require_numeric(d, path, (*required, "score", "focal_length", "cam_t"))
     m = d["frame"].shape[0]
     shapes = {"is_right": (m,), "hand_pose": (m, 15, 3, 3), "betas": (m, 10), "pred_cam": (m, 3),

@@ -9,7 +9,7 @@ Keys (N = frames of the video, frame t at row t):
   side          ()      str, "right" or "left"
   frame         (N,)    int, optional: frame numbers (default 0..N-1)
   camera_K      (3, 3)  optional: the camera the translation refers to, when not the video's own
-Left-hand betas are read as the reconstructors' "fixed" left MANO model (converters.estimates.LEFT_MODEL).
+Left-hand betas are read as the reconstructors' "fixed" left MANO model (hope_data.hand_estimates.LEFT_MODEL).
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from converters.estimates import Estimates, require_numeric
+from hope_data.hand_estimates import Estimates, require_numeric
 from hope_data.errors import HopeError
 from hope_data.safe_pickle import load_plain_npz
 

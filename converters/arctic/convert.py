@@ -37,8 +37,8 @@ from converters.distance_contact import (
 )
 from hope_data.checks import (MAX_ROTVEC_RAD, MAX_TRANSL_M, check_jpeg, mask_frames, mask_mano, plausible_mano,
                               unit_tracks)
-from hope_data.cli_common import Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with, run_cli
-from hope_data.convert import Converter
+from converters.options import Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with, run_cli
+from converters.conversion import Converter
 from hope_data.errors import HopeError
 from hope_data.safe_pickle import load_saved_dict
 from hope_data.store import Track

@@ -35,8 +35,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from converters.mow.convert import mow_intrinsics
+from hope_data.synth.dataset import SynthDataset, Video, camera_hand
+from hope_data.synth.estimates_writer import hand_in_camera
 from hope_data.synth.sequence import SynthSequence
-from hope_data.synth.writers.estimates import hand_in_camera
+from hope_data.synth.world import GRASPS
+
+# what this release's synthetic sequences look like (hope_data.synth.world.make_sequences cycles kinds and grasps;
+# "left_model": the MANO left model the release's fits use, mano.LEFT_MODELS; "fixed" where absent)
+PLAN = {"name": "mow", "kinds": ("box", "sphere", "cylinder"), "grasps": GRASPS, "cameras": 1, "style": "orbit",
+        "left": 0.0, "frames": 1}
 
 FLIP_Y = np.diag([1.0, -1.0, 1.0])
 THRESHOLD = 0.035
@@ -78,7 +86,7 @@ def _zero_shape_hand(seq: SynthSequence, mano_dir, world_to_cam: np.ndarray):
 
 def entry_for(seq: SynthSequence, image_id: str, scale, mano_dir, *, rotated_hand: bool, rng) -> tuple[dict, dict]:
     """(poses.json entry, expected geometry in MOW units) for the first frame of ``seq``."""
-    from converters.mow import mow_intrinsics
+    from converters.mow.convert import mow_intrinsics
     from hope_data.mano import load_mano_arrays
 
     if seq.hand.side != "right":
@@ -187,3 +195,37 @@ def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None, missing_obj
             np.save(folder / f"{r['image_id']}.npy", label)
             r["haco_label"] = label == 1
     return records
+
+
+def release_constraints(index: int, width: int = 640, height: int = 480) -> dict:
+    """MOW's renderer's intrinsics for a width x height image."""
+    return {"camera_K": mow_intrinsics(height, width).astype(np.float64)}
+
+
+# ------------------------------------------------------------------------------------------------
+# the dataset hope-synth writes: splits as the release states them, the videos that get estimates
+
+
+def write_dataset(raw, seqs, splits, mano_dir, flags):
+    """Write ``seqs`` as a dataset with the given splits, stated as the release states them; returns the
+    dataset's description and the videos that get estimates."""
+    from converters.mow.convert import mow_intrinsics
+
+    records = write(raw, seqs, mano_dir=mano_dir, **flags)
+    args = ["mow", raw, "STORE", "--mano-dir", mano_dir]
+    if flags.get("split_file", True):  # HACO's split file, listing every entry (MOW is an evaluation set)
+        np.save(raw / "splits" / "mow_test.npy", np.array([r["image_id"] for r in records], dtype=str))
+        args += ["--split-file", raw / "splits" / "mow_test.npy"]
+    videos = []
+    for r in records:
+        seq = seqs[r["index"]]
+        cam = seq.cameras[0]
+        # the store holds the zero-shape hand of the first frame in the camera (MOW has no shape)
+        first = replace(seq.hand, betas=np.zeros(10), global_orient=seq.hand.global_orient[:1],
+                        hand_pose=seq.hand.hand_pose[:1], transl=seq.hand.transl[:1], vertices=None,
+                        present=np.ones(1, bool))
+        videos.append(Video(r["image_id"], camera_hand(first, cam.world_to_cam, mano_dir),
+                            mow_intrinsics(cam.height, cam.width).astype(np.float64), (cam.width, cam.height)))
+    n = len(records)
+    return SynthDataset("mow", raw, mano_dir, {"train": 0, "val": 0, "test": n}, args,
+                        notes=["MOW is an evaluation set: every image is in the test split"], records=records), videos

@@ -7,8 +7,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from converters import SOURCES
-from hope_data.cli_common import ClipLen, Stride
+from converters import registry
+from converters.options import ClipLen, Stride
 from hope_data.cli_runner import run_app
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -16,14 +16,8 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 
 
 def _register_sources() -> None:
-    for name in SOURCES:
-        try:
-            module = importlib.import_module(f"converters.{name}")
-        except ModuleNotFoundError as e:
-            if e.name == f"converters.{name}":
-                continue  # source not built into this release
-            raise
-        app.command(name, help=(module.__doc__ or "").strip().split("\n\n")[0])(module.command)
+    for entry in registry.sources():
+        app.command(entry.name, help=entry.help)(entry.convert.command)
 
 
 @app.command("pack")

@@ -1,13 +1,12 @@
 """`hope-synth SOURCE OUT`: synthetic hand-object sequences written in a source's real raw layout,
-with splits, hand-reconstructor estimates and the commands that convert it (hope_data.synth.datasets).
+with splits, hand-reconstructor estimates and the commands that convert it (converters.synth_datasets).
 
 Any option after the common ones is handed to the source's writer
-(`hope_data.synth.writers.<source>.write`) by name: `--retake` sets retake=True, `--no-retake`
+(`converters.<source>.synth.write`) by name: `--retake` sets retake=True, `--no-retake`
 False, `--dead-taxels 3` dead_taxels=3 (types follow the writer's defaults).
 """
 from __future__ import annotations
 
-import importlib
 import inspect
 from pathlib import Path
 from typing import Annotated, Optional
@@ -20,12 +19,9 @@ app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 
 
 def _writer(source: str):
-    try:
-        return importlib.import_module(f"hope_data.synth.writers.{source}")
-    except ModuleNotFoundError as e:
-        if e.name == f"hope_data.synth.writers.{source}":
-            raise HopeError(f"hope-synth: field 'SOURCE' is {source!r}, which has no writer in this release") from None
-        raise
+    from converters import registry
+
+    return registry.source(source).synth
 
 
 def _fixed_image_size(module) -> tuple[int, int] | None:
@@ -139,10 +135,10 @@ def synth(
     then print the hope-convert commands that convert it.
 
     The data is clean; writer flags add the awkward cases the converters must survive (e.g.
-    --retake for pvdb, --nan-landmark-frames for opentouch; see hope_data/synth/writers/SOURCE.py).
+    --retake for pvdb, --nan-landmark-frames for opentouch; see converters/SOURCE/synth.py).
     """
+    from converters import synth_datasets as datasets
     from hope_data.progress import progress
-    from hope_data.synth import datasets, world
 
     try:
         fmt = None if estimates == "none" else estimates
@@ -164,7 +160,7 @@ def synth(
         elif not mano_dir.is_dir():
             raise HopeError(f"--mano-dir: folder {mano_dir} does not exist")
         with progress(total=sequences, desc=f"hope-synth {source}", unit="seq") as bar:
-            seqs = world.make_sequences(source, sequences, frames, seed, mano_dir, width=width, height=height,
+            seqs = datasets.make_sequences(source, sequences, frames, seed, mano_dir, width=width, height=height,
                                         num_cameras=cameras, progress=bar.update)
         flags.pop("mano_dir", None)
         ds = datasets.write_dataset(source, out, seqs, mano_dir, estimates=fmt, noise=estimate_noise, seed=seed,

@@ -21,7 +21,16 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from hope_data.errors import HopeError
+from hope_data.synth import estimates_writer as est
+from hope_data.synth.dataset import SPLITS, SynthDataset, Video, camera_hand
 from hope_data.synth.sequence import SynthSequence
+from hope_data.synth.world import PRESS_GRASPS
+
+# what this release's synthetic sequences look like (hope_data.synth.world.make_sequences cycles kinds and grasps;
+# "left_model": the MANO left model the release's fits use, mano.LEFT_MODELS; "fixed" where absent)
+PLAN = {"name": "pvdb", "kinds": ("pad",), "grasps": PRESS_GRASPS, "cameras": 4, "style": "orbit", "left": 0.3}
+FOLDS = {"train": "train_fold_1", "val": "val_fold_5", "test": "test"}  # the fold folder each split is written to
 
 PAD_ROWS, PAD_COLS = 105, 185
 SYNTH_PITCH_M = 0.00125
@@ -179,11 +188,9 @@ def write_estimates(out_dir, seq: SynthSequence, name: str, mano_dir, *, partici
     direction, independently per frame (no noise: the ground truth). The frame cases are
     {camera: frames}: missing (no estimate), NaN parameters, and implausible (a translation of
     10 km, which no hand at the pad has)."""
-    from hope_data.synth.writers.estimates import CameraHand, hand_in_camera, write_hope
-
     paths = []
     for c, cam in enumerate(seq.cameras):
-        h = hand_in_camera(seq.hand, np.asarray(cam.world_to_cam, np.float64), mano_dir)
+        h = est.hand_in_camera(seq.hand, np.asarray(cam.world_to_cam, np.float64), mano_dir)
         rot, shift = (noise[c] if noise is not None else (0.0, 0.0))
         rng = np.random.default_rng([seed, c])
         n = len(h.transl)
@@ -195,7 +202,73 @@ def write_estimates(out_dir, seq: SynthSequence, name: str, mano_dir, *, partici
             transl = transl + _random_vectors(n, shift, rng)
         frames = lambda cases: list((cases or {}).get(c, ()))  # noqa: E731
         transl[frames(implausible_frames)] = [0.0, 0.0, 1.0e4]
-        noisy = CameraHand(h.side, go, hp, h.betas, transl, h.present, h.vertices)
+        noisy = est.CameraHand(h.side, go, hp, h.betas, transl, h.present, h.vertices)
         path = Path(out_dir) / participant / name / f"camera_{c}.npz"
-        paths.append(write_hope(path, noisy, missing=frames(missing_frames), nan_frames=frames(nan_frames)))
+        paths.append(est.write_hope(path, noisy, missing=frames(missing_frames), nan_frames=frames(nan_frames)))
     return paths
+
+
+def write_camera_estimates(out_dir, sequences, *, fmt: str, mano_dir, names: list[str] | None = None,
+          participant: str = "9099_test_person", noise="none", seed: int = 0,
+          missing_frames=(), nan_frames=(), extra_frames: int = 0, **kw) -> list[Path]:
+    """Estimates for every camera of every sequence, laid out as the PVDB converter reads them:
+    `<out>/<participant>/<sequence name>/camera_<c>.npz` (or `camera_<c>/` for HaWoR)."""
+    paths = []
+    for i, seq in enumerate(sequences):
+        name = names[i] if names else sequence_name(seq)
+        for c, cam in enumerate(seq.cameras):
+            h = est.hand_in_camera(seq.hand, np.asarray(cam.world_to_cam, np.float64), mano_dir)
+            paths.append(est.write_video(Path(out_dir) / participant / name / f"camera_{c}", fmt, h,
+                                     camera_intrinsics_out(cam), IMAGE_SIZE, mano_dir, noise=noise,
+                                     seed=seed + 1000 * i + c, missing=missing_frames, nan_frames=nan_frames,
+                                     extra_frames=extra_frames, **kw))
+    return paths
+
+
+def release_constraints(index: int, width: int = 640, height: int = 480) -> dict:
+    return {}  # PVDB's hands are reconstructor estimates ("fixed" left model); its cameras vary per recording
+
+
+# ------------------------------------------------------------------------------------------------
+# the dataset hope-synth writes: splits as the release states them, the videos that get estimates
+
+
+def write_dataset(raw, seqs, splits, mano_dir, flags):
+    """Write ``seqs`` as a dataset with the given splits, stated as the release states them; returns the
+    dataset's description and the videos that get estimates."""
+    from converters.pvdb.convert import FOLD_PARTICIPANTS, SPLIT_OF_FOLDER
+
+    if "split" in flags or "participant" in flags:  # one fold folder of the user's choosing
+        groups = [(flags.get("split", "test"), flags.get("participant", "9099_test_person"), list(range(len(seqs))))]
+        flags = {k: v for k, v in flags.items() if k not in ("split", "participant")}
+    else:
+        groups = [(FOLDS[s], FOLD_PARTICIPANTS[FOLDS[s]].split()[0], [i for i, x in enumerate(splits) if x == s])
+                  for s in SPLITS]
+    videos, records, counts = [], [], {s: 0 for s in SPLITS}
+    example, example_split = None, None
+    for fold, participant, idx in groups:
+        if not idx:
+            continue
+        recs = write(raw, [seqs[i] for i in idx], split=fold, participant=participant, **flags)
+        flags = {}  # awkward copies once, of the first sequence written
+        split = SPLIT_OF_FOLDER.get(fold, fold)
+        counts[split] = counts.get(split, 0) + len(idx)
+        for r in recs:
+            seq = seqs[idx[r["index"]]]
+            if example is None or (split == "test" and example_split != "test"):  # a held-out video if there is one
+                example, example_split = (raw / "data" / r["unit"] / "camera_0", len(videos), float(seq.fps)), split
+            for c, cam in enumerate(seq.cameras):
+                videos.append(Video(f"{participant}/{r['name']}/camera_{c}", camera_hand(seq.hand, cam.world_to_cam, mano_dir),
+                                    camera_intrinsics_out(cam), IMAGE_SIZE))
+        records += recs
+    args = ["pvdb", raw, "STORE", "--mano-dir", mano_dir]
+    # the converter cannot read the rate from the files (their timesteps have no unit): it is told
+    rates = sorted({float(s.fps) for s in seqs})
+    if len(rates) != 1:
+        raise HopeError(f"{raw}: PVDB's converter takes one frame rate (--fps); the sequences have {rates}")
+    args += ["--fps", f"{rates[0]:g}"]
+    return SynthDataset("pvdb", raw, mano_dir, counts, args, records=records, example=example), videos
+
+
+def without_estimates(ds: SynthDataset) -> None:
+    ds.notes.append("no estimates written: the PVDB converter needs --estimates (PVDB ships no hand pose)")

@@ -1,4 +1,4 @@
-"""`make demo` (`python -m hope_model.demo --out demo_out`): the whole toolkit on synthetic data.
+"""`make demo` (`python -m hope_apps.demo --out demo_out`): the whole toolkit on synthetic data.
 
 Writes the stand-in hand, synthesises small raw datasets in the four source layouts (the
 synthetic world and each source's fixture writer), converts each with its real converter through
@@ -169,7 +169,7 @@ def _one_line(e: BaseException) -> str:
 
 def cli_run(argv: list) -> None:
     """Run `hope-convert ARGS` in this process; raise on a non-zero exit (HopeError passes through)."""
-    from hope_data.cli import app
+    from converters.cli import app
 
     rc = app(args=[str(a) for a in argv], standalone_mode=False)
     if isinstance(rc, int) and rc:
@@ -189,7 +189,8 @@ def shell_line(prog: str, argv: list, root: Path) -> str:
 
 
 def make_world(source: str, n: int, size: DemoSize, seed: int, mano_dir: Path) -> list:
-    from hope_data.synth.world import make_sequence, release_constraints
+    from converters.synth_datasets import release_constraints
+    from hope_data.synth.world import make_sequence
 
     plan = PLANS[source]
     cameras = 1 if source == "opentouch" else size.cameras
@@ -208,10 +209,10 @@ def make_world(source: str, n: int, size: DemoSize, seed: int, mano_dir: Path) -
 
 def source_split_sizes(source: str, size: DemoSize) -> tuple[int, int]:
     """(train, test) sequence counts within what each layout's writer can hold."""
-    from converters.dexycb import dexycb_split
-    from hope_data.synth.datasets import DEXYCB_SUBJECT
-    from hope_data.synth.writers import arctic as arctic_writer
-    from hope_data.synth.writers import dexycb as dexycb_writer
+    from converters.dexycb.convert import dexycb_split
+    from converters.dexycb.synth import SUBJECT as DEXYCB_SUBJECT
+    from converters.arctic import synth as arctic_writer
+    from converters.dexycb import synth as dexycb_writer
 
     n_train, n_test = size.train_sequences, size.test_sequences
     if source == "dexycb":
@@ -225,11 +226,12 @@ def source_split_sizes(source: str, size: DemoSize) -> tuple[int, int]:
 
 
 def write_raw(source: str, raw: Path, train: list, test: list, mano_dir: Path) -> list:
-    """The source's raw layout with its splits (hope_data.synth.datasets); returns the convert argv.
+    """The source's raw layout with its splits (converters.synth_datasets); returns the convert argv.
 
     PVDB and OpenTouch take a hand reconstructor's estimates (here: the synthetic ground truth) as
     their MANO input; DexYCB and ARCTIC ship ground-truth MANO, which the demo trains on."""
-    from hope_data.synth.datasets import OPENTOUCH_FULL_SCALE_KPA, write_dataset
+    from converters.opentouch.synth import FULL_SCALE_KPA as OPENTOUCH_FULL_SCALE_KPA
+    from converters.synth_datasets import write_dataset
 
     estimates = "hope" if source in ("pvdb", "opentouch") else None
     ds = write_dataset(source, raw, train + test, mano_dir, estimates=estimates,
@@ -625,7 +627,7 @@ def predict_on_video(root: Path, test_seqs: list, checkpoint: str, mano_dir: Pat
     """Write a held-out PVDB camera's frames as an mp4 and run hope-predict on it."""
     import cv2
 
-    from hope_data.synth.writers.estimates import hand_in_camera, write_hope
+    from hope_data.synth.estimates_writer import hand_in_camera, write_hope
     from hope_model import predict
     from hope_model.train import load_checkpoint
 
@@ -728,7 +730,7 @@ def write_report(root: Path, *, size_name: str, size: DemoSize, timer: Timer, re
     L += ["", "Commands run (paths relative to this folder):", "", "```"]
     L += [r.command for r in results if r.command] + ["```", ""]
     if any(r.ok and r.source == "opentouch" for r in results):
-        from hope_data.synth.datasets import OPENTOUCH_FULL_SCALE_KPA
+        from converters.opentouch.synth import FULL_SCALE_KPA as OPENTOUCH_FULL_SCALE_KPA
 
         L += [f"OpenTouch ships relative pressure; the demo converts it with `--kpa-scale {OPENTOUCH_FULL_SCALE_KPA:g}` (the "
               "synthetic glove's full scale, recorded in the store) so that it trains together with PVDB's kPa.", ""]
@@ -943,7 +945,7 @@ def cli(
 def main(argv: list[str] | None = None) -> None:
     from hope_data.cli_runner import run_app
 
-    run_app(app, argv, prog_name="python -m hope_model.demo")
+    run_app(app, argv, prog_name="python -m hope_apps.demo")
 
 
 if __name__ == "__main__":

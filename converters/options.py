@@ -31,7 +31,7 @@ def run_cli(converter, out: Path, *, workers: int = 1, limit: int | None = None,
             overwrite: bool = False, part: str | None = None, strict: bool = False, fmt: str = "zarr",
             clip_len: int = 10, stride: int = 5) -> int:
     """Run a conversion and print its summary; returns the process exit code."""
-    from hope_data.convert import run_conversion
+    from converters.conversion import run_conversion
 
     if fmt not in ("zarr", "wds", "both"):
         raise HopeError(f"--format: expected zarr, wds or both, got {fmt!r}")

@@ -1,8 +1,8 @@
 """Write hand-reconstructor outputs for synthetic videos: ground truth plus configurable noise.
 
 One video = one camera of one sequence. Formats (../shared/formats/estimators_and_backbone.md):
-- `hope`: the plain npz of converters/estimates/hope_npz.py, in the video's own camera.
-- `hamer` / `wilor`: the stacked output-dictionary npz of converters/estimates/hamer.py: rotation
+- `hope`: the plain npz of hope_data/hand_estimates/hope_npz.py, in the video's own camera.
+- `hamer` / `wilor`: the stacked output-dictionary npz of hope_data/hand_estimates/hamer.py: rotation
   matrices, `pred_cam` of a crop around the projected hand, left hands as the network sees them
   (mirrored crop: right-hand convention, tx negated), full-image `cam_t` for focal 5000/256*max(W,H).
 - `hawor`: a HaWoR video folder: `world_space_res.pth` (joblib of torch tensors + numpy valid) in
@@ -307,22 +307,3 @@ def write_video(base: Path, fmt: str, h: CameraHand, K: np.ndarray, image_size, 
     if fmt in ("hamer", "wilor"):
         return write_hamer(npz, h, K, image_size, mano_dir, **common, **kw)
     return write_hawor(Path(base), h, K, image_size, mano_dir, seed=seed, **common, **kw)
-
-
-def write(out_dir, sequences, *, fmt: str, mano_dir, names: list[str] | None = None,
-          participant: str = "9099_test_person", noise="none", seed: int = 0,
-          missing_frames=(), nan_frames=(), extra_frames: int = 0, **kw) -> list[Path]:
-    """Estimates for every camera of every sequence, laid out as the PVDB converter reads them:
-    `<out>/<participant>/<sequence name>/camera_<c>.npz` (or `camera_<c>/` for HaWoR)."""
-    from hope_data.synth.writers.pvdb import IMAGE_SIZE, camera_intrinsics_out, sequence_name
-
-    paths = []
-    for i, seq in enumerate(sequences):
-        name = names[i] if names else sequence_name(seq)
-        for c, cam in enumerate(seq.cameras):
-            h = hand_in_camera(seq.hand, np.asarray(cam.world_to_cam, np.float64), mano_dir)
-            paths.append(write_video(Path(out_dir) / participant / name / f"camera_{c}", fmt, h,
-                                     camera_intrinsics_out(cam), IMAGE_SIZE, mano_dir, noise=noise,
-                                     seed=seed + 1000 * i + c, missing=missing_frames, nan_frames=nan_frames,
-                                     extra_frames=extra_frames, **kw))
-    return paths

@@ -9,8 +9,8 @@ WiLoR and HaWoR build their left layer with the left shapedirs fix, so whatever 
 (the rest wrist joint of a frame change, the vertices) loads MANO with ``left_model=est.left_model``.
 
 Formats (`FORMATS`): `hawor` (a HaWoR video folder), `hamer` / `wilor` (the npz of stacked output
-dictionaries described in `converters/estimates/hamer.py`), `hope` (the plain npz described in
-`converters/estimates/hope_npz.py`).
+dictionaries described in `hope_data/hand_estimates/hamer.py`), `hope` (the plain npz described in
+`hope_data/hand_estimates/hope_npz.py`).
 """
 from __future__ import annotations
 
@@ -144,15 +144,15 @@ def load_estimates(path: str | Path, fmt: str, *, side: str | None = None, num_f
                         + (f"its folder holds {', '.join(near[:8])}{' ...' if len(near) > 8 else ''})" if near
                            else "its folder does not exist)"))
     if fmt == "hawor":
-        from converters.estimates.hawor import load_hawor
+        from hope_data.hand_estimates.hawor import load_hawor
 
         est = load_hawor(path, side=side, num_frames=num_frames, mano_dir=mano_dir)
     elif fmt in ("hamer", "wilor"):
-        from converters.estimates.hamer import load_hamer
+        from hope_data.hand_estimates.hamer import load_hamer
 
         est = load_hamer(path, fmt=fmt, side=side, num_frames=num_frames)
     else:
-        from converters.estimates.hope_npz import load_hope_npz
+        from hope_data.hand_estimates.hope_npz import load_hope_npz
 
         est = load_hope_npz(path, side=side)
     return finish(est, num_frames)

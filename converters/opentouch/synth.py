@@ -37,7 +37,18 @@ from pathlib import Path
 import numpy as np
 
 from hope_data.errors import HopeError
+from hope_data.synth.dataset import SPLITS, SynthDataset, Video, camera_hand
 from hope_data.synth.sequence import SynthCamera, SynthHand, SynthSequence
+from hope_data.synth.world import GRASPS
+
+# what this release's synthetic sequences look like (hope_data.synth.world.make_sequences cycles kinds and grasps;
+# "left_model": the MANO left model the release's fits use, mano.LEFT_MODELS; "fixed" where absent)
+PLAN = {"name": "opentouch", "kinds": ("box", "cylinder", "sphere"), "grasps": GRASPS, "cameras": 1, "style": "ego",
+        "left": 0.0}
+# The newcomer's dataset is clean; the writer's awkward cases stay available as flags (--nan-landmark-frames ...).
+CLEAN_FLAGS = dict(nan_landmark_frames=False, stale_landmark_frames=False, mismatched_lengths=False, dead_taxels=0,
+                   low_rest_taxel=False, unlabelled_clip=False, timestamp_join_row=False)
+FULL_SCALE_KPA = 30.0  # the synthetic glove's p_max_kpa: --kpa-scale 30 turns its relative pressure into kPa
 
 GRID = 16
 RAW_MAX = 3072.0
@@ -491,3 +502,41 @@ def _write_csv(path: Path, rows: list[dict], columns: list[str] = CSV_COLUMNS, d
         w = csv.DictWriter(f, fieldnames=columns, delimiter=delimiter)
         w.writeheader()
         w.writerows(rows)
+
+
+def release_constraints(index: int, width: int = 640, height: int = 480) -> dict:
+    """One head camera per scene file."""
+    return {"camera_fovs": (SCENE_FOVS_DEG[index % len(SCENES)],)}
+
+
+# ------------------------------------------------------------------------------------------------
+# the dataset hope-synth writes: splits as the release states them, the videos that get estimates
+
+
+def write_dataset(raw, seqs, splits, mano_dir, flags):
+    """Write ``seqs`` as a dataset with the given splits, stated as the release states them; returns the
+    dataset's description and the videos that get estimates."""
+
+    info = write(raw, seqs, mano_dir=mano_dir, **flags)
+    split_of = {s.sequence_id: x for s, x in zip(seqs, splits)}
+    by_id = {s.sequence_id: s for s in seqs}
+    lists = {s: [] for s in SPLITS}
+    videos = []
+    for key, clip in sorted(info["clips"].items()):
+        scene, name = key.split("::")
+        seq = by_id[clip["sequence_id"]]
+        lists[split_of[seq.sequence_id]].append(key)
+        size = tuple(flags.get("image_size") or (seq.cameras[0].width, seq.cameras[0].height))
+        videos.append(Video(f"{scene}/{name}", camera_hand(seq.hand, clip["world_to_cam"], mano_dir), clip["K"], size))
+    (raw / "splits.json").write_text(json.dumps(lists, indent=1))
+    args = ["opentouch", raw, "STORE", "--mano-dir", mano_dir, "--layout", info["layout"], "--subdiv-mesh",
+            info["subdiv_mesh"], "--split-file", raw / "splits.json"]
+    notes = [f"OpenTouch pressure is relative; the synthetic glove's full scale is {FULL_SCALE_KPA:g} kPa, "
+             f"so add --kpa-scale {FULL_SCALE_KPA:g} to store kPa"]
+    return SynthDataset("opentouch", raw, mano_dir, {s: len(v) for s, v in lists.items()}, args, notes=notes,
+                        records=info), videos
+
+
+def without_estimates(ds: SynthDataset) -> None:
+    ds.convert_args += ["--fit-keypoints"]
+    ds.notes.append("no estimates written: the command fits MANO to the release's 21 landmarks instead")

@@ -21,7 +21,14 @@ import cv2
 import numpy as np
 import yaml
 
+from hope_data.synth.dataset import SPLITS, SynthDataset, Video, camera_hand, count_splits
 from hope_data.synth.sequence import SynthSequence
+
+# what this release's synthetic sequences look like (hope_data.synth.world.make_sequences cycles kinds and grasps;
+# "left_model": the MANO left model the release's fits use, mano.LEFT_MODELS; "fixed" where absent)
+PLAN = {"name": "dexycb", "kinds": ("box", "sphere", "cylinder"), "grasps": ("wrap", "pinch"), "cameras": 4,
+        "style": "orbit", "left": 0.25, "left_model": "as-released"}
+SUBJECT = 2  # 20200820-subject-03: s0 puts every fifth sequence in test
 
 MAX_SEQUENCES = 19  # one grasped YCB class per sequence folder
 SUBJECTS = ["20200709-subject-01", "20200813-subject-02", "20200820-subject-03"]
@@ -80,9 +87,7 @@ def _image(cam, f: int, K_used: np.ndarray) -> bytes:
 
 def left_model() -> str:
     """The left MANO model DexYCB's hands are posed with (hope_data.mano.LEFT_MODELS), as the world plans it."""
-    from hope_data.synth.world import SOURCE_PLANS
-
-    return SOURCE_PLANS["dexycb"].get("left_model", "fixed")
+    return PLAN["left_model"]
 
 
 def camera_pose(hand, world_to_cam: np.ndarray, arrays) -> tuple[np.ndarray, np.ndarray]:
@@ -238,3 +243,46 @@ def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None, subject: in
         path.write_text(yaml.safe_dump({"color": {"fx": float(K[0, 0]), "fy": float(K[1, 1]),
                                                   "ppx": float(K[0, 2]), "ppy": float(K[1, 2])}}))
     return records
+
+
+def release_constraints(index: int, width: int = 640, height: int = 480) -> dict:
+    """One set of intrinsics per camera serial; left hands posed with the left file as released."""
+    return {"camera_fovs": CAMERA_FOVS_DEG, "left_model": PLAN["left_model"]}
+
+
+# ------------------------------------------------------------------------------------------------
+# the dataset hope-synth writes: splits as the release states them, the videos that get estimates
+
+
+def write_dataset(raw, seqs, splits, mano_dir, flags):
+    """Write ``seqs`` as a dataset with the given splits, stated as the release states them; returns the
+    dataset's description and the videos that get estimates."""
+    import yaml
+
+    from converters.dexycb.convert import dexycb_split
+
+    subject = flags.pop("subject", SUBJECT)
+    # position i of the subject folder has split s0(i); a sequence goes to a slot of its planned split where one is left
+    pools = {s: [q for q, x in zip(seqs, splits) if x == s] for s in SPLITS}
+    order, got = [], []
+    for i in range(len(seqs)):
+        want = dexycb_split("s0", subject, 0, i)
+        pool = pools[want] if pools[want] else next(p for p in (pools["train"], pools["test"], pools["val"]) if p)
+        order.append(pool.pop(0))
+        got.append(want)
+    records = write(raw, order, mano_dir=mano_dir, subject=subject, **flags)
+    videos = []
+    for r in records:
+        seq = order[r["index"]]
+        for c, cam in enumerate(seq.cameras):
+            serial = SERIALS[c]
+            intr = yaml.safe_load((raw / "calibration" / "intrinsics" / f"{serial}_640x480.yml").read_text())["color"]
+            K = np.array([[intr["fx"], 0, intr["ppx"]], [0, intr["fy"], intr["ppy"]], [0, 0, 1.0]])
+            videos.append(Video(f"{r['unit']}/camera_{serial}", camera_hand(seq.hand, cam.world_to_cam, mano_dir, PLAN["left_model"]), K,
+                                (WIDTH, HEIGHT)))
+    notes = []
+    if list(got) != list(splits):
+        notes.append("DexYCB's s0 rule decides the splits from each sequence's position (every fifth is test; "
+                     "val only for subjects 01-02): pass --sequences 5 or more for a test split")
+    return SynthDataset("dexycb", raw, mano_dir, count_splits(got), ["dexycb", raw, "STORE", "--mano-dir", mano_dir,
+                                                                "--setup", "s0"], notes=notes, records=records), videos

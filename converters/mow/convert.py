@@ -37,8 +37,8 @@ import numpy as np
 import typer
 
 from converters.distance_contact import DistanceLabeller, RigidPart, stored_distance
-from hope_data.cli_common import Format, Limit, ManoDir, Overwrite, Part, Resume, Strict, Workers, exit_with, run_cli
-from hope_data.convert import Converter
+from converters.options import Format, Limit, ManoDir, Overwrite, Part, Resume, Strict, Workers, exit_with, run_cli
+from converters.conversion import Converter
 from hope_data.errors import HopeError
 from hope_data.store import Track
 

@@ -31,8 +31,8 @@ from converters.distance_contact import (
     stored_distance,
 )
 from hope_data.checks import check_jpeg, plausible_mano, plausible_rigid, unit_tracks
-from hope_data.cli_common import Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with, run_cli
-from hope_data.convert import Converter
+from converters.options import Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with, run_cli
+from converters.conversion import Converter
 from hope_data.errors import HopeError
 from hope_data.store import Track
 

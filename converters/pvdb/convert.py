@@ -41,10 +41,10 @@ from typing import Annotated, Optional
 import numpy as np
 import typer
 
-from converters.estimates import LEFT_MODEL as ESTIMATES_LEFT_MODEL
-from hope_data.cli_common import (Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with,
+from hope_data.hand_estimates import LEFT_MODEL as ESTIMATES_LEFT_MODEL
+from converters.options import (Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with,
                                   run_cli)
-from hope_data.convert import Converter
+from converters.conversion import Converter
 from hope_data.bounded import read_bytes
 from hope_data.errors import HopeError
 from hope_data.pad import (PAD_ARRAY, PAD_COLS, PAD_PLANE_Y, PAD_ROWS, PadCamera, mano_for, pad_splat_weights, splat,
@@ -52,7 +52,7 @@ from hope_data.pad import (PAD_ARRAY, PAD_COLS, PAD_PLANE_Y, PAD_ROWS, PadCamera
 from hope_data.store import Track
 
 # PVDB ships no hand pose: its MANO is a reconstructor's estimate set, whose betas belong to the
-# reconstructors' left model (converters.estimates.LEFT_MODEL, "fixed"); every posing here uses it.
+# reconstructors' left model (hope_data.hand_estimates.LEFT_MODEL, "fixed"); every posing here uses it.
 LEFT_MODEL = ESTIMATES_LEFT_MODEL
 COUNTS_PER_NEWTON = 1736.0
 SENSEL_PITCH_M = 0.00125
@@ -492,7 +492,7 @@ class PVDBConverter(Converter):
         a = self.arguments
         if not a.get("estimates"):
             raise HopeError("--estimates: required (a folder of per-camera estimates, see `hope-convert pvdb --help`)")
-        from converters.estimates import FORMATS
+        from hope_data.hand_estimates import FORMATS
         from hope_data.mano import resolve_mano_dir
 
         self.fmt = a.get("estimates_format", "hope")
@@ -624,7 +624,7 @@ class PVDBConverter(Converter):
         return images, problems
 
     def _estimates(self, participant: str, sequence: str, c: str, side: str, n: int, cam: PadCamera, arrays):
-        from converters.estimates import load_estimates
+        from hope_data.hand_estimates import load_estimates
         from hope_data.mano import rest_wrist_joint
 
         path = estimates_path(self.estimates, participant, sequence, c, self.fmt)
@@ -666,7 +666,7 @@ class PVDBConverter(Converter):
     def _labels(self, verts_world, frame_valid, kpa_label, kpa_padded, kpa_measured, up, palmar, faces):
         """Labels from world-frame vertices (F, 778, 3), and per-frame round-trip terms (the splat of
         those labels against the measured map, and a zero prediction's, for frames left out)."""
-        from hope_model.metrics import pad_map_terms
+        from hope_data.metrics import pad_map_terms
 
         f = len(frame_valid)
         pad = world_pad_coords(verts_world, up)
@@ -840,7 +840,7 @@ EXTRA_ARRAYS = {  # name -> (dtype, tail shape, dimension names, fill value, fra
 
 
 def _part_name(part: str | None) -> str | None:
-    from hope_data.convert import parse_part
+    from converters.conversion import parse_part
 
     parsed = parse_part(part)
     return None if parsed is None else f"part-{parsed[0]:03d}-of-{parsed[1]:03d}"  # run_conversion's naming
@@ -961,7 +961,7 @@ def drop_spool(spool: str | Path) -> None:
 def pvdb_summary(tracks, attrs: dict, disagreement, sequence_tracks) -> dict:
     """The manifest's `pvdb` entry: fusion over the store's frames (one track per sequence) and the
     pad round-trip ceiling pooled over every track (as hope-eval pools its samples)."""
-    from hope_model.metrics import PadMapIoU
+    from hope_data.metrics import PadMapIoU
 
     sequence_tracks = list(sequence_tracks)
     before = np.concatenate([disagreement[t.start:t.start + t.length] for t in sequence_tracks]) if sequence_tracks \
@@ -987,7 +987,7 @@ def pvdb_summary(tracks, attrs: dict, disagreement, sequence_tracks) -> dict:
 
 def convert(converter: PVDBConverter, out: str | Path, *, resume: bool = False, part: str | None = None, **kwargs):
     """`run_conversion` plus the PVDB finishing step (measured pad maps, fusion arrays, manifest summary)."""
-    from hope_data.convert import run_conversion
+    from converters.conversion import run_conversion
 
     spool = _start_spool(converter, out, part, resume)
     report = run_conversion(converter, out, resume=resume, part=part, **kwargs)  # writes them (before_publish)

@@ -1,0 +1,1 @@
+"""Applications on top of the converters and the model: the demo."""
