@@ -1,10 +1,17 @@
-"""Option types shared by every `hope-convert SOURCE` command, and the one way to run a converter
-from the command line (so no source repeats resume/parts/packing/exit-code logic)."""
+"""The options every `hope-convert SOURCE` command shares, declared once, and the one way to run a converter
+from the command line (so no source repeats resume/parts/packing/exit-code logic).
+
+A source's ``convert.py`` writes ``command`` as a function of RAW and its own options (``ManoDir`` and
+``Split`` are shared types it may take) that returns its converter, and wraps it with ``source_command``:
+that adds OUT and the run options (workers, limit, resume, overwrite, part, strict, format). The
+converter takes each own option under the option's name, which is also the key its provenance records."""
 from __future__ import annotations
 
+import functools
+import inspect
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Optional, get_type_hints
 
 import typer
 
@@ -61,3 +68,38 @@ def exit_with(code: int) -> None:
 def fail(message: str) -> None:
     typer.echo(f"error: {message}", err=True)
     sys.exit(1)
+
+
+Out = Annotated[Path, typer.Argument(help="Output HOPE store folder.", show_default=False)]
+# the run options, in the order --help lists them after the source's own
+RUN_OPTIONS = {"workers": (Workers, 1), "limit": (Limit, None), "resume": (Resume, False),
+               "overwrite": (Overwrite, False), "part": (Part, None), "strict": (Strict, False), "fmt": (Format, "zarr")}
+
+
+def source_command(build):
+    """A typer command ``(raw, out, *own options*, *run options*)`` from ``build(raw, *own options*) -> Converter``:
+    it builds the converter and runs it into OUT with the run options."""
+    signature = inspect.signature(build)
+    hints = get_type_hints(build, include_extras=True)
+    own = [p.replace(annotation=hints.get(p.name, p.annotation)) for p in signature.parameters.values()]
+    if not own or own[0].name != "raw":
+        raise TypeError(f"{build.__qualname__}: the first parameter must be raw")
+    clash = sorted(set(RUN_OPTIONS) & {p.name for p in own} | ({"out"} & {p.name for p in own}))
+    if clash:
+        raise TypeError(f"{build.__qualname__}: {', '.join(clash)} are shared options, declared in converters.options")
+    keyword = inspect.Parameter.POSITIONAL_OR_KEYWORD
+    params = [own[0], inspect.Parameter("out", keyword, annotation=Out), *own[1:],
+              *(inspect.Parameter(name, keyword, annotation=kind, default=default)
+                for name, (kind, default) in RUN_OPTIONS.items())]
+
+    @functools.wraps(build)
+    def command(**kwargs) -> None:
+        run = {name: kwargs.pop(name) for name in RUN_OPTIONS}
+        out = kwargs.pop("out")
+        exit_with(run_cli(build(**kwargs), out, **run))
+
+    command.__signature__ = inspect.Signature(params, return_annotation=None)
+    command.__annotations__ = {p.name: p.annotation for p in params}
+    del command.__wrapped__  # typer reads the signature above, not build's
+    command.build = build  # the converter from the same options, without running it (tests, the demo)
+    return command

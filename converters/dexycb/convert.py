@@ -31,7 +31,7 @@ from converters.distance_contact import (
     stored_distance,
 )
 from hope_data.checks import check_jpeg, plausible_mano, plausible_rigid, unit_tracks
-from converters.options import Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with, run_cli
+from converters.options import ManoDir, Split, source_command
 from converters.conversion import Converter
 from hope_data.errors import HopeError
 from hope_data.store import Track
@@ -363,9 +363,9 @@ def _is_subject_dir(name: str) -> bool:
     return bool(_SUBJECT_RE.match(name))
 
 
+@source_command
 def command(
     raw: Annotated[Path, typer.Argument(help="DexYCB root (holds the subject folders, calibration/, models/).")],
-    out: Annotated[Path, typer.Argument(help="Output HOPE store folder.")],
     mano_dir: ManoDir = None,
     setup: Annotated[str, typer.Option("--setup", help="Official split setup s0|s1|s2|s3 for track splits.")] = "s0",
     threshold_mm: ThresholdMmOption = DEFAULT_THRESHOLD_MM,
@@ -373,15 +373,6 @@ def command(
     all_objects: Annotated[bool, typer.Option("--all-objects", help="Distance to every object in the scene, "
                                               "not only the grasped one.")] = False,
     split: Split = None,
-    workers: Workers = 1,
-    limit: Limit = None,
-    resume: Resume = False,
-    overwrite: Overwrite = False,
-    part: Part = None,
-    strict: Strict = False,
-    fmt: Format = "zarr",
-) -> None:
-    converter = DexYCBConverter(raw, mano_dir, setup=setup, threshold_mm=threshold_mm, clamp_mm=clamp_mm,
-                                all_objects=all_objects, split=split)
-    exit_with(run_cli(converter, out, workers=workers, limit=limit, resume=resume, overwrite=overwrite,
-                      part=part, strict=strict, fmt=fmt))
+) -> DexYCBConverter:
+    return DexYCBConverter(raw, mano_dir, setup=setup, threshold_mm=threshold_mm, clamp_mm=clamp_mm,
+                           all_objects=all_objects, split=split)
