@@ -1,11 +1,16 @@
 """Conversion throughput per source at realistic image sizes, with 1 and 2 workers, the store size, and
 the projected wall time for the paper's 536k frames and the full releases on 16 cores, disk included.
 
-Raw data: each source's fixture writer (converters/<source>/synth.py, the release's layout) on the
-generated stand-in hand, then every JPEG replaced by a distinct photo-like JPEG of the release's size
-(a comment segment makes each frame's bytes unique, so only images the source itself shares are
-deduplicated). Per-core figures are CPU seconds: the parent's own CPU (the store writer and the pool)
-and its workers' (RUSAGE_CHILDREN) are measured apart.
+Every registered source (converters.registry) is benchmarked, with its sizes and its release's figures
+from BENCH; a source with a benchmark of its own is named in SEPARATE, and one in neither gets a row
+saying it was not measured.
+Raw data: the source's synthetic dataset as hope-synth writes it (its synth module's PLAN and fixture
+writer, converters.synth_datasets; the sources that read a hand reconstructor's estimates get them) on
+the generated stand-in hand, then every JPEG replaced by a distinct photo-like JPEG of the release's
+size (a comment segment makes each frame's bytes unique, so only images the source itself shares are
+deduplicated). The converter is the one its `hope-convert` command builds from the dataset's command
+line. Per-core figures are CPU seconds: the parent's own CPU (the store writer and the pool) and its
+workers' (RUSAGE_CHILDREN) are measured apart.
 
 Projection on 16 cores, per source: frames/s = min(15 workers / conversion CPU per frame,
 1 / writer CPU per frame, disk bandwidth / (raw bytes read + store bytes written) per frame), from
@@ -20,6 +25,7 @@ import resource
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,109 +35,115 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(Path(__file__).resolve().par
 
 PAPER_FRAMES = 536_000
 CORES = 16
-# Release sizes from ../shared/formats (images; frames = images x hands per image, measured below).
-RELEASES = {
-    "arctic": ("2.1M images, 9 views (649 GB full resolution)", 2_100_000),
-    "dexycb": ("582k images: 10 subjects x 100 sequences x 8 cameras x ~72.7 frames", 582_000),
-    "opentouch": ("324,072 frames in 2,958 clips (HF card)", 324_072),
-    "pvdb": ("release size not in the format notes: per 1M images", 1_000_000),
+
+
+@dataclass(frozen=True)
+class SourceBench:
+    """What the bench writes of one source, and the release it projects to."""
+
+    sequences: int
+    frames: tuple[int, int]  # frames per sequence: (--quick, full)
+    cameras: int
+    image: tuple[int, int, int]  # (height, width, target KB) of one release image
+    jpegs: str  # where the writer puts its JPEGs: a glob under RAW, or "hdf5:GLOB:DATASET" (one JPEG per row)
+    release: str  # the release's size, as ../shared/formats states it
+    release_count: int
+    release_counts: str = "images"  # what release_count counts: images, or frames (hands x images)
+
+
+# Release sizes from ../shared/formats (images; frames = images x hands per image, measured below). Images:
+# ARCTIC 649 GB / 2.1M; OpenTouch 14.6 GB / 324k; DexYCB 640x480 colour; PVDB 1920x1080 (quality 80, the
+# fixture writer's).
+BENCH = {
+    "opentouch": SourceBench(3, (10, 60), 1, (480, 640, 45), "hdf5:**/*.hdf5:rgb_images_jpeg",
+                             "324,072 frames in 2,958 clips (HF card)", 324_072, release_counts="frames"),
+    "pvdb": SourceBench(3, (4, 15), 4, (1080, 1920, 250), "**/camera_*/*.jpg",
+                        "release size not in the format notes: per 1M images", 1_000_000),
+    "dexycb": SourceBench(4, (8, 30), 4, (480, 640, 50), "**/color_*.jpg",
+                          "582k images: 10 subjects x 100 sequences x 8 cameras x ~72.7 frames", 582_000),
+    "arctic": SourceBench(3, (8, 30), 3, (2000, 2800, 310), "**/images/**/*.jpg",
+                          "2.1M images, 9 views (649 GB full resolution)", 2_100_000),
 }
-# (height, width, target KB) of one release image: ARCTIC 649 GB / 2.1M; OpenTouch 14.6 GB / 324k;
-# DexYCB 640x480 colour; PVDB 1920x1080 (quality 80, the fixture writer's).
-IMAGE = {"arctic": (2000, 2800, 310), "dexycb": (480, 640, 50), "opentouch": (480, 640, 45), "pvdb": (1080, 1920, 250)}
+SEPARATE = {"mow": "bench_mow.py (single images: seconds per entry against HACO's labelling)"}
+
+
+def benchmarked_sources() -> tuple[list[str], list[str]]:
+    """(the registered sources this bench converts, those it has no entry for), in registry order."""
+    from converters.registry import NAMES
+
+    return [n for n in NAMES if n in BENCH], [n for n in NAMES if n not in BENCH and n not in SEPARATE]
 
 
 def _base_jpeg(source: str) -> bytes:
     from bench_store import _jpegs
 
-    h, w, kb = IMAGE[source]
+    h, w, kb = BENCH[source].image
     return _jpegs(h, w, kb, count=1)[0]
 
 
-def _replace_files(files, base: bytes) -> int:
+def replace_jpegs(raw: Path, source: str) -> int:
+    """Every JPEG the writer wrote under ``raw``, replaced by a distinct one of the release's size."""
     from bench_store import distinct_jpeg
 
-    n = 0
-    for p in sorted(files):
-        p.write_bytes(distinct_jpeg(base, str(p)))
-        n += 1
-    return n
-
-
-def _arctic(root: Path, mano_dir: Path, quick: bool):
-    from converters.arctic.convert import ArcticConverter
-    from hope_data.synth.world import make_sequence
-    from converters.arctic import synth as writer
-
-    seqs = [make_sequence("articulated_box", "palm_press", 8 if quick else 30, 4 + i, mano_dir, num_cameras=3,
-                          camera_style="ego+orbit", two_hands=True, render=False, sequence_id=f"box_grab_{i:02d}",
-                          left_model="as-released")  # ARCTIC's fits: the left file as released
-            for i in range(3)]
-    writer.write(root, seqs, mano_dir=mano_dir)
-    _replace_files(root.rglob("images/**/*.jpg"), _base_jpeg("arctic"))
-    return ArcticConverter(root, mano_dir)
-
-
-def _dexycb(root: Path, mano_dir: Path, quick: bool):
-    from converters.dexycb.convert import DexYCBConverter
-    from converters.synth_datasets import release_constraints
-    from hope_data.synth.world import make_sequence
-    from converters.dexycb import synth as writer
-
-    n = 8 if quick else 30
-    # what the release fixes (intrinsics per camera serial, the left model of its fits), as hope-synth does
-    seqs = [make_sequence(kind, grasp, n, i, mano_dir, side=side, num_cameras=4, render=False,
-                          **release_constraints("dexycb", i))
-            for i, (kind, grasp, side) in enumerate([("box", "wrap", "right"), ("cylinder", "pinch", "left"),
-                                                      ("box", "pinch", "right"), ("cylinder", "wrap", "right")])]
-    writer.write(root, seqs, mano_dir=mano_dir)
-    _replace_files(root.rglob("color_*.jpg"), _base_jpeg("dexycb"))
-    return DexYCBConverter(root, mano_dir)
-
-
-def _pvdb(root: Path, mano_dir: Path, quick: bool):
-    from converters.pvdb.convert import PVDBConverter
-    from converters.pvdb import synth as pvdb_synth
-    from converters.pvdb import synth as writer
-    from test_synth_writer_pvdb import pad_sequence, rect_map
-
-    n = 4 if quick else 15
-    seqs = [pad_sequence(mano_dir, frames=n, pressure=rect_map(n, (35, 70), (70, 115), 12.0), seq_id="flat"),
-            pad_sequence(mano_dir, side="left", frames=n, tilt_deg=12.0, lift_m=0.002, seq_id="tilt"),
-            pad_sequence(mano_dir, frames=n, tilt_deg=6.0, seq_id="tilt6")]
-    records = writer.write(root, seqs, split="test")
-    pvdb_synth.write_camera_estimates(root / "estimates", [seqs[r["index"]] for r in records], fmt="hope", mano_dir=mano_dir,
-                     names=[r["name"] for r in records])
-    _replace_files(root.rglob("camera_*/*.jpg"), _base_jpeg("pvdb"))
-    return PVDBConverter(root, {"estimates": str(root / "estimates"), "estimates_format": "hope",
-                                "mano_dir": str(mano_dir)})
-
-
-def _opentouch(root: Path, mano_dir: Path, quick: bool):
+    base, where, n = _base_jpeg(source), BENCH[source].jpegs, 0
+    if not where.startswith("hdf5:"):
+        for p in sorted(raw.glob(where)):
+            p.write_bytes(distinct_jpeg(base, str(p)))
+            n += 1
+        return n
     import h5py
 
-    from bench_store import distinct_jpeg
-    from converters.opentouch.convert import OpenTouchConverter
-    from converters.opentouch import synth as writer
-
-    n = 10 if quick else 60
-    seqs = [writer.press_sequence(mano_dir, frames=n, seed=i, seq_id=f"s{i}", width=640, height=480) for i in range(3)]
-    info = writer.write(root, seqs, mano_dir=mano_dir, scenes=("fablab_ml_p1",), mismatched_lengths=False,
-                        unlabelled_clip=False, timestamp_join_row=False)
-    base = _base_jpeg("opentouch")
-    for path in sorted(Path(info["raw"]).rglob("*.hdf5")):
+    _, files, name = where.split(":")
+    for path in sorted(raw.glob(files)):
         with h5py.File(path, "r+") as f:
             for clip in list(f["data"]):
                 group = f["data"][clip]
-                count = group["rgb_images_jpeg"].shape[0]
-                del group["rgb_images_jpeg"]
-                ds = group.create_dataset("rgb_images_jpeg", (count,), dtype=h5py.vlen_dtype(np.uint8))
+                count = group[name].shape[0]
+                del group[name]
+                ds = group.create_dataset(name, (count,), dtype=h5py.vlen_dtype(np.uint8))
                 for i in range(count):
                     ds[i] = np.frombuffer(distinct_jpeg(base, f"{path.name}/{clip}/{i}"), np.uint8)
-    return OpenTouchConverter(info["raw"], mano_dir=mano_dir, layout=info["layout"], subdiv_mesh=info["subdiv_mesh"])
+                n += count
+    return n
 
 
-SOURCES = {"arctic": _arctic, "dexycb": _dexycb, "opentouch": _opentouch, "pvdb": _pvdb}
+def write_raw(source: str, raw: Path, mano_dir: Path, quick: bool) -> list[str]:
+    """The source's synthetic dataset under ``raw``, JPEGs replaced; returns its hope-convert argv (STORE: the
+    output store)."""
+    from converters.registry import source as registered
+    from converters.synth_datasets import make_sequences, write_dataset
+
+    spec = BENCH[source]
+    seqs = make_sequences(source, spec.sequences, spec.frames[0 if quick else 1], 0, mano_dir, render=False,
+                          num_cameras=spec.cameras)
+    estimates = "hope" if registered(source).reads_estimates else None  # else the release's own MANO fits
+    ds = write_dataset(source, raw, seqs, mano_dir, estimates=estimates)
+    replace_jpegs(raw, source)
+    return ds.commands("STORE")[0]
+
+
+class _Built(Exception):
+    def __init__(self, converter):
+        super().__init__("converter built")
+        self.converter = converter
+
+
+def converter_of(argv: list) -> object:
+    """The converter `hope-convert ARGV` builds, not run: the command runs up to its conversion, stopped there."""
+    import converters.conversion as conversion
+    from converters.cli import app
+
+    def stop(converter, *args, **kwargs):
+        raise _Built(converter)
+
+    real, conversion.run_conversion = conversion.run_conversion, stop
+    try:
+        app(args=[str(a) for a in argv], standalone_mode=False)
+    except _Built as built:
+        return built.converter
+    finally:
+        conversion.run_conversion = real
+    raise RuntimeError(f"hope-convert {argv[0]}: the command ended before its conversion")
 
 
 def _cpu() -> tuple[float, float]:
@@ -185,69 +197,85 @@ def _disk_mb_per_s(folder: Path, mb: int = 256) -> float:
 
 
 def _raw_bytes(root: Path) -> int:
-    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+    """What the converter reads: every file under RAW but hope-predict's try-out video (RAW/example)."""
+    from converters.synth_datasets import EXAMPLE
+
+    return sum(p.stat().st_size for p in root.rglob("*")
+               if p.is_file() and p.relative_to(root).parts[0] != EXAMPLE)
+
+
+def time_conversions(argv: list, folder: Path) -> dict:
+    """Wall, parent, worker and writer CPU of converting with 1 and 2 workers (into FOLDER/store1, store2)."""
+    from converters.conversion import run_conversion
+
+    result = {}
+    for workers in (1, 2):
+        out = folder / f"store{workers}"
+        conv = converter_of([out if a == "STORE" else a for a in argv])
+        me0, kids0 = _cpu()
+        t0 = time.perf_counter()
+        with _WriterClock() as clock:
+            report = run_conversion(conv, out, workers=workers, progress=False)
+        wall = time.perf_counter() - t0
+        me1, kids1 = _cpu()
+        result[workers] = {"wall": wall, "parent_cpu": me1 - me0, "worker_cpu": kids1 - kids0,
+                           "writer_cpu": clock.seconds, "frames": report.frames}
+    return result
+
+
+def source_row(source: str, result: dict, raw_bytes: int, store: Path, disk: float) -> dict:
+    """The source's figures and its 16-core projection, from the 1-worker run."""
+    from hope_data.store import open_store
+
+    counts = open_store(store).manifest["counts"]
+    frames, images = counts["frames"], counts["distinct_images"]
+    store_bytes = sum(p.stat().st_size for p in (store / "frames.zarr").rglob("*") if p.is_file())
+    one, two = result[1], result[2]
+    writer_s = one["writer_cpu"] / frames                      # the writing process, per frame
+    convert_s = (one["parent_cpu"] - one["writer_cpu"]) / frames  # a worker's share, per frame
+    io_mb = (raw_bytes + store_bytes) / frames / 1e6            # read + written per frame
+    limits = {"cpu": (CORES - 1) / max(convert_s, 1e-9), "writer": 1 / max(writer_s, 1e-9),
+              "disk": disk / io_mb}
+    rate16 = min(limits.values())
+    spec = BENCH[source]
+    release_frames = spec.release_count * (frames / max(images, 1) if spec.release_counts == "images" else 1)
+    return {
+        "name": f"convert_{source}", "value": images / one["parent_cpu"], "unit": "images/s/core",
+        "frames_per_s_per_core": frames / one["parent_cpu"],
+        "jpeg_kb": spec.image[2], "frames": frames, "distinct_images": images,
+        "wall_1_worker_s": one["wall"], "wall_2_workers_s": two["wall"],
+        "scaling_2_over_1": one["wall"] / two["wall"],
+        "convert_cpu_ms_per_frame": convert_s * 1e3, "writer_cpu_us_per_frame": writer_s * 1e6,
+        "writer_share_of_cpu": writer_s / (writer_s + convert_s),
+        "store_mb_per_1000_frames": store_bytes / frames * 1000 / 1e6,
+        "projected_frames_per_s_16_cores": rate16,
+        "projected_hours_536k_frames_16_cores": PAPER_FRAMES / rate16 / 3600,
+        "projected_hours_release_16_cores": release_frames / rate16 / 3600,
+        "release": spec.release, "bound": min(limits, key=limits.get),
+        "writer_limit_frames_per_s": limits["writer"], "disk_limit_frames_per_s": limits["disk"],
+    }
 
 
 def run(quick: bool) -> list[dict]:
     import torch
 
-    from converters.conversion import run_conversion
     from hope_data.standin import write_standin_mano
-    from hope_data.store import open_store
 
     torch.set_num_threads(1)
-    rows = []
+    sources, missing = benchmarked_sources()
+    rows = [{"name": f"convert_{source}", "value": None, "unit": "", "note": "not measured: no entry in BENCH"}
+            for source in missing]
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         mano_dir = tmp / "mano"
         write_standin_mano(mano_dir)
         disk = _disk_mb_per_s(tmp, 64 if quick else 256)
         rows.append({"name": "disk_write_fsync", "value": disk, "unit": "MB/s"})
-        for source, make in SOURCES.items():
+        for source in sources:
             raw = tmp / source / "raw"
-            conv = make(raw, mano_dir, quick)
-            raw_bytes = _raw_bytes(raw)
-            result = {}
-            for workers in (1, 2):
-                out = tmp / source / f"store{workers}"
-                me0, kids0 = _cpu()
-                t0 = time.perf_counter()
-                with _WriterClock() as clock:
-                    report = run_conversion(conv, out, workers=workers, progress=False)
-                wall = time.perf_counter() - t0
-                me1, kids1 = _cpu()
-                result[workers] = {"wall": wall, "parent_cpu": me1 - me0, "worker_cpu": kids1 - kids0,
-                                   "writer_cpu": clock.seconds, "frames": report.frames}
-            store = open_store(tmp / source / "store1")
-            counts = store.manifest["counts"]
-            frames, images = counts["frames"], counts["distinct_images"]
-            store_bytes = sum(p.stat().st_size for p in (tmp / source / "store1" / "frames.zarr").rglob("*")
-                              if p.is_file())
-            one, two = result[1], result[2]
-            writer_s = one["writer_cpu"] / frames                      # the writing process, per frame
-            convert_s = (one["parent_cpu"] - one["writer_cpu"]) / frames  # a worker's share, per frame
-            io_mb = (raw_bytes + store_bytes) / frames / 1e6            # read + written per frame
-            limits = {"cpu": (CORES - 1) / max(convert_s, 1e-9), "writer": 1 / max(writer_s, 1e-9),
-                      "disk": disk / io_mb}
-            rate16 = min(limits.values())
-            frames_per_image = frames / max(images, 1)
-            label, release_images = RELEASES[source]
-            release_frames = release_images * frames_per_image if source != "opentouch" else release_images
-            rows.append({
-                "name": f"convert_{source}", "value": images / one["parent_cpu"], "unit": "images/s/core",
-                "frames_per_s_per_core": frames / one["parent_cpu"],
-                "jpeg_kb": IMAGE[source][2], "frames": frames, "distinct_images": images,
-                "wall_1_worker_s": one["wall"], "wall_2_workers_s": two["wall"],
-                "scaling_2_over_1": one["wall"] / two["wall"],
-                "convert_cpu_ms_per_frame": convert_s * 1e3, "writer_cpu_us_per_frame": writer_s * 1e6,
-                "writer_share_of_cpu": writer_s / (writer_s + convert_s),
-                "store_mb_per_1000_frames": store_bytes / frames * 1000 / 1e6,
-                "projected_frames_per_s_16_cores": rate16,
-                "projected_hours_536k_frames_16_cores": PAPER_FRAMES / rate16 / 3600,
-                "projected_hours_release_16_cores": release_frames / rate16 / 3600,
-                "release": label, "bound": min(limits, key=limits.get),
-                "writer_limit_frames_per_s": limits["writer"], "disk_limit_frames_per_s": limits["disk"],
-            })
+            argv = write_raw(source, raw, mano_dir, quick)
+            result = time_conversions(argv, tmp / source)
+            rows.append(source_row(source, result, _raw_bytes(raw), tmp / source / "store1", disk))
     return rows
 
 
@@ -255,4 +283,5 @@ if __name__ == "__main__":
     for row in run("--quick" in sys.argv):
         extra = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in row.items()
                  if k not in ("name", "value", "unit")}
-        print(f"{row['name']:<22} {row['value']:>10.2f} {row['unit']:<14} {json.dumps(extra)}")
+        value = "n/a" if row["value"] is None else f"{row['value']:.2f}"
+        print(f"{row['name']:<22} {value:>10} {row['unit']:<14} {json.dumps(extra)}")

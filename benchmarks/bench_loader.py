@@ -26,6 +26,7 @@ import math
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -304,22 +305,24 @@ def precision_rows(quick: bool) -> list[dict]:
     """int8 vs float16 stand-in features: size, and held-out metrics of the same small training run."""
     import shutil
 
+    from hope_apps import demo
     from hope_data.standin import write_standin_mano
     from hope_data.store import open_store
-    from hope_model import demo
     from hope_model.backbone import STANDIN_ID, extract_features
     from hope_model.config import config_from_dict
     from hope_model.evaluate import evaluate_checkpoint
     from hope_model.train import train
 
-    size = demo.DemoSize(train_sequences=4 if quick else 12, test_sequences=2 if quick else 4, frames=20 if quick else 30,
-                         cameras=1 if quick else 2, robustness=False, predict_video=False, pictures=False)
+    config = demo.load_config()
+    size = replace(config.sizes["full"], train_sequences=4 if quick else 12, test_sequences=2 if quick else 4,
+                   frames=20 if quick else 30, cameras=1 if quick else 2, robustness=False, predict_video=False,
+                   pictures=False)
     steps = 20 if quick else 300
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         write_standin_mano(root / "mano")
-        result, _ = demo.build_source("pvdb", root, size, root / "mano", 0, demo.Timer())
+        result, _ = demo.build_source("pvdb", root, size, root / "mano", 0, demo.Timer(), config)
         if not result.ok:
             raise RuntimeError(f"synthetic PVDB store: {result.error}")
         sizes, metrics = {}, {}
@@ -337,12 +340,12 @@ def precision_rows(quick: bool) -> list[dict]:
             sizes[precision] = sum(group[k].nbytes for k in group.array_keys())
             cfg = config_from_dict({
                 "model": {"dim": size.dim, "layers": 1, "heads": 2, "use_rgb": True, "patch_dim": 128,
-                          "pressure_gate_shift": math.log(demo.CONTACT_POS_WEIGHT)},
+                          "pressure_gate_shift": math.log(config.train.contact_pos_weight)},
                 "data": {"stores": [{"path": str(store), "split": "train"}], "backbone_id": STANDIN_ID,
                          "mano_dir": str(root / "mano"), "clip_len": size.clip_len, "stride": size.stride},
                 "train": {"batch_size": size.batch_size, "max_steps": steps, "epochs": 10_000, "device": "cpu",
                           "out": str(root / f"run_{precision}"), "progress": False, "seed": 0,
-                          "contact_pos_weight": demo.CONTACT_POS_WEIGHT},
+                          "contact_pos_weight": config.train.contact_pos_weight},
             })
             ckpt = train(cfg)["checkpoint"]
             scored = evaluate_checkpoint(ckpt, [store], split="test", mano_dir=root / "mano", robustness=False,

@@ -24,9 +24,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from hope_apps.demo import load_config  # noqa: E402
 from hope_data.metrics import precision_recall_f1  # noqa: E402
 
-SOURCES = ("pvdb", "opentouch", "dexycb", "arctic")
+SOURCES = load_config().names  # the demo's sources, in its order (configs/demo.yaml)
 
 
 def _frames(store, poser, split: str) -> dict[str, np.ndarray]:
@@ -89,10 +90,10 @@ def f1(counts) -> float:
 
 
 def build_stores(root: Path, quick: bool) -> tuple[Path, Path]:
+    from hope_apps import demo
     from hope_data.standin import write_standin_mano
-    from hope_model import demo
 
-    size = replace(demo.SIZES["tiny" if quick else "check"], use_rgb=False)
+    size = replace(demo.load_config().sizes["tiny" if quick else "check"], use_rgb=False)
     mano_dir = root / "mano"
     write_standin_mano(mano_dir)
     timer = demo.Timer()

@@ -1,25 +1,29 @@
 """Synthetic world speed on one core: scene generation (grasp solve, MANO, physics labels), rendering,
 and the issue's budget: four sources x 2 sequences x 30 frames at 640x480, written, in under 30 s.
 
-Frames/s counts sequence frames (one time step, all its cameras). Writers that are not in this
-release are skipped.
+Frames/s counts sequence frames (one time step, all its cameras). Every registered source's writer
+(converters.registry) is timed; all but the evaluation sets (OUTSIDE_BUDGET) count towards the budget.
+A source whose writer cannot be imported is reported as skipped.
 """
 from __future__ import annotations
 
-import importlib
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-BUDGET_SOURCES = ("opentouch", "pvdb", "dexycb", "arctic")
+from converters.registry import NAMES
+from converters.registry import source as registered
+
+OUTSIDE_BUDGET = ("mow",)  # an evaluation set of single images: not one of the issue's four training sources
+BUDGET_SOURCES = tuple(n for n in NAMES if n not in OUTSIDE_BUDGET)
 BUDGET_S = 30.0
 
 
 def _writer(source: str):
     try:
-        return importlib.import_module(f"converters.{source}.synth")
+        return registered(source).synth
     except ModuleNotFoundError:
         return None
 
@@ -29,10 +33,10 @@ def run(quick: bool) -> list[dict]:
 
     import torch
 
-    from hope_data.standin import write_standin_mano
-    from hope_data import raster
-    from hope_data.synth import render as rnd
     from converters import synth_datasets
+    from hope_data import mesh_rasterizer as raster
+    from hope_data.standin import write_standin_mano
+    from hope_data.synth import appearance as rnd
     from hope_data.synth import world
 
     torch.set_num_threads(1)
@@ -68,7 +72,7 @@ def run(quick: bool) -> list[dict]:
         rows.append({"name": "JPEG encode 640x480 q90", "value": t_jpeg * 1000, "unit": "ms/image"})
 
         total, total_cpu, missing = 0.0, 0.0, []
-        for source in (*BUDGET_SOURCES, "mow"):
+        for source in NAMES:
             module = _writer(source)
             if module is None:
                 missing.append(source)
@@ -87,7 +91,7 @@ def run(quick: bool) -> list[dict]:
             if source in BUDGET_SOURCES:
                 total += dt
                 total_cpu += cpu
-        if not missing or set(missing) <= {"mow"}:
+        if not set(missing) & set(BUDGET_SOURCES):
             rows.append({"name": f"{'/'.join(BUDGET_SOURCES)} x {n_seq} seq x {frames} frames, total", "value": total,
                          "unit": "s", "target": BUDGET_S if not quick else None,
                          "reference": f"{total_cpu:.1f} s CPU time (wall time counts other processes' load)",

@@ -137,7 +137,7 @@ def make_standin_mano(out_dir: Annotated[Path, typer.Argument(help="Folder to wr
 def _register_optional() -> None:
     optional = [("attach-mano", "converters.attach", "attach_command"),
                 ("mix", "hope_data.mixture", "mix_command"),
-                ("render", "hope_data.render", "render_command"),
+                ("render", "hope_data.pictures", "render_command"),
                 ("export-hub", "hope_data.hub", "export_command")]
     for name, module_name, attr in optional:
         try:

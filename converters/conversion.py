@@ -29,8 +29,8 @@ from hope_data.errors import HopeError
 from hope_data.lock import exclusive_lock
 from hope_data.progress import progress as progress_bar
 from hope_data.schema import SCHEMA_VERSION
-from hope_data.store import (MANIFEST, STAGING, PreparedUnit, StoreWriteError, StoreWriter, Track, _resume_key,
-                             discard_prepared, prepare_unit)
+from hope_data.store import (MANIFEST, STAGING, FrameArraySpec, PreparedUnit, StoreWriteError, StoreWriter, Track,
+                             _resume_key, discard_prepared, prepare_unit)
 
 TOOLKIT_VERSION = "0.1.0"
 
@@ -64,10 +64,17 @@ class Converter:
         """Anything the source wants recorded in the manifest (e.g. raw checksums)."""
         return {}
 
+    def frame_arrays(self) -> dict[str, FrameArraySpec]:
+        """Per-frame arrays the source adds beside the schema's fields, by "group/leaf" name (stored at
+        frames.zarr/<name>); every track brings each in `Track.extra`, and the store writer writes them at
+        the rows of its other frame fields (checkpointed, resumed and checksummed like them)."""
+        return {}
+
     def before_publish(self, writer) -> dict:
         """After the last unit, before the manifest: write arrays beside the frames into the staging
         store (`writer.group`, tracks from `writer.track_infos()`, every chunk written) so that they are
-        checksummed and published with it. Returns entries for the manifest."""
+        checksummed and published with it. Returns entries for the manifest. (Per-frame arrays are declared
+        in `frame_arrays` instead; they hold every frame added once `writer.checkpoint()` has run.)"""
         return {}
 
 
@@ -200,7 +207,7 @@ def _convert_one(converter: Converter, unit: str, attrs: dict, scratch: Path, im
         tracks = list(converter.convert_unit(unit))
         if not tracks:
             raise HopeError(f"{unit}: no track could be made")
-        return unit, prepare_unit(unit, tracks, attrs, scratch, image_chunk_bytes), None
+        return unit, prepare_unit(unit, tracks, attrs, scratch, image_chunk_bytes, converter.frame_arrays()), None
     except (StoreWriteError, ConversionStopped):  # the disk or a stop signal, not the unit: stop the run
         raise
     except HopeError as e:
@@ -277,7 +284,7 @@ def run_conversion(converter: Converter, out: str | Path, *, workers: int = 1, l
                 pack_store(out, **pack)
             return done
         with StoreWriter(out, attrs, overwrite=overwrite, resume=resume, image_chunk_bytes=converter.image_chunk_bytes,
-                         checkpoint_seconds=checkpoint_seconds) as writer:
+                         checkpoint_seconds=checkpoint_seconds, frame_arrays=converter.frame_arrays()) as writer:
             report = ConversionReport(out=out, units_total=len(units))
             with _StopOnSignal(writer, report) as stop:
                 _convert_units(converter, writer, units, report, workers, progress, stop)

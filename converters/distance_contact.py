@@ -22,16 +22,12 @@ from __future__ import annotations
 import hashlib
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Annotated, Sequence
+from typing import Sequence
 
 import numpy as np
-import typer
 
 DEFAULT_THRESHOLD_MM = 10.0
 DEFAULT_CLAMP_MM = 50.0
-# the command-line options of every distance source (`hope-convert dexycb|arctic ...`)
-ThresholdMmOption = Annotated[float, typer.Option("--threshold-mm", help="Contact when distance < this (HACO: 10).")]
-ClampMmOption = Annotated[float, typer.Option("--clamp-mm", help="object_distance_mm is clamped at this value.")]
 DEFAULT_GRID_MM = 3.0
 _CHUNK_POINTS = 1 << 17
 # Per process, least recently used first: one structure per distinct part mesh. Bounded, since

@@ -1,10 +1,10 @@
 """The options every `hope-convert SOURCE` command shares, declared once, and the one way to run a converter
 from the command line (so no source repeats resume/parts/packing/exit-code logic).
 
-A source's ``convert.py`` writes ``command`` as a function of RAW and its own options (``ManoDir`` and
-``Split`` are shared types it may take) that returns its converter, and wraps it with ``source_command``:
-that adds OUT and the run options (workers, limit, resume, overwrite, part, strict, format). The
-converter takes each own option under the option's name, which is also the key its provenance records."""
+A source's ``convert.py`` writes ``command`` as a function of RAW and its own options (``ManoDir``, ``Split``,
+``ThresholdMm`` and ``ClampMm`` are shared types it may take) that returns its converter, and wraps it with
+``source_command``: that adds OUT and the run options (workers, limit, resume, overwrite, part, strict, format).
+The converter takes each own option under the option's name, which is also the key its provenance records."""
 from __future__ import annotations
 
 import functools
@@ -30,6 +30,9 @@ Strict = Annotated[bool, typer.Option("--strict", help="Exit 1 if any sequence f
                                       "reported either way).")]
 Format = Annotated[str, typer.Option("--format", help="zarr | wds | both (wds and both also pack shards).")]
 Split = Annotated[Optional[str], typer.Option("--split", help="Convert only this split.")]
+# the distance sources' contact rule (`hope-convert dexycb|arctic ...`; converters.distance_contact applies it)
+ThresholdMm = Annotated[float, typer.Option("--threshold-mm", help="Contact when distance < this (HACO: 10).")]
+ClampMm = Annotated[float, typer.Option("--clamp-mm", help="object_distance_mm is clamped at this value.")]
 ClipLen = Annotated[int, typer.Option("--clip-len", min=1, help="Frames per webdataset clip (packing).")]
 Stride = Annotated[int, typer.Option("--stride", min=1, help="Frames between clip starts (packing).")]
 

@@ -89,7 +89,7 @@ def pad_splat_weights(pad: np.ndarray, faces: np.ndarray, vertex_mask: np.ndarra
     vertices, w (P, 3) their weights. The splat of vertex values p is then
     map.flat[pix] = (w * p[vidx]).sum(1); the `fit` lift inverts exactly this.
     """
-    from hope_data.raster import rasterize  # the project's vectorised z-buffer
+    from hope_data.mesh_rasterizer import rasterize  # the project's vectorised z-buffer
 
     pad = np.asarray(pad, dtype=np.float64)
     faces = np.asarray(faces)

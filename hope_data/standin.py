@@ -334,6 +334,31 @@ def standin_arrays(seed: int = 0, variant: str = "standin") -> tuple[dict, dict]
     rng = np.random.default_rng(seed)
     geo = _build_geometry()
     perm = _relabel(geo)
+    verts, faces, part = _template(geo, perm, variant)
+    jreg, J = _joint_regressor(geo, perm, verts)
+    weights = _skinning_weights(verts, faces, part, J)
+    # the random draws, in this order: pose blend shapes, shape blend shapes, then the pose PCA's grasps
+    posedirs, shapedirs20 = _blend_shapes(rng, verts, part, weights, J)
+    hands_mean, vt, hands_coeffs = _pose_pca(rng, geo, perm, verts)
+
+    if variant == "rotated":  # every position and displacement field turns; axis-angles turn too
+        R = _VARIANT_ROTATION
+        verts, J = verts @ R.T, J @ R.T
+        shapedirs20 = np.einsum("ij,vjk->vik", R, shapedirs20)
+        posedirs = np.einsum("ij,vjk->vik", R, posedirs)
+        vt = np.einsum("ij,cpj->cpi", R, vt.reshape(45, 15, 3)).reshape(45, 45)
+        hands_mean = (hands_mean.reshape(15, 3) @ R.T).reshape(45)  # hands_coeffs unchanged: R is orthogonal
+
+    kintree = np.array([MANO_PARENTS, range(16)], dtype=np.int64)
+    kintree[0, 0] = 4294967295
+    right = dict(v_template=verts, shapedirs20=shapedirs20, posedirs=posedirs, J_regressor=jreg,
+                 weights=weights, kintree_table=kintree.astype(np.uint32), f=faces.astype(np.uint32),
+                 hands_components=vt, hands_mean=hands_mean, hands_coeffs=hands_coeffs, J=J)
+    return right, _mirrored_left(right)
+
+
+def _template(geo: dict, perm: np.ndarray, variant: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(verts (V, 3), faces (F, 3), part name per vertex) in MANO's vertex order, the variant's hump applied."""
     V = NUM_VERTS
     verts = np.empty((V, 3))
     verts[perm] = geo["verts"] + WRIST_OFFSET
@@ -342,20 +367,27 @@ def standin_arrays(seed: int = 0, variant: str = "standin") -> tuple[dict, dict]
     part[perm] = geo["part"]
     if variant == "dorsal-heavy":
         verts = _dorsal_hump(verts, part)
+    return verts, faces, part
 
-    # joint regressor: ring centroids (wrist: wrist ring + first palm ring; CMC: radial palm patch)
+
+def _joint_regressor(geo: dict, perm: np.ndarray, verts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(J_regressor (16, V), joints (16, 3)): ring centroids (wrist: wrist ring + first palm ring; CMC: radial
+    palm patch)."""
     rows: dict[int, list[int]] = {0: list(geo["wrist"]) + list(geo["palm_rings"][0][0])}
     ids, f = geo["palm_rings"][2]
     rows[13] = [i for i, fr in zip(ids, f) if fr < 0.1 or fr > 0.9]
     for name, (joint_ids, _) in DIGITS.items():
         for j, ring in zip(joint_ids, geo["joint_rings"][name]):
             rows[j] = list(ring)
-    jreg = np.zeros((16, V))
+    jreg = np.zeros((16, NUM_VERTS))
     for j, nat in rows.items():
         jreg[j, perm[np.asarray(nat)]] = 1.0 / len(nat)
-    J = jreg @ verts
+    return jreg, jreg @ verts
 
-    # skinning weights: soft assignment to bone segments, digits see only their own bones
+
+def _skinning_weights(verts: np.ndarray, faces: np.ndarray, part: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """(V, 16) skinning weights: soft assignment to bone segments, digits see only their own bones."""
+    V = NUM_VERTS
     tips = {name: verts[tip] for name, (_, tip) in DIGITS.items()}
     bones: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {0: [(J[0], J[c]) for c in (1, 4, 7, 10)],
                                                              13: [(J[13], J[14])]}
@@ -385,8 +417,14 @@ def standin_arrays(seed: int = 0, variant: str = "standin") -> tuple[dict, dict]
         rows = palm_like if it >= 3 else slice(None)
         weights[rows] = np.where(allowed[rows], smoothed[rows], 0.0)
         weights /= weights.sum(1, keepdims=True)
+    return weights
 
-    # blend shapes: smooth, local to joints (pose), global scalings plus waves (shape)
+
+def _blend_shapes(rng, verts: np.ndarray, part: np.ndarray, weights: np.ndarray,
+                  J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(posedirs (V, 3, 135), shapedirs (V, 3, 20)): smooth, local to joints (pose), global scalings plus waves
+    (shape)."""
+    V = NUM_VERTS
     posedirs = np.zeros((V, 3, 135))
     for k in range(135):
         j = 1 + k // 9
@@ -401,8 +439,12 @@ def standin_arrays(seed: int = 0, variant: str = "standin") -> tuple[dict, dict]
     shapedirs20[:, 1, 3] = 0.06 * rel[:, 1]
     for c in range(4, 20):
         shapedirs20[:, :, c] = 0.003 * _smooth_field(rng, verts)
+    return posedirs, shapedirs20
 
-    # pose PCA from synthetic grasps: flexion about each digit's across axis
+
+def _pose_pca(rng, geo: dict, perm: np.ndarray, verts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(hands_mean (45,), hands_components (45, 45), hands_coeffs): the pose PCA of synthetic grasps, flexion
+    about each digit's across axis."""
     across = {}
     for name, (joint_ids, _) in DIGITS.items():
         ring_nat = geo["joint_rings"][name]
@@ -426,32 +468,21 @@ def standin_arrays(seed: int = 0, variant: str = "standin") -> tuple[dict, dict]
     _, _, vt = np.linalg.svd(poses - hands_mean, full_matrices=False)
     vt *= np.sign(vt[np.arange(45), np.abs(vt).argmax(1)])[:, None]
     hands_coeffs = (poses - hands_mean) @ vt.T
+    return hands_mean, vt, hands_coeffs
 
-    if variant == "rotated":  # every position and displacement field turns; axis-angles turn too
-        R = _VARIANT_ROTATION
-        verts, J = verts @ R.T, J @ R.T
-        shapedirs20 = np.einsum("ij,vjk->vik", R, shapedirs20)
-        posedirs = np.einsum("ij,vjk->vik", R, posedirs)
-        vt = np.einsum("ij,cpj->cpi", R, vt.reshape(45, 15, 3)).reshape(45, 45)
-        hands_mean = (hands_mean.reshape(15, 3) @ R.T).reshape(45)  # hands_coeffs unchanged: R is orthogonal
 
-    kintree = np.array([MANO_PARENTS, range(16)], dtype=np.int64)
-    kintree[0, 0] = 4294967295
-    right = dict(v_template=verts, shapedirs20=shapedirs20, posedirs=posedirs, J_regressor=jreg,
-                 weights=weights, kintree_table=kintree.astype(np.uint32), f=faces.astype(np.uint32),
-                 hands_components=vt, hands_mean=hands_mean, hands_coeffs=hands_coeffs, J=J)
-
-    # left: exact mirror in x, except shapedirs (kept equal, as in the released files)
+def _mirrored_left(right: dict) -> dict:
+    """The left model: an exact mirror of the right in x, except shapedirs (kept equal, as in the released files)."""
     s = np.array([-1.0, 1.0, 1.0])
     feat_sign = np.einsum("a,b->ab", s, s).reshape(9)
     left = dict(right)
-    left["v_template"] = verts * s
-    left["J"] = J * s
-    left["posedirs"] = posedirs * s[None, :, None] * np.tile(feat_sign, 15)[None, None, :]
+    left["v_template"] = right["v_template"] * s
+    left["J"] = right["J"] * s
+    left["posedirs"] = right["posedirs"] * s[None, :, None] * np.tile(feat_sign, 15)[None, None, :]
     aa_sign = np.tile(-s, 15)  # axis-angle mirrors as (x, -y, -z)
-    left["hands_components"] = vt * aa_sign[None, :]
-    left["hands_mean"] = hands_mean * aa_sign
-    return right, left
+    left["hands_components"] = right["hands_components"] * aa_sign[None, :]
+    left["hands_mean"] = right["hands_mean"] * aa_sign
+    return left
 
 
 @contextlib.contextmanager

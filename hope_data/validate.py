@@ -3,79 +3,20 @@ warnings a user must read before training on it (printed, not failing)."""
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 
 from hope_data.checks import check_jpeg, value_defects
 from hope_data.errors import HopeError
 from hope_data.schema import FRAME_FIELDS, NUM_VERTICES, check_attrs, check_frames, distance_threshold
-from hope_data.store import FRAMES, MANIFEST, open_store, sha256_file
+
+# The store's checksum check, `verify`'s too, lives below both (the shard modules never import this one);
+# `hope_data.validate.checksum_defects` stays importable.
+from hope_data.shards.store_checksums import checksum_defects
+from hope_data.store import FRAMES, MANIFEST, open_store
 
 VALIDATE_CHUNK = 4096  # frames per pass: validation streams, it never loads a whole store
 IMAGE_CHUNK_BYTES = 256 << 20  # JPEG bytes held at once while decoding every image
-
-
-def checksum_defects(root, manifest: dict) -> list[str]:
-    """Recompute every file checksum the manifest lists (local path or fsspec URL).
-
-    Each file is read once, sequentially and at most to its listed size (plus one byte); a path
-    outside the store, a symbolic link leaving it, a FIFO or a device is reported and never opened;
-    remote reads time out (HOPE_HTTP_TIMEOUT) instead of hanging.
-    """
-    from hope_data.shards import card_vouched_by_pack, file_digest, read_errors, safe_relative
-
-    remote = "://" in str(root)
-    files = manifest.get("files", {})
-    if not isinstance(files, dict):
-        return [f"{MANIFEST}: field 'files' is not an object"]
-    real_root = None if remote else Path(root).resolve()
-    defects = []
-    for rel, want in sorted(files.items()):
-        if not safe_relative(rel):
-            defects.append(f"{rel!r}: path listed in {MANIFEST} leaves the store; not read")
-            continue
-        if (not isinstance(want, dict) or type(want.get("bytes")) is not int or want["bytes"] < 0
-                or not isinstance(want.get("sha256"), str)):
-            defects.append(f"{rel}: {MANIFEST} entry is not {{bytes, sha256}}")
-            continue
-        loc = f"{str(root).rstrip('/')}/{rel}" if remote else str(Path(root) / rel)
-        if not remote and not Path(loc).resolve().is_relative_to(real_root):
-            defects.append(f"{rel}: resolves outside the store (a symbolic link?); not read")
-            continue
-        try:
-            size, digest = file_digest(loc, want["bytes"])
-        except FileNotFoundError:
-            defects.append(f"{rel}: file listed in {MANIFEST} is missing")
-            continue
-        except HopeError as e:
-            defects.append(f"{rel}: {str(e).removeprefix(loc + ': ')}")
-            continue
-        except read_errors() as e:
-            defects.append(f"{rel}: cannot be read ({type(e).__name__}: {' '.join(str(e).split())})")
-            continue
-        if (size, digest) == (want["bytes"], want["sha256"]):
-            continue
-        card = card_vouched_by_pack(root) if rel == "README.md" else None
-        if card and type(card.get("bytes")) is int and file_digest(loc, card["bytes"]) == (card["bytes"],
-                                                                                          card.get("sha256")):
-            continue
-        if remote and size > want["bytes"]:
-            defects.append(f"{rel}: larger than the {want['bytes']} bytes {MANIFEST} lists (read stopped there)")
-        elif size != want["bytes"]:
-            defects.append(f"{rel}: size {size} bytes, manifest says {want['bytes']}")
-        else:
-            defects.append(f"{rel}: sha256 mismatch (content changed since publishing)")
-    if not remote:
-        listed = set(files)
-        for p in sorted(Path(root, FRAMES).rglob("*")):
-            rel = p.relative_to(root).as_posix()
-            if p.is_symlink() or not (p.is_file() or p.is_dir()):
-                if rel not in listed:
-                    defects.append(f"{rel}: not a regular file or folder")
-            elif p.is_file() and rel not in listed:
-                defects.append(f"{rel}: file not listed in {MANIFEST}")
-    return defects
 
 
 def validate_store(path, *, decode_images: bool = True, mano_dir=None) -> list[str]:

@@ -25,6 +25,7 @@ import typer
 from torch import nn
 
 from hope_data.errors import HopeError
+from hope_data.images import decode_jpegs, resize_to_model_input
 
 STANDIN_ID = "standin-patchstats"
 BACKBONES = {
@@ -172,7 +173,7 @@ class StandinBackbone:
     def patch_tokens(self, images) -> torch.Tensor:
         x = images.cpu().numpy() if torch.is_tensor(images) else np.asarray(images)
         if x.shape[1:3] != (224, 224):
-            x = np.stack([cv2.resize(f, (224, 224), interpolation=cv2.INTER_LINEAR) for f in x])
+            x = np.stack([resize_to_model_input(f, 224) for f in x])  # the one rule's resize (hope_data.images)
         return torch.from_numpy(standin_tokens(x)).to(self.device)
 
 
@@ -220,11 +221,9 @@ def extract_features(
     manifest only for that move. Arrays are uncompressed: tokens barely compress (about 8 %) and
     decompressing them costs more read time than the bytes saved.
     """
-    from hope_data.features import PRECISIONS, SCALE, TOKENS, quantize
+    from hope_data.features import PRECISIONS
     from hope_data.lock import exclusive_lock
-    from hope_data.progress import progress as progress_bar
-    from hope_data.store import FRAMES, open_store, republish
-    from hope_model.data import decode_frames
+    from hope_data.store import open_store
 
     if precision not in PRECISIONS:
         raise HopeError(f"--precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
@@ -238,63 +237,88 @@ def extract_features(
             raise HopeError(f"{store_path}/frames.zarr/{name}: exists already (pass --overwrite to recompute)")
         backbone = load_backbone(backbone_id, weights, device)
         n = int(store.num_frames)
-        spec = BACKBONES[backbone_id]
-        weights_file = None if spec["standin"] else backbone.weights_dir / "model.safetensors"
-        record = {
-            "backbone_id": backbone_id,
-            "standin": bool(spec["standin"]),
-            "precision": precision,
-            "num_patches": backbone.num_patches,
-            "hidden_size": backbone.hidden_size,
-            "num_register_tokens": backbone.num_prefix_tokens - 1 if not spec["standin"] else 0,
-            "image_size": backbone.image_size,
-            "weights_sha256": file_sha256(weights_file) if weights_file is not None and weights_file.is_file() else None,
-        }
-        if spec["standin"]:
-            record["descriptor"] = "weight-free patch statistics (hope_model.backbone.standin_tokens); not DINOv3"
-        else:
-            record["normalisation"] = {"mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD)}
+        record = _feature_record(backbone_id, backbone, precision)
         key = {**record, "frames": n, "images": _images_fingerprint(store.manifest)}
         staging = store_path / ".features-staging" / backbone_id
         group = _staging_group(staging, key, n, backbone, precision)
-        done = int(group.attrs["hope_features_staging"]["frames_done"])
-        chunk = FEATURE_CHUNK_FRAMES
-        bar = progress_bar(total=n, initial=done, desc=f"features {backbone_id}", unit="frame", disable=not progress)
-        for start in range(done, n, chunk):
-            stop = min(n, start + chunk)
-            tokens = np.concatenate([
-                backbone.patch_tokens(torch.from_numpy(decode_frames(
-                    store.images(a, min(stop, a + batch_size)), where=f"{store_path} frames {a}-{min(stop, a + batch_size) - 1}"
-                ))).cpu().numpy()
-                for a in range(start, stop, batch_size)
-            ])
-            q = quantize(tokens, precision)
-            group[TOKENS][start:stop] = q[TOKENS]
-            if SCALE in q:
-                group[SCALE][start:stop] = q[SCALE]
-            group.attrs["hope_features_staging"] = {"key": key, "frames_done": stop}
-            bar.update(stop - start)
-        bar.close()
+        _compute_tokens(store, store_path, backbone, group, key, batch_size=batch_size, precision=precision,
+                        progress=progress)
         record["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat()
-
-        def update(root, manifest):
-            parent = root.require_group("features")
-            target = store_path / FRAMES / "features" / backbone_id
-            if backbone_id in parent:
-                del parent[backbone_id]
-            shutil.rmtree(target, ignore_errors=True)
-            os.replace(staging, target)
-            root[f"features/{backbone_id}"].attrs.put({"hope_features": record})
-            features = dict(manifest.get("features", {}))
-            features[backbone_id] = record
-            return {"features": features, "change": f"features {backbone_id} ({precision})"}
-
-        republish(store_path, update)
-        try:
-            staging.parent.rmdir()  # .features-staging/, once no other backbone's run is pending there
-        except OSError:
-            pass
+        _publish_features(store_path, staging, backbone_id, record, precision)
     return store_path / "frames.zarr" / name
+
+
+def _feature_record(backbone_id: str, backbone, precision: str) -> dict:
+    """What the store records about its cached tokens (features attrs and manifest): the backbone, its
+    layout and weights, the precision; its key (with the frames) decides whether a staged run resumes."""
+    spec = BACKBONES[backbone_id]
+    weights_file = None if spec["standin"] else backbone.weights_dir / "model.safetensors"
+    record = {
+        "backbone_id": backbone_id,
+        "standin": bool(spec["standin"]),
+        "precision": precision,
+        "num_patches": backbone.num_patches,
+        "hidden_size": backbone.hidden_size,
+        "num_register_tokens": backbone.num_prefix_tokens - 1 if not spec["standin"] else 0,
+        "image_size": backbone.image_size,
+        "weights_sha256": file_sha256(weights_file) if weights_file is not None and weights_file.is_file() else None,
+    }
+    if spec["standin"]:
+        record["descriptor"] = "weight-free patch statistics (hope_model.backbone.standin_tokens); not DINOv3"
+    else:
+        record["normalisation"] = {"mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD)}
+    return record
+
+
+def _compute_tokens(store, store_path: Path, backbone, group, key: dict, *, batch_size: int, precision: str,
+                    progress: bool) -> None:
+    """Fill the staging group chunk by chunk from its last whole chunk: frames decoded by the one JPEG rule
+    (hope_data.images, as training decodes them), tokens quantised, progress recorded after each chunk."""
+    from hope_data.features import SCALE, TOKENS, quantize
+    from hope_data.progress import progress as progress_bar
+
+    n, backbone_id = int(store.num_frames), key["backbone_id"]
+    done = int(group.attrs["hope_features_staging"]["frames_done"])
+    chunk = FEATURE_CHUNK_FRAMES
+    bar = progress_bar(total=n, initial=done, desc=f"features {backbone_id}", unit="frame", disable=not progress)
+    for start in range(done, n, chunk):
+        stop = min(n, start + chunk)
+        batches = []
+        for a in range(start, stop, batch_size):
+            b = min(stop, a + batch_size)
+            frames = decode_jpegs(store.images(a, b), where=f"{store_path} frames {a}-{b - 1}")
+            batches.append(backbone.patch_tokens(torch.from_numpy(frames)).cpu().numpy())
+        tokens = np.concatenate(batches)
+        q = quantize(tokens, precision)
+        group[TOKENS][start:stop] = q[TOKENS]
+        if SCALE in q:
+            group[SCALE][start:stop] = q[SCALE]
+        group.attrs["hope_features_staging"] = {"key": key, "frames_done": stop}
+        bar.update(stop - start)
+    bar.close()
+
+
+def _publish_features(store_path: Path, staging: Path, backbone_id: str, record: dict, precision: str) -> None:
+    """Move the staged tokens into the store and record them in its attributes and manifest (`republish`)."""
+    from hope_data.store import FRAMES, republish
+
+    def update(root, manifest):
+        parent = root.require_group("features")
+        target = store_path / FRAMES / "features" / backbone_id
+        if backbone_id in parent:
+            del parent[backbone_id]
+        shutil.rmtree(target, ignore_errors=True)
+        os.replace(staging, target)
+        root[f"features/{backbone_id}"].attrs.put({"hope_features": record})
+        features = dict(manifest.get("features", {}))
+        features[backbone_id] = record
+        return {"features": features, "change": f"features {backbone_id} ({precision})"}
+
+    republish(store_path, update)
+    try:
+        staging.parent.rmdir()  # .features-staging/, once no other backbone's run is pending there
+    except OSError:
+        pass
 
 
 def _staging_group(staging: Path, key: dict, n: int, backbone, precision: str):

@@ -18,34 +18,31 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
-from torch import nn
-from torch.utils.data import Dataset, IterableDataset, Sampler
+from torch.utils.data import Dataset, IterableDataset
 
 from hope_data.errors import HopeError
 from hope_data.features import SCALE, TOKENS, precision_of, scale_path, tokens_path
+from hope_data.images import MODEL_INPUT_SIZE, decode_jpegs
 from hope_data.mano import left_model_of
+
+# In their own modules (the MANO posing module, the epoch order); still importable from here.
+from hope_model.hand_poser import HandPoser
+from hope_model.mixture_sampler import SHUFFLE_BLOCKS, MixtureSampler  # noqa: F401
 
 LABEL_FIELDS = ("pressure", "pressure_valid", "contact", "contact_valid")
 MANO_FIELDS = ("mano_hand_pose", "mano_global_orient", "mano_transl", "mano_betas", "mano_valid")
 MANO_INPUTS = ("mano_hand_pose", "mano_global_orient", "mano_transl", "mano_betas")  # masked by mano_valid
-IMAGE_SIZE = 224
+IMAGE_SIZE = MODEL_INPUT_SIZE
 BLOCK_FRAMES = 256  # frames of one track read at once (plus clip_len - 1 so every window fits one block)
 BLOCK_CACHE_MB = 2048  # decoded blocks kept per process (each DataLoader worker has its own)
-SHUFFLE_BLOCKS = 4  # blocks whose windows are shuffled together (per source)
 
 
 def decode_frames(jpegs: list[bytes], size: int = IMAGE_SIZE, where: str = "image") -> np.ndarray:
-    """JPEG bytes -> (N, size, size, 3) uint8 RGB, bilinear resize (the DINOv3 processor's)."""
-    out = np.empty((len(jpegs), size, size, 3), dtype=np.uint8)
-    for i, data in enumerate(jpegs):
-        bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR) if len(data) else None
-        if bgr is None:
-            raise HopeError(f"{where}: frame {i} is not a decodable JPEG")
-        out[i] = cv2.resize(bgr, (size, size), interpolation=cv2.INTER_LINEAR)[:, :, ::-1]
-    return out
+    """JPEG bytes -> (N, size, size, 3) uint8 RGB, bilinear resize (the DINOv3 processor's): the one JPEG
+    rule of hope_data.images, which feature extraction, the shard reader and hope-predict share."""
+    return decode_jpegs(jpegs, size, where=where)
 
 
 def clip_to_sample(clip: dict, *, side: str, source_index: int = 0, where: str = "clip",
@@ -452,103 +449,6 @@ class InMemoryClips(Dataset):
         return self.samples[i]
 
 
-def _rng(*key: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence([int(k) for k in key]))
-
-
-class MixtureSampler(Sampler[int]):
-    """Indices into the concatenation of several sources, drawn by source weight, per DDP rank.
-
-    Each draw picks a source with probability proportional to its weight (one source: always it);
-    within a source, windows come without replacement from its epoch plan: blocks (see StoreClips)
-    in random order, the windows of `shuffle_blocks` consecutive blocks shuffled together, a new
-    plan once a source is used up. A single source thus gives every window once per epoch.
-
-    `sources` are datasets (their `window_groups` say which windows share a block; plain lengths
-    work too and treat each window alone; a StoreClips so ordered reads a block whole at its first
-    window, see `eager_blocks`). Readers are the (rank, DataLoader worker) pairs; the
-    draws of all readers take consecutive stretches of each source's plan, so every reader reads its
-    own blocks. Batch j of a rank goes to worker j % num_workers, as torch's DataLoader sends it,
-    so pass the loader's `batch_size` and `num_workers`. The order is the same on every rank given
-    (seed, epoch); the ranks' indices together are the first `num_samples` draws (rounded up).
-    """
-
-    def __init__(self, sources, weights, num_samples=None, *, seed=0, rank=0, world_size=1, batch_size=None,
-                 num_workers=0, shuffle_blocks=SHUFFLE_BLOCKS):
-        self.lengths = [int(s) if isinstance(s, (int, np.integer)) else len(s) for s in sources]
-        for s in sources:
-            if hasattr(s, "eager_blocks"):
-                s.eager_blocks = True  # set before the DataLoader copies the dataset into its workers
-        self.groups = [np.arange(n, dtype=np.int64) if isinstance(s, (int, np.integer))
-                       else np.asarray(getattr(s, "window_groups", np.arange(n)), dtype=np.int64)
-                       for s, n in zip(sources, self.lengths)]
-        w = np.array([float(x) if n > 0 else 0.0 for x, n in zip(weights, self.lengths)], dtype=np.float64)
-        if w.sum() <= 0:
-            raise HopeError("data.stores: no source has a clip of clip_len frames with a positive weight")
-        self.weights = w / w.sum()
-        self.offsets = np.concatenate([[0], np.cumsum(self.lengths)[:-1]]).astype(np.int64)
-        total = num_samples or sum(self.lengths)
-        self.per_rank = math.ceil(total / world_size)
-        self.seed, self.rank, self.world_size, self.epoch, self.start = seed, rank, world_size, 0, 0
-        self.batch_size = int(batch_size or self.per_rank or 1)
-        self.num_workers = max(int(num_workers), 1)
-        self.shuffle_blocks = max(int(shuffle_blocks), 1)
-
-    def set_epoch(self, epoch: int, start: int = 0) -> None:
-        """`start`: indices of this rank already consumed in the epoch (resuming mid-epoch)."""
-        self.epoch, self.start = epoch, start
-
-    def __len__(self) -> int:
-        return max(self.per_rank - self.start, 0)
-
-    def _plan(self, source: int, epoch_pass: int) -> np.ndarray:
-        """Window order of one pass over a source: blocks shuffled, windows shuffled within buffers."""
-        groups = self.groups[source]
-        rng = _rng(self.seed, self.epoch, source, epoch_pass)
-        _, block = np.unique(groups, return_inverse=True)
-        block_rank = rng.permutation(int(block.max()) + 1)[block]
-        return np.argsort(block_rank // self.shuffle_blocks + rng.random(len(groups)), kind="stable")
-
-    def _batch_sizes(self) -> np.ndarray:
-        n, b = self.per_rank, self.batch_size
-        return np.array([b] * (n // b) + ([n % b] if n % b else []), dtype=np.int64)
-
-    def order(self) -> np.ndarray:
-        """This rank's indices for the epoch (before skipping `start`)."""
-        sizes = self._batch_sizes()
-        workers = self.num_workers
-        per_worker = np.array([sizes[w::workers].sum() for w in range(workers)], dtype=np.int64)
-        readers = np.tile(per_worker, self.world_size)  # reader q = rank * workers + worker
-        rng = _rng(self.seed, self.epoch, 1 << 20)
-        nsrc = len(self.lengths)
-        draws = np.zeros(readers.sum(), np.int64) if nsrc == 1 else rng.choice(nsrc, size=readers.sum(), p=self.weights)
-        bounds = np.concatenate([[0], np.cumsum(readers)])
-        mine = range(self.rank * workers, (self.rank + 1) * workers)
-        streams = {q: np.empty(readers[q], np.int64) for q in mine}
-        for s in range(nsrc):
-            hit = draws == s
-            before = np.concatenate([[0], np.cumsum([hit[bounds[q] : bounds[q + 1]].sum() for q in range(len(readers))])])
-            lo, hi = before[self.rank * workers], before[(self.rank + 1) * workers]
-            if hi == lo:
-                continue
-            n = self.lengths[s]
-            passes = range(lo // n, (hi - 1) // n + 1)
-            plan = np.concatenate([self._plan(s, p) for p in passes])
-            base = passes[0] * n
-            for q in mine:
-                rows = np.flatnonzero(hit[bounds[q] : bounds[q + 1]])
-                streams[q][rows] = self.offsets[s] + plan[before[q] - base + np.arange(len(rows))]
-        out, taken = [], dict.fromkeys(mine, 0)
-        for j, size in enumerate(sizes):
-            q = self.rank * workers + j % workers
-            out.append(streams[q][taken[q] : taken[q] + size])
-            taken[q] += size
-        return np.concatenate(out) if out else np.zeros(0, np.int64)
-
-    def __iter__(self):
-        return iter(self.order()[self.start :].tolist())
-
-
 class StreamClips(IterableDataset):
     """Clips streamed from webdataset shards (hope_data.shards.ClipStream).
 
@@ -636,63 +536,6 @@ class StreamMixture(IterableDataset):
                 yield next(iterators[k])
             except StopIteration:
                 return
-
-
-class HandPoser(nn.Module):
-    """Hand-local vertices: MANO posed with zero global orientation and zero translation.
-
-    Holds the right layer and both left models (hope_data.mano.LEFT_MODELS); each sample uses its
-    track's side and, for a left hand, the model its betas belong to (`left_as_released`).
-    """
-
-    def __init__(self, mano_dir, device="cpu"):
-        super().__init__()
-        from hope_data.mano import get_layer, resolve_mano_dir
-
-        mano_dir = resolve_mano_dir(mano_dir)
-        self.right = get_layer(mano_dir, "right", device=device)
-        self.left = get_layer(mano_dir, "left", device=device, left_model="fixed")
-        self.left_released = get_layer(mano_dir, "left", device=device, left_model="as-released")
-
-    def _groups(self, is_left, left_as_released):
-        """(layer, mask) over the flattened samples: right, left "fixed", left "as-released"."""
-        left = is_left.bool()
-        released = left & (left_as_released.bool() if left_as_released is not None else torch.zeros_like(left))
-        return ((self.right, ~left), (self.left, left & ~released), (self.left_released, released))
-
-    def _pose(self, layer, hand_pose, betas):
-        zeros = torch.zeros(hand_pose.shape[0], 3, dtype=hand_pose.dtype, device=hand_pose.device)
-        return layer(global_orient=zeros, hand_pose=hand_pose, betas=betas, transl=zeros).vertices
-
-    @torch.no_grad()
-    def canonical_vertices(self) -> torch.Tensor:
-        """The flat, zero-shape right template (vertex v is the same anatomical point on both sides)."""
-        zeros = torch.zeros(1, 45)
-        return self._pose(self.right, zeros, torch.zeros(1, 10))[0].cpu()
-
-    @torch.no_grad()
-    def rest_wrist(self, betas, is_left, left_as_released=None) -> torch.Tensor:
-        """betas (B,T,10), is_left (B,) -> (B,T,3): the rest wrist joint J0, MANO's centre of global rotation."""
-        out = torch.empty(*betas.shape[:-1], 3, device=betas.device)
-        released = left_as_released.reshape(-1) if left_as_released is not None else None
-        for layer, mask in self._groups(is_left.reshape(-1), released):
-            if mask.any():  # J0 is linear in betas (hope_data.mano.rest_wrist_joint)
-                j = layer.J_template[0, :3] + betas[mask].float() @ layer.J_shapedirs[:, :3]
-                out[mask] = j.to(out.dtype)
-        return out
-
-    @torch.no_grad()
-    def forward(self, hand_pose, betas, is_left, left_as_released=None) -> torch.Tensor:
-        """hand_pose (B,T,45), betas (B,T,10), is_left (B,), left_as_released (B,) or None -> (B,T,778,3)."""
-        b, t = hand_pose.shape[:2]
-        flat_pose, flat_betas = hand_pose.reshape(b * t, 45).float(), betas.reshape(b * t, 10).float()
-        per_frame = lambda x: x.reshape(b, 1).expand(b, t).reshape(-1)  # noqa: E731
-        released = per_frame(left_as_released) if left_as_released is not None else None
-        verts = torch.empty(b * t, 778, 3, device=hand_pose.device)
-        for layer, mask in self._groups(per_frame(is_left), released):
-            if mask.any():
-                verts[mask] = self._pose(layer, flat_pose[mask], flat_betas[mask]).to(verts.dtype)
-        return verts.reshape(b, t, 778, 3)
 
 
 def prepare_batch(batch: dict, *, poser: HandPoser | None, backbone=None, device="cpu", use_pose=True,

@@ -25,6 +25,7 @@ import torch
 import typer
 
 from hope_data.errors import HopeError
+from hope_data.images import model_input_from_bgr
 
 CONTACT_THRESHOLD = 0.5
 
@@ -57,7 +58,7 @@ def read_video(path: Path, size: int | None = None) -> tuple[VideoInfo, np.ndarr
             shape = bgr.shape
             n += 1
             if size is not None:
-                frames.append(cv2.resize(bgr, (size, size), interpolation=cv2.INTER_LINEAR)[:, :, ::-1])
+                frames.append(model_input_from_bgr(bgr, size))  # the one rule's resize (hope_data.images)
     finally:
         cap.release()
     if n == 0:
@@ -90,7 +91,7 @@ def camera_for(est, video: VideoInfo, intrinsics: np.ndarray | None, mano_dir) -
     """(estimates in the projection camera, K of that camera, how K was chosen)."""
     if intrinsics is not None:
         if est.camera_K is not None:
-            from hope_data.render import template_mesh
+            from hope_data.pictures import template_mesh
 
             wrist = template_mesh(mano_dir, est.side)[2][0]
             est = est.in_camera(intrinsics, wrist)
@@ -172,7 +173,7 @@ def write_overlay_video(video: VideoInfo, out_path: Path, verts_cam: np.ndarray,
     the colour key."""
     from types import SimpleNamespace
 
-    from hope_data.render import TrackLabels, render_video
+    from hope_data.pictures import TrackLabels, render_video
 
     n = video.num_frames
     has_pressure = pressure_unit is not None
@@ -203,7 +204,7 @@ def predict_video(video_path, estimates_path, estimates_format: str, checkpoint,
     `source`: whose labelling protocol to predict, for a model trained with model.source_embedding."""
     from hope_data.hand_estimates import load_estimates
     from hope_data.mano import resolve_mano_dir
-    from hope_data.render import faces_for, force_figure, force_label, frame_forces, posed_vertices
+    from hope_data.pictures import faces_for, force_figure, force_label, frame_forces, posed_vertices
     from hope_model.data import HandPoser
     from hope_model.model import source_token_ids
     from hope_model.train import load_checkpoint, model_from_checkpoint

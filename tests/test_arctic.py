@@ -502,3 +502,14 @@ def test_left_hand_labels_equal_the_worlds_only_with_the_released_left_model(wor
     np.testing.assert_array_equal(fixed["right"]["contact"], released["right"]["contact"])  # the right model is one
     wrong = fixed["left"]["contact"] != hands["left"].contact[fixed["left"]["source_frame"] - IOI]
     assert wrong.sum() > 0, "the fixed left model gives the same labels: this test could not fail"
+
+
+def test_provenance_records_each_own_option_under_its_name(world):
+    """converter.arguments (the manifest's converter.arguments) has one key per option of `hope-convert arctic`
+    besides RAW and --mano-dir (recorded as the MANO files' sha256 instead), named as the option is."""
+    import inspect
+
+    conv = world[3]
+    own = [name for name in inspect.signature(ac.command.build).parameters if name not in ("raw", "mano_dir")]
+    assert list(conv.arguments) == own
+    assert own == ["views", "images", "threshold_mm", "clamp_mm", "other_hand", "articulated_part", "split"]

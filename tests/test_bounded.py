@@ -446,7 +446,7 @@ def _server(folder, *, trickle=(), endless=(), redirect=None, stall=False):
 @pytest.mark.parametrize("how", ["stall", "trickle", "endless", "redirect"])
 def test_remote_reads_have_a_deadline_and_a_cap(tmp_path, monkeypatch, how):
     monkeypatch.setenv("HOPE_HTTP_TIMEOUT", "1")
-    monkeypatch.setattr("hope_data.store.MAX_MANIFEST_BYTES", 4 << 20)
+    monkeypatch.setattr("hope_data.store.manifest.MAX_MANIFEST_BYTES", 4 << 20)
     write_store(tmp_path / "s", [12])
     kw = {"stall": {"stall": True}, "trickle": {"trickle": {"s/manifest.json"}},
           "endless": {"endless": {"s/manifest.json"}},

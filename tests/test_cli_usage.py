@@ -64,6 +64,41 @@ def test_every_entry_point_and_subcommand_is_covered():
     assert {p for p, _, _ in COMMANDS} == set(ENTRY_POINTS)
 
 
+def test_every_source_command_is_checked_for_usage_errors():
+    """The mistyped-option and missing-argument tests run on every registered `hope-convert SOURCE`, which needs
+    RAW and OUT (so its missing-argument case is not skipped)."""
+    from converters.registry import sources
+
+    required = {sub[0]: needs for prog, sub, needs in COMMANDS if prog == "hope-convert" and sub}
+    assert {entry.name: required.get(entry.name) for entry in sources()} == {entry.name: True for entry in sources()}
+
+
+# the run options every source shares, as --help lists them after the source's own (converters.options.RUN_OPTIONS)
+RUN_FLAGS = ["--workers", "--limit", "--resume", "--overwrite", "--part", "--strict", "--format"]
+
+
+@pytest.mark.parametrize("name", __import__("converters.registry", fromlist=["NAMES"]).NAMES)
+def test_every_source_command_has_the_shared_run_options_once(name):
+    """A SOURCE command is made by converters.options.source_command from the source's own options: the run options
+    are the ones declared there (the same typer options), each once, last; no source declares one of its own."""
+    import inspect
+
+    from converters import options
+    from converters.cli import app
+    from converters.registry import source
+
+    command = source(name).convert.command
+    assert callable(getattr(command, "build", None)), f"{name}: command is not made by source_command"
+    assert set(options.RUN_OPTIONS).isdisjoint(inspect.signature(command.build).parameters)
+    parameters = inspect.signature(command).parameters
+    for key, (kind, default) in options.RUN_OPTIONS.items():
+        assert parameters[key].annotation is kind and parameters[key].default == default, key
+    params = typer.main.get_command(app).commands[name].params
+    flags = [flag for p in params for flag in (*p.opts, *p.secondary_opts)]
+    assert [flag for flag in flags if flag in RUN_FLAGS] == RUN_FLAGS
+    assert [p.name for p in params[-len(RUN_FLAGS):]] == list(options.RUN_OPTIONS)
+
+
 @pytest.mark.attack("mistyped option (--no-such-option) on every command and subcommand",
                     "one line 'error: CMD: No such option: --no-such-option (see 'CMD --help')', exit 2, no traceback")
 @pytest.mark.parametrize("prog, sub, _required", COMMANDS, ids=[" ".join([p, *s]) for p, s, _ in COMMANDS])

@@ -5,6 +5,7 @@ direct read of its cached tokens, converted by `clip_to_sample`.
 """
 from __future__ import annotations
 
+import re
 from collections import Counter
 
 import cv2
@@ -313,3 +314,84 @@ def test_left_hands_are_posed_with_the_left_model_their_store_states(tmp_path, m
                 assert np.abs(wrong - expect).max() > 1e-3
     with pytest.raises(HopeError, match="attribute 'mano_left_model': expected one of fixed, as-released"):
         StoreClips(write_store(tmp_path / "bad", [5], attrs={"mano_left_model": "mirrored"}), clip_len=5, use_rgb=False)
+
+
+def _photo_jpeg(rng, height: int, width: int) -> bytes:
+    """A smooth colour image (a resize has work to do on it) as JPEG bytes."""
+    noise = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    return cv2.imencode(".jpg", cv2.GaussianBlur(noise, (7, 7), 0))[1].tobytes()
+
+
+def _store_with_images(path, images: list[bytes]):
+    """One track whose frames carry the given JPEG bytes (the writer stores them as they are)."""
+    track = synthetic_track(0, len(images), np.random.default_rng(3))
+    track.images = list(images)
+    writer = StoreWriter(path, ATTRS)
+    writer.add_track(track)
+    writer.mark_unit_done("all", 1)
+    writer.publish()
+    return path
+
+
+def test_training_features_shards_and_predict_decode_a_jpeg_to_the_same_pixels(tmp_path, monkeypatch):
+    """hope_data.images' one rule: the frames training decodes, the frames the backbone gets in
+    `hope-features extract`, the shard reader's decoded frames at the model's size and hope-predict's
+    frames of a video holding the same decoded image (lossless FFV1) are one array, and that array is
+    training's rule written out: cv2.imdecode, an INTER_LINEAR resize to 224 x 224, BGR -> RGB."""
+    import hope_model.backbone as backbone_module
+    from hope_data.images import MODEL_INPUT_SIZE, decode_jpeg
+    from hope_data.shards import ClipStream, pack_store
+    from hope_model.predict import read_video
+
+    rng = np.random.default_rng(11)
+    # even sizes: OpenCV's video writer rounds a frame's width and height down to even numbers
+    jpegs = [_photo_jpeg(rng, 62, 84), _photo_jpeg(rng, 300, 400), _photo_jpeg(rng, 224, 224)]
+    path = _store_with_images(tmp_path / "store", jpegs)
+    want = np.stack([cv2.resize(cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR), (224, 224),
+                                interpolation=cv2.INTER_LINEAR)[:, :, ::-1] for j in jpegs])
+    assert MODEL_INPUT_SIZE == 224
+
+    training = StoreClips(path, clip_len=3, stride=3, decode_if_uncached=True, backbone_id=STANDIN_ID)[0]["images"]
+    seen = []
+    real = backbone_module.standin_tokens
+    monkeypatch.setattr(backbone_module, "standin_tokens", lambda images: seen.append(images.copy()) or real(images))
+    extract_features(path, backbone_id=STANDIN_ID, progress=False)
+    features = np.concatenate(seen)
+    pack_store(path, clip_len=3, stride=3, progress=False)
+    shards = next(iter(ClipStream([path], decode_images=True, image_size=MODEL_INPUT_SIZE)))["images"]
+    predicted = []
+    for i, jpeg in enumerate(jpegs):
+        bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        video = tmp_path / f"frame{i}.avi"
+        writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), 10.0, (bgr.shape[1], bgr.shape[0]))
+        writer.write(bgr)
+        writer.release()
+        predicted.append(read_video(video, size=MODEL_INPUT_SIZE)[1][0])
+    for name, got in (("training", training), ("feature extraction", features), ("shards", shards),
+                      ("hope-predict", np.stack(predicted)),
+                      ("decode_jpeg", np.stack([decode_jpeg(j) for j in jpegs]))):
+        assert got.dtype == np.uint8 and got.shape == (3, 224, 224, 3), name
+        np.testing.assert_array_equal(got, want, err_msg=name)
+
+
+@pytest.mark.attack("a stored frame's JPEG bytes are corrupt (start and end markers intact, the data garbage), "
+                    "read for training, feature extraction or by the shard reader",
+                    "HopeError naming the store, the track, the clip's frames and the frame: 'is not a decodable "
+                    "JPEG'; nothing is decoded from it")
+def test_a_corrupt_jpeg_is_refused_naming_the_sample(tmp_path):
+    from hope_data.shards import ClipStream, pack_store
+
+    rng = np.random.default_rng(12)
+    corrupt = b"\xff\xd8" + b"\x11" * 200 + b"\xff\xd9"
+    path = _store_with_images(tmp_path / "store", [_photo_jpeg(rng, 24, 24), corrupt, _photo_jpeg(rng, 24, 24)])
+    clips = StoreClips(path, clip_len=3, stride=3, decode_if_uncached=True, backbone_id=STANDIN_ID)
+    with pytest.raises(HopeError, match=rf"^{re.escape(str(path))} track t000 frames 0\+3: frame 1 is not a "
+                                        r"decodable JPEG$"):
+        clips[0]
+    with pytest.raises(HopeError, match=rf"^{re.escape(str(path))} frames 0-2: frame 1 is not a decodable JPEG$"):
+        extract_features(path, backbone_id=STANDIN_ID, progress=False)
+    pack_store(path, clip_len=3, stride=3, progress=False)
+    with pytest.raises(HopeError, match=r"^clip t000\+0: frame 1 is not a decodable JPEG$"):
+        next(iter(ClipStream([path], decode_images=True, image_size=224)))
+    with pytest.raises(HopeError, match=r"^sample 7: frame 0 is not a decodable JPEG$"):
+        decode_frames([b""], where="sample 7")  # no bytes at all: nothing to decode either

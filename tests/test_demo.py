@@ -12,11 +12,22 @@ hope-predict on the held-out video; here from the same held-out track read from 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
+import yaml
 
-from hope_model import demo
+from converters import registry
+from hope_apps import demo
+from hope_data.errors import HopeError
+
+CONFIG = demo.load_config()  # configs/demo.yaml
+
+
+def _pressure_sources(result) -> list:
+    return [r for r in result["results"] if registry.source(r.source).labels == "pressure"]
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +38,7 @@ def demo_run(tmp_path_factory):
 
 def test_every_source_converts_and_the_report_has_its_tables(demo_run):
     out, result = demo_run
-    assert [r.source for r in result["results"] if r.ok] == list(demo.SOURCES)
+    assert [r.source for r in result["results"] if r.ok] == list(CONFIG.names)
     for r in result["results"]:
         assert r.info["splits"].get("test", [0])[0] >= 1, r.source  # each source holds out a track
         assert r.info["shards"] >= 1 and r.command.startswith("hope-convert " + r.source)
@@ -35,7 +46,7 @@ def test_every_source_converts_and_the_report_has_its_tables(demo_run):
     assert "## Held-out split: model against the trivial baselines" in text
     for name in ("| vertexformer |", "| baseline_zero |", "| baseline_prior |", "vertex_f1", "mae_all", "haco_f1"):
         assert name in text
-    for source in demo.SOURCES:
+    for source in CONFIG.names:
         assert f"### {source} — `" in text  # hope-eval's table for every store
     assert (out / "eval" / "metrics.json").is_file()
     assert "## Targets (issue 18) on the pooled held-out split" in text and "standin-patchstats" in text
@@ -60,20 +71,21 @@ def test_the_model_reads_the_stand_in_image_tokens(demo_run):
     _, result = demo_run
     model, cfg = model_from_checkpoint(load_checkpoint(result["training"]["checkpoint"]))
     assert cfg.model.use_rgb and cfg.data.backbone_id == "standin-patchstats" and cfg.model.patch_dim == 128
-    assert cfg.train.force_gradient == demo.FORCE_GRADIENT and cfg.train.lr_schedule == "cosine"
-    assert cfg.model.contact_prior == demo.CONTACT_PRIOR and model.contact_prior.shape == (4, 778)
+    assert cfg.train.force_gradient == CONFIG.train.force_gradient and cfg.train.lr_schedule == CONFIG.train.lr_schedule
+    assert cfg.model.contact_prior == CONFIG.model.contact_prior
+    assert model.contact_prior.shape == (len(CONFIG.names), 778)
 
 
 def test_held_out_peak_force_is_the_labelled_load_on_the_posed_mesh(demo_run):
     """peak_force_gt_n recomputed with trimesh's face areas (a third of each face's area per corner)."""
     import trimesh
 
-    from hope_data import render as R
+    from hope_data import pictures as R
     from hope_data.store import open_store
 
     out, result = demo_run
     summary = result["summary"]
-    store = open_store(next(r.store for r in result["results"] if r.source == "pvdb"))
+    store = open_store(next(r.store for r in result["results"] if r.source == CONFIG.video_source))
     track = next(t for t in store.tracks if t.track_id in summary["peak_force_from"])
     frames = store.clip(track.index, 0, track.length, fields=[
         "pressure", "pressure_valid", "mano_global_orient", "mano_hand_pose", "mano_betas", "mano_transl", "mano_valid"])
@@ -97,8 +109,8 @@ def test_peak_force_is_listed_for_every_held_out_pressure_track(demo_run):
     out, result = demo_run
     summary = json.loads((out / "summary.json").read_text())
     expected, load = [], {}
-    for r in result["results"]:
-        if r.source in ("pvdb", "opentouch"):
+    for r in _pressure_sources(result):
+        if r.ok:
             store = open_store(r.store)
             for t in store.tracks:
                 if t.split == "test":
@@ -107,7 +119,7 @@ def test_peak_force_is_listed_for_every_held_out_pressure_track(demo_run):
                     load[t.track_id] = float(np.where(store.read("pressure_valid", t.start, t.start + t.length), p, 0).sum())
     tracks = summary["peak_force_tracks"]
     assert [(p["source"], p["track_id"]) for p in tracks] == expected
-    heaviest = max((p for p in tracks if p["source"] == "pvdb"), key=lambda p: load[p["track_id"]])
+    heaviest = max((p for p in tracks if p["source"] == CONFIG.video_source), key=lambda p: load[p["track_id"]])
     assert heaviest["track_id"] in summary["peak_force_from"]
     assert (heaviest["peak_force_gt_n"], heaviest["peak_force_pred_n"]) == (summary["peak_force_gt_n"], summary["peak_force_pred_n"])
     for p in tracks:
@@ -172,3 +184,50 @@ def test_checks_say_n_a_where_a_split_has_nothing_to_measure():
                       ("mae_all", "baseline_zero"): True, ("mae_all", "baseline_prior"): False}
     assert check_targets({"vertex_f1": None}) == [{"target": "vertex contact F1 >= 0.6", "value": None, "ok": None}]
     assert (_n(None, ".3f"), _n(0.25, ".3f"), _verdict(None, "met", "not met")) == ("n/a", "0.250", "n/a (nothing to measure)")
+
+
+def _config_error(edit) -> str:
+    """The HopeError of configs/demo.yaml with ``edit(raw)`` applied."""
+    from hope_apps.demo.config import config_from_dict
+
+    raw = yaml.safe_load(demo.CONFIG_PATH.read_text())
+    edit(raw)
+    with pytest.raises(HopeError) as e:
+        config_from_dict(raw, str(demo.CONFIG_PATH))
+    return str(e.value)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda raw: raw["sizes"]["tiny"].pop("steps"), "key 'sizes.tiny.steps' is missing"),
+    (lambda raw: raw["sizes"]["full"].update(stepz=3), "unknown key 'sizes.full.stepz'"),
+    (lambda raw: raw["sources"]["pvdb"].update(left_hands="many"),
+     "key 'sources.pvdb.left_hands' is 'many', expected a number"),
+    (lambda raw: raw["train"].update(warmup_steps=2.5), "key 'train.warmup_steps' is 2.5, expected an integer"),
+    (lambda raw: raw["model"].update(contact_prior="yes"),
+     "key 'model.contact_prior' is 'yes', expected true or false"),
+    (lambda raw: raw.pop("video_source"), "key 'video_source' is missing"),
+    (lambda raw: raw["sources"].update(nosuch=raw["sources"]["pvdb"]),
+     "key 'sources.nosuch' is not a registered source"),
+    (lambda raw: raw["sources"]["dexycb"].update(split_sizes="any"), "key 'sources.dexycb.split_sizes' is 'any'"),
+    (lambda raw: raw["sources"]["dexycb"]["grasps"][0].update(options={"finger": [1]}),
+     "unknown key 'sources.dexycb.grasps[0].options.finger'"),
+])
+def test_demo_config_errors_name_the_file_and_the_key(edit, message):
+    text = _config_error(edit)
+    assert text.startswith(f"{demo.CONFIG_PATH}: ") and message in text, text
+
+
+def test_demo_config_sources_are_registered_and_read_their_release():
+    """Every source the demo builds is registered; camera style and two hands come from its synth module."""
+    assert set(CONFIG.names) <= set(registry.NAMES) and CONFIG.video_source in CONFIG.names
+    for name in CONFIG.names:
+        assert {"style"} <= set(registry.source(name).synth.PLAN)
+        if CONFIG.sources[name].to_kpa:
+            assert demo.kpa_scale(name, CONFIG) == registry.source(name).synth.FULL_SCALE_KPA
+
+
+def test_python_m_hope_apps_demo_refuses_an_unknown_size(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "hope_apps.demo", "--size", "huge", "--out", str(tmp_path / "d")],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 1 and done.stderr.strip().splitlines() == [
+        "error: --size: expected one of full, check, tiny, got 'huge'"], done.stderr

@@ -298,3 +298,13 @@ def test_incomplete_subject_is_warned_once_before_the_workers(world, tmp_path, m
     lines = [line for line in err.splitlines() if "s0/s3 split indices assume the folder is complete" in line]
     assert len(lines) == len(subjects)  # one per subject, from the main process, not one per worker or sequence
     assert all(f"sequences, expected {dx.SEQUENCES_PER_SUBJECT}" in line for line in lines)
+
+
+def test_provenance_records_each_own_option_under_its_name(world):
+    """converter.arguments (the manifest's converter.arguments) has one key per option of `hope-convert dexycb`
+    besides RAW and --mano-dir (recorded as the MANO files' sha256 instead), named as the option is."""
+    import inspect
+
+    conv = world[3]
+    own = [name for name in inspect.signature(dx.command.build).parameters if name not in ("raw", "mano_dir")]
+    assert list(conv.arguments) == own == ["setup", "threshold_mm", "clamp_mm", "all_objects", "split"]

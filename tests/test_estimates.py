@@ -217,7 +217,7 @@ def test_hawor_memmap_write_is_refused(tmp_path, mano_dir):
 def test_hawor_gzip_bomb_is_refused(tmp_path, mano_dir, monkeypatch):
     import gzip
 
-    import hope_data.safe_pickle as safe_pickle
+    import hope_data.safe_pickle.limits as safe_pickle
 
     monkeypatch.setattr(safe_pickle, "MIN_ALLOCATION_BYTES", 2**20)
     _slam(tmp_path)

@@ -279,6 +279,16 @@ def test_cli_with_watertight_and_threshold(world, mano_dir, tmp_path):
     assert len(store.tracks) == 2 and {t.split for t in store.tracks} == {"test"}
 
 
+def test_provenance_records_each_own_option_under_its_name(world):
+    """The manifest's converter.arguments has one key per option of `hope-convert mow` besides RAW and --mano-dir
+    (recorded as the MANO file's sha256 instead), named as the option is, then the run's part and limit."""
+    import inspect
+
+    own = [name for name in inspect.signature(mow.command.build).parameters if name not in ("raw", "mano_dir")]
+    assert own == ["split_file", "threshold", "clamp", "watertight", "contact_labels", "haco_labels"]
+    assert list(world[3].attrs["converter"]["arguments"]) == [*own, "part", "limit"]
+
+
 # ---- HACO metrics -------------------------------------------------------------------------------
 
 

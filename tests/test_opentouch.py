@@ -436,7 +436,7 @@ def test_splits_deterministic_and_file(tmp_path, world, mano_dir):
     info, _, _ = world
     split_file = tmp_path / "split.json"
     split_file.write_text(json.dumps({"train": ["fablab_ml_p1::demo_0"], "test": [["office_ml_p1", "demo_000"]]}))
-    conv = make_converter(info, mano_dir, split_file=split_file, only_split="test")
+    conv = make_converter(info, mano_dir, split_file=split_file, split="test")
     assert conv.splits["fablab_ml_p1::demo_00"] == "train"  # numeric suffix resolves demo_0 -> demo_00
     assert conv.units() == ["office_ml_p1::demo_000"]
 
@@ -651,7 +651,7 @@ def test_press_near_the_back_of_the_hand_validates_no_dorsal_vertex(world, mano_
 def test_vertex_under_two_taxels_is_their_uniform_mean(world, mano_dir):
     info, _, _ = world
     w = expected_bridge(info, mano_dir)
-    plain = make_converter(info, mano_dir, iterations=0)  # no smoothing: eq. 1 alone
+    plain = make_converter(info, mano_dir, smoothing_iterations=0)  # no smoothing: eq. 1 alone
     live = plain.layout.live
     palmar = palmar_mask(mano_dir)
     two = [v for v in range(778) if ((w[:, v] > 0) & live).sum() == 2 and palmar[v]]
@@ -664,7 +664,7 @@ def test_vertex_under_two_taxels_is_their_uniform_mean(world, mano_dir):
     q, ok, meta = plain.taxel_pressure(raw, "x")
     lifted, support = plain.lifter.lift(q, meta["_mask"])
     assert support[v] and lifted[0, v] == pytest.approx(0.7, abs=1e-6)
-    weighted = make_converter(info, mano_dir, iterations=0, taxel_weighting="coverage")
+    weighted = make_converter(info, mano_dir, smoothing_iterations=0, taxel_weighting="coverage")
     lw, _ = weighted.lifter.lift(q, meta["_mask"])
     expect = (1.0 * w[t1, v] + 0.4 * w[t2, v]) / (w[t1, v] + w[t2, v])
     assert lw[0, v] == pytest.approx(expect, abs=1e-6) and abs(expect - 0.7) > 1e-3

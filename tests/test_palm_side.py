@@ -85,7 +85,7 @@ def test_collinear_joints_have_no_palm_side(mano_right):
 
 
 def test_synth_rig_and_template_views_face_the_true_palm(variant_dirs):
-    from hope_data.render import template_mesh, template_views
+    from hope_data.pictures import template_mesh, template_views
     from hope_data.synth.hand_rig import hand_rig
 
     d = variant_dirs["dorsal-heavy"]

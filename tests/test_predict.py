@@ -89,7 +89,7 @@ def test_predictions_force_and_video(setup, tmp_path, mano_dir):
     assert (pred["pressure"][~ok] == 0).all() and np.isnan(pred["force"][~ok]).all()
 
     # force: kPa x vertex area (one third of each incident face, from trimesh) x 1000, posed mesh
-    from hope_data.render import posed_vertices
+    from hope_data.pictures import posed_vertices
     from hope_data.mano import get_layer
 
     verts = posed_vertices(mano_dir, "right", {"mano_global_orient": s["go"], "mano_hand_pose": s["pose"],

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from converters.conversion import run_conversion
 from converters.pvdb import convert as pvdb
 from hope_data import pad as pad_geometry
 from hope_data.errors import HopeError
@@ -55,8 +56,8 @@ def converted(tmp_path_factory, mano_dir):
     pvdb_synth.write_camera_estimates(estimates, [seqs[r["index"]] for r in records], fmt="hope", mano_dir=mano_dir, names=names,
                      missing_frames=(1,))
     out = raw / "store"
-    conv = pvdb.PVDBConverter(raw, {"estimates": str(estimates), "estimates_format": "hope", "mano_dir": str(mano_dir)})
-    report = pvdb.convert(conv, out, progress=False)
+    conv = pvdb.PVDBConverter(raw, estimates=estimates, estimates_format="hope", mano_dir=mano_dir)
+    report = run_conversion(conv, out, progress=False)
     return raw, seqs, records, out, report, conv
 
 
@@ -152,8 +153,8 @@ def test_tilted_left_hand_and_max_height(converted, mano_dir, tmp_path):
     rec = records[1]
     seq_dir = raw / "data" / rec["unit"]
     meta = json.loads((seq_dir / "metadata.json").read_text())
-    conv_h = pvdb.PVDBConverter(raw, {"estimates": str(raw / "estimates"), "estimates_format": "hope",
-                                      "mano_dir": str(mano_dir), "max_height_mm": 8.0})
+    conv_h = pvdb.PVDBConverter(raw, estimates=raw / "estimates", estimates_format="hope", mano_dir=mano_dir,
+                                max_height_mm=8.0)
     tracks = list(conv_h.convert_unit(rec["unit"]))
     assert [t.side for t in tracks] == ["left"] * 4
     _, palmar, _, _ = pad_geometry.mano_for(str(mano_dir), "left")
@@ -261,8 +262,7 @@ def test_side_only_in_a_parent_folder(converted, mano_dir, tmp_path):
     assert "left" not in noside["name"] and "right" not in noside["name"]
     pvdb_synth.write_camera_estimates(root / "estimates", [seqs[1]] * len(written), fmt="hope", mano_dir=mano_dir,
                      names=[r["name"] for r in written], participant=participant, missing_frames=(1,))
-    c = pvdb.PVDBConverter(root, {"estimates": str(root / "estimates"), "estimates_format": "hope",
-                                  "mano_dir": str(mano_dir)})
+    c = pvdb.PVDBConverter(root, estimates=root / "estimates", estimates_format="hope", mano_dir=mano_dir)
     got = list(c.convert_unit(noside["unit"]))
     ref = list(conv.convert_unit(records[1]["unit"]))
     assert [t.side for t in got] == ["left"] * 4 and [t.side for t in ref] == ["left"] * 4
@@ -276,8 +276,7 @@ def test_side_only_in_a_parent_folder(converted, mano_dir, tmp_path):
     unit = next(r for r in written if r["case"] == "no_side")["unit"]
     pvdb_synth.write_camera_estimates(bare / "estimates", [seqs[1]] * len(written), fmt="hope", mano_dir=mano_dir,
                      names=[r["name"] for r in written])
-    c = pvdb.PVDBConverter(bare, {"estimates": str(bare / "estimates"), "estimates_format": "hope",
-                                  "mano_dir": str(mano_dir)})
+    c = pvdb.PVDBConverter(bare, estimates=bare / "estimates", estimates_format="hope", mano_dir=mano_dir)
     with pytest.raises(HopeError, match=f"^{bare / 'data' / unit}: no hand side"):
         list(c.convert_unit(unit))
 
@@ -286,7 +285,7 @@ def test_estimates_of_wrong_length_fail_the_sequence(converted, mano_dir, tmp_pa
     raw, seqs, records, out, report, conv = converted
     est = tmp_path / "est"
     pvdb_synth.write_camera_estimates(est, [seqs[0]], fmt="hope", mano_dir=mano_dir, names=[records[0]["name"]], extra_frames=4)
-    c = pvdb.PVDBConverter(raw, {"estimates": str(est), "estimates_format": "hope", "mano_dir": str(mano_dir)})
+    c = pvdb.PVDBConverter(raw, estimates=est, estimates_format="hope", mano_dir=mano_dir)
     with pytest.raises(HopeError, match="cover 7 frames, the video has 3"):
         list(c.convert_unit(records[0]["unit"]))
 
@@ -296,7 +295,7 @@ def test_reconstructor_formats_give_the_same_labels(converted, mano_dir, tmp_pat
     raw, seqs, records, out, report, conv = converted
     est = tmp_path / "est"
     pvdb_synth.write_camera_estimates(est, [seqs[1]], fmt=fmt, mano_dir=mano_dir, names=[records[1]["name"]])
-    c = pvdb.PVDBConverter(raw, {"estimates": str(est), "estimates_format": fmt, "mano_dir": str(mano_dir)})
+    c = pvdb.PVDBConverter(raw, estimates=est, estimates_format=fmt, mano_dir=mano_dir)
     got = list(c.convert_unit(records[1]["unit"]))
     ref = list(conv.convert_unit(records[1]["unit"]))
     for g, r in zip(got, ref):
@@ -417,8 +416,7 @@ def test_wrong_estimates_format_names_what_the_folder_holds(tmp_path, mano_dir, 
             (est / f"camera_{c}").mkdir()
     (tmp_path / "data").mkdir()
     with pytest.raises(HopeError) as e:
-        pvdb.PVDBConverter(tmp_path, {"estimates": str(tmp_path / "estimates"), "estimates_format": fmt,
-                                      "mano_dir": str(mano_dir)})
+        pvdb.PVDBConverter(tmp_path, estimates=tmp_path / "estimates", estimates_format=fmt, mano_dir=mano_dir)
     assert str(e.value).startswith(f"{tmp_path / 'estimates'}: --estimates-format {fmt} reads ")
     assert str(e.value).endswith(found)
 
@@ -446,4 +444,4 @@ def test_implausible_pvdb_values_are_refused(tmp_path, mano_dir):
     (tmp_path / "est").mkdir()
     for fps in (0, -3.0, math.nan, math.inf):
         with pytest.raises(HopeError, match=r"--fps: expected a positive, finite frame rate"):
-            pvdb.PVDBConverter(tmp_path, {"estimates": str(tmp_path / "est"), "mano_dir": str(mano_dir), "fps": fps})
+            pvdb.PVDBConverter(tmp_path, estimates=tmp_path / "est", mano_dir=mano_dir, fps=fps)

@@ -13,10 +13,12 @@ import numpy as np
 import pytest
 import torch
 
+from converters.conversion import run_conversion
 from converters.pvdb import convert as pvdb
 from hope_data import pad as pad_geometry
 from hope_data.errors import HopeError
-from hope_data.store import open_store
+from hope_data.lock import LOCK_FILE
+from hope_data.store import MANIFEST, open_store
 from converters.pvdb import synth as writer
 from hope_data.metrics import PadMapIoU
 from test_synth_writer_pvdb import pad_sequence
@@ -26,8 +28,7 @@ OUTLIER = (0.3, 0.08)
 
 
 def convert(raw, estimates, out, mano_dir, **args):
-    conv = pvdb.PVDBConverter(raw, {"estimates": str(estimates), "mano_dir": str(mano_dir), **args})
-    return pvdb.convert(conv, out, progress=False)
+    return run_conversion(pvdb.PVDBConverter(raw, estimates=estimates, mano_dir=mano_dir, **args), out, progress=False)
 
 
 def in_range_maps(seq, mano_dir) -> np.ndarray:
@@ -128,11 +129,52 @@ def test_measured_maps_are_stored_for_every_camera(ramp, mano_dir):
     arr = store.group[pad_geometry.PAD_ARRAY]
     assert tuple(arr.metadata.dimension_names) == ("frame", "pad_row", "pad_col")
     assert validate_store(out) == []  # the added groups are checksummed in the manifest
-    assert not (out / pvdb.SPOOL).exists()
-    # written before the manifest, published with it: the store never looked complete without them
+    # nothing kept beside the store: no spool, no staging
+    assert {p.name for p in out.iterdir()} == {LOCK_FILE, "README.md", "frames.zarr", MANIFEST}
+    # written with the frames, published with them: the store never looked complete without them
     assert "history" not in store.manifest
     assert any(k.startswith("frames.zarr/pad/pressure_kpa/c/") for k in store.manifest["files"])
     assert store.manifest["pvdb"]["pad_roundtrip_ceiling"]["pad_maps"] == 12
+
+
+def test_plain_run_conversion_writes_the_pad_maps_and_fusion_arrays(tmp_path, mano_dir):
+    """No finishing step: `run_conversion` alone, with a worker pool, stores every track's measured maps,
+    disagreement and views (the per-frame arrays the converter declares), checksummed and summarised."""
+    from hope_data.validate import validate_store
+
+    seqs = [pad_sequence(mano_dir, frames=3, seq_id=f"w{i}", n_cams=2) for i in range(2)]
+    raw = tmp_path / "raw"
+    maps = [np.random.default_rng(i).uniform(0, 9, (3, 105, 185)).astype(np.float32) for i in range(2)]
+    records = writer.write(raw, seqs, pv_grid_maps=maps)
+    for seq, r in zip(seqs, records):
+        writer.write_estimates(tmp_path / "est", seq, r["name"], mano_dir, nan_frames={0: (1,)})
+    conv = pvdb.PVDBConverter(raw, estimates=tmp_path / "est", mano_dir=mano_dir, views="per-camera")
+    assert sorted(conv.frame_arrays()) == sorted(pvdb.EXTRA_ARRAYS)
+    report = run_conversion(conv, tmp_path / "out", workers=2, progress=False)
+    store = open_store(tmp_path / "out")
+    assert len(store.tracks) == 4 and validate_store(tmp_path / "out") == []
+    for name, (dtype, tail, dims, fill, chunk) in pvdb.EXTRA_ARRAYS.items():
+        arr = store.group[name]
+        assert arr.dtype == np.dtype(dtype) and arr.shape == (12, *tail) and arr.chunks == (chunk, *tail)
+        assert tuple(arr.metadata.dimension_names) == dims
+        assert any(k.startswith(f"frames.zarr/{name}/c/") for k in store.manifest["files"])
+    for t in store.tracks:
+        r = next(r for r in records if t.sequence.endswith(r["name"]))
+        seq_dir = raw / "data" / r["unit"]
+        kpa = []
+        for f in range(3):
+            with open(seq_dir / "force" / f"{f:05d}.pkl", "rb") as fh:
+                kpa.append(pickle.load(fh) / 2.7125)  # our own fixture file
+        got = pad_geometry.measured_pad_maps(store, t.start, t.start + t.length)
+        np.testing.assert_allclose(got, np.stack(kpa), rtol=1e-6, atol=1e-6)
+        views = store.read(pvdb.VIEWS_ARRAY, t.start, t.start + t.length)  # per camera: its own estimate or none
+        assert views.tolist() == ([1, 0, 1] if t.camera == "0" else [1, 1, 1])
+        disagreement = store.read(pvdb.DISAGREEMENT_ARRAY, t.start, t.start + t.length)
+        assert np.isnan(disagreement[1]) and np.isfinite(disagreement[[0, 2]]).all()  # two views needed
+    fusion = report.manifest["pvdb"]["fusion"]
+    assert fusion["frames"] == 6 and fusion["disagreement_before_mm"]["frames"] == 4
+    assert report.manifest["pvdb"]["views"] == "per-camera"
+    assert report.manifest["pvdb"]["pad_roundtrip_ceiling"]["pad_maps"] == 12
 
 
 def test_fusion_rejects_the_outlier_camera_and_labels_once(ramp, mano_dir):
@@ -186,8 +228,7 @@ def test_fusion_rejects_the_outlier_camera_and_labels_once(ramp, mano_dir):
 
 def test_per_camera_lifting_is_a_recorded_option(ramp, mano_dir):
     root, seq, records, reports = ramp
-    conv = pvdb.PVDBConverter(root / "raw", {"estimates": str(root / "noisy"), "mano_dir": str(mano_dir),
-                                              "views": "per-camera"})
+    conv = pvdb.PVDBConverter(root / "raw", estimates=root / "noisy", mano_dir=mano_dir, views="per-camera")
     tracks = list(conv.convert_unit(records[0]["unit"]))
     for c, t in enumerate(tracks):  # each track keeps its own estimate
         e = np.load(root / "noisy" / "9099_test_person" / records[0]["name"] / f"camera_{c}.npz")
@@ -198,7 +239,7 @@ def test_per_camera_lifting_is_a_recorded_option(ramp, mano_dir):
     assert summary["disagreement_after_mm"]["mean"] == pytest.approx(summary["disagreement_before_mm"]["mean"], rel=1e-3)
     assert conv.store_attrs()["views"]["mode"] == "per-camera"
     with pytest.raises(HopeError, match="--views: expected one of fused, per-camera"):
-        pvdb.PVDBConverter(root / "raw", {"estimates": str(root / "noisy"), "mano_dir": str(mano_dir), "views": "mean"})
+        pvdb.PVDBConverter(root / "raw", estimates=root / "noisy", mano_dir=mano_dir, views="mean")
 
 
 def test_fuse_views_rule():
@@ -242,7 +283,7 @@ def test_bad_estimate_frames_are_masked_not_used(tmp_path, mano_dir):
     est = tmp_path / "est"
     writer.write_estimates(est, seq, records[0]["name"], mano_dir, implausible_frames={0: (1,)},
                            nan_frames={0: (2,), 1: (1, 2), 2: (2,), 3: (2,)})
-    conv = pvdb.PVDBConverter(raw, {"estimates": str(est), "mano_dir": str(mano_dir)})
+    conv = pvdb.PVDBConverter(raw, estimates=est, mano_dir=mano_dir)
     tracks = list(conv.convert_unit(records[0]["unit"]))
     for t in tracks:
         assert t.frames["mano_valid"].tolist() == [True, True, False]
@@ -250,21 +291,22 @@ def test_bad_estimate_frames_are_masked_not_used(tmp_path, mano_dir):
         assert not t.frames["contact_valid"][2].any() and np.all(t.frames["mano_transl"][2] == 0)
     assert tracks[0].meta["raw_value_checks"]["implausible_estimate_frames"] == [1]
     assert any("NaN" in note for note in tracks[1].meta["estimates_notes"])
-    per = pvdb.PVDBConverter(raw, {"estimates": str(est), "mano_dir": str(mano_dir), "views": "per-camera"})
+    per = pvdb.PVDBConverter(raw, estimates=est, mano_dir=mano_dir, views="per-camera")
     own = list(per.convert_unit(records[0]["unit"]))
     assert own[0].frames["mano_valid"].tolist() == [True, False, False]
     assert own[2].frames["mano_valid"].tolist() == [True, True, False]
     assert not own[0].frames["pressure_valid"][1].any() and own[2].frames["pressure_valid"][1].any()
 
 
-@pytest.mark.attack("a PVDB store converted by plain run_conversion (no measured maps), and a clip past its track",
+@pytest.mark.attack("a PVDB store without its measured maps (the pad group and its manifest entries removed), and a "
+                    "clip past its track",
                     "hope-eval's ground truth refuses with a one-line error naming the array, never a zero map")
 def test_ground_truth_refuses_what_it_cannot_read(ramp, mano_dir, tmp_path):
     import shutil
 
     root, seq, records, reports = ramp
     shutil.copytree(root / "exact_sample", tmp_path / "plain")
-    shutil.rmtree(tmp_path / "plain" / "frames.zarr" / "pad")  # what run_conversion alone leaves
+    shutil.rmtree(tmp_path / "plain" / "frames.zarr" / "pad")  # a store converted before the maps were kept
     manifest_path = tmp_path / "plain" / "manifest.json"  # ... and a manifest that does not list it
     manifest = json.loads(manifest_path.read_text())
     manifest["files"] = {k: v for k, v in manifest["files"].items() if not k.startswith("frames.zarr/pad/")}
@@ -272,9 +314,6 @@ def test_ground_truth_refuses_what_it_cannot_read(ramp, mano_dir, tmp_path):
     store = open_store(tmp_path / "plain")
     with pytest.raises(HopeError, match="array 'pad/pressure_kpa' missing"):
         pad_geometry.measured_pad_maps(store, 0, 2)
-    with pytest.raises(HopeError, match="no spooled pad maps"):
-        pvdb.finish_store(tmp_path / "plain", tmp_path / "nowhere")
-    assert (tmp_path / "plain" / "manifest.json").exists()  # refused before touching the store
     good = open_store(root / "exact_sample")
     truth = pad_geometry.pad_ground_truth(good)
     batch = {"track_index": torch.tensor([1]), "clip_start": torch.tensor([1]), "pressure": torch.zeros(1, 2, 778)}
@@ -288,13 +327,13 @@ def test_ground_truth_refuses_what_it_cannot_read(ramp, mano_dir, tmp_path):
 @pytest.mark.attack("a conversion killed after its first sequence, then run again with --resume",
                     "the resumed store is complete and carries the measured maps of the sequences converted "
                     "before the crash")
-def test_resume_after_a_crash_keeps_the_spooled_maps(tmp_path, mano_dir):
+def test_resume_after_a_crash_keeps_the_measured_maps(tmp_path, mano_dir):
     seqs = [pad_sequence(mano_dir, frames=2, seq_id=f"r{i}", n_cams=2) for i in range(2)]
     raw = tmp_path / "raw"
     records = writer.write(raw, seqs, pv_grid_maps=[np.full((2, 105, 185), 3.0 * (i + 1), np.float32) for i in range(2)])
     for seq, r in zip(seqs, records):
         writer.write_estimates(tmp_path / "est", seq, r["name"], mano_dir)
-    args = {"estimates": str(tmp_path / "est"), "mano_dir": str(mano_dir)}
+    args = {"estimates": tmp_path / "est", "mano_dir": mano_dir}
 
     class Killed(pvdb.PVDBConverter):
         def convert_unit(self, unit):
@@ -303,14 +342,15 @@ def test_resume_after_a_crash_keeps_the_spooled_maps(tmp_path, mano_dir):
             yield from super().convert_unit(unit)
 
     with pytest.raises(KeyboardInterrupt):
-        pvdb.convert(Killed(raw, args), tmp_path / "out", progress=False)
+        run_conversion(Killed(raw, **args), tmp_path / "out", progress=False)
     assert not (tmp_path / "out" / "manifest.json").exists()
-    report = pvdb.convert(pvdb.PVDBConverter(raw, args), tmp_path / "out", resume=True, progress=False)
+    report = run_conversion(pvdb.PVDBConverter(raw, **args), tmp_path / "out", resume=True, progress=False)
     assert report.units_skipped_resume == 1
     store = open_store(tmp_path / "out")
     for t in store.tracks:
         value = 3.0 if t.sequence.endswith(records[0]["name"]) else 6.0
         np.testing.assert_allclose(pad_geometry.measured_pad_maps(store, t.start, t.start + t.length), value, rtol=1e-6)
+    assert report.manifest["pvdb"]["fusion"]["frames"] == 4  # the summary covers both sequences' frames
 
 
 def test_cli_records_the_options(ramp, mano_dir, tmp_path, capsys):

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from hope_data import raster
-from hope_data.synth import render as rnd
+from hope_data import mesh_rasterizer as raster
+from hope_data.synth import appearance as rnd
 
 
 def _camera(width=160, height=120):

@@ -9,7 +9,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from hope_data import geometry
-from hope_data import render as R
+from hope_data import pictures as R
 
 
 def project(points, K, world_to_cam):

@@ -409,7 +409,7 @@ def _bomb(kind: str, size: int) -> bytes:
                     "HopeError 'expands past N MiB' once the output passes the limit; memory stays near the limit")
 @pytest.mark.parametrize("kind", ["gzip", "zlib", "bz2", "xz"])
 def test_decompression_bomb_is_cut_off(tmp_path, monkeypatch, kind):
-    import hope_data.safe_pickle as sp_mod
+    import hope_data.safe_pickle.limits as sp_mod
 
     monkeypatch.setattr(sp_mod, "MIN_ALLOCATION_BYTES", 2**20)  # the floor, scaled down so the test stays small
     path = tmp_path / "world_space_res.pth"
@@ -446,7 +446,7 @@ def test_torch_storage_size_bomb_is_refused(tmp_path):
 @pytest.mark.attack("npz member whose header declares 2**40 elements, an npz whose members inflate past the limit, "
                     "and a .npy passed as an npz", "HopeError naming the file (and the field), nothing allocated")
 def test_npz_bombs_and_non_zip(tmp_path, monkeypatch):
-    import hope_data.safe_pickle as sp_mod
+    import hope_data.safe_pickle.limits as sp_mod
 
     path = tmp_path / "est.npz"
     big = io.BytesIO()

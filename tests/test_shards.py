@@ -15,8 +15,9 @@ from PIL import Image
 
 from hope_data.errors import HopeError
 from hope_data.schema import SCHEMA_VERSION
-from hope_data import shards
 from hope_data.shards import ClipStream, pack_store
+from hope_data.shards import packing as shard_packing
+from hope_data.shards import streaming as shard_streaming
 from test_store import assert_clip_equals, expected_clips, write_store
 
 LENGTHS = [30, 4, 26, 19]
@@ -106,7 +107,7 @@ def test_split_by_worker_and_node_without_loss_or_duplicates(packed, monkeypatch
     for world in (2, 5):  # 3 shards: 2 nodes split shards, 5 nodes split clips
         per_node = []
         for rank in range(world):
-            monkeypatch.setattr(shards, "_node", lambda r=rank: (r, world))
+            monkeypatch.setattr(shard_streaming, "_node", lambda r=rank: (r, world))
             per_node.append(list(_clips(ClipStream([store], split="train"))))
         assert sorted(sum(per_node, [])) == everything
         assert all(per_node)
@@ -249,7 +250,7 @@ def test_shards_read_with_webdataset_itself(packed):
 def test_interrupted_packing_never_looks_complete(tmp_path, monkeypatch):
     write_store(tmp_path / "s", [30])
     pack_store(tmp_path / "s", clip_len=4, stride=2, max_samples=3)
-    calls, real = [0], shards._clip_members
+    calls, real = [0], shard_packing._clip_members
 
     def crash(*args):
         calls[0] += 1
@@ -257,7 +258,7 @@ def test_interrupted_packing_never_looks_complete(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(*args)
 
-    monkeypatch.setattr(shards, "_clip_members", crash)
+    monkeypatch.setattr(shard_packing, "_clip_members", crash)
     with pytest.raises(KeyboardInterrupt):
         pack_store(tmp_path / "s", clip_len=4, stride=2, max_samples=3)
     wds_dir = tmp_path / "s" / "wds"
@@ -265,7 +266,7 @@ def test_interrupted_packing_never_looks_complete(tmp_path, monkeypatch):
     assert not list(wds_dir.rglob("*.tmp"))
     with pytest.raises(HopeError, match="run `hope-convert pack` first"):
         ClipStream([tmp_path / "s"])
-    monkeypatch.setattr(shards, "_clip_members", real)
+    monkeypatch.setattr(shard_packing, "_clip_members", real)
     assert pack_store(tmp_path / "s", clip_len=4, stride=2, max_samples=3)["train"]["samples"] == 14
 
 

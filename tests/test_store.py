@@ -1,6 +1,6 @@
 """Store round trip (write, publish, open, validate, pack, stream), the writer's refusals, the layout
 (whole chunks, images once, spans), reads vouched for by the manifest (local and HTTP), the chunk
-cache, older stores, and republish.
+cache, older stores, republish, and the per-frame arrays a source adds (FrameArraySpec, Track.extra).
 
 `make_track` / `write_store` are also used by test_shards.py and test_sharing.py.
 """
@@ -19,9 +19,10 @@ import numpy as np
 import pytest
 import zarr
 
+from converters.conversion import Converter, run_conversion
 from hope_data.errors import HopeError
 from hope_data.schema import FRAME_FIELDS, SCHEMA_VERSION
-from hope_data.store import StoreWriter, Track, open_store, republish
+from hope_data.store import FrameArraySpec, StoreWriter, Track, open_store, republish
 from hope_data.validate import validate_store
 
 FORCE_ATTRS = dict(source="synthetic", source_release="test", pressure_unit="kPa",
@@ -556,7 +557,7 @@ def test_track_reads_decode_only_the_tracks_chunks_once(tmp_path):
 
 # -- republish ----------------------------------------------------------------------------------------
 def test_republish_rehashes_only_what_it_changed(tmp_path, monkeypatch):
-    from hope_data import store as store_module
+    import hope_data.store.republishing as store_module
 
     write_store(tmp_path / "s", [40, 30])
     before = {p: p.read_bytes() for p in (tmp_path / "s" / "frames.zarr").rglob("*") if p.is_file()}
@@ -597,3 +598,164 @@ def test_republish_takes_the_writer_lock(tmp_path):
         holder.kill()
         holder.wait()
     assert (tmp_path / "s" / "manifest.json").read_bytes() == before
+
+
+# -- per-frame arrays a source adds ----------------------------------------------------------------------
+PAD = "pad/pressure_kpa"
+PAD_SPEC = FrameArraySpec(np.float32, (3, 2), ("frame", "pad_row", "pad_col"), float("nan"), 4)
+
+
+def pad_values(unit: str, camera: str, n: int) -> np.ndarray:
+    """A pad map whose every value names its unit, camera and frame."""
+    base = int(unit[1:]) * 1000 + (100 if camera == "b" else 0)
+    return (base + np.arange(n * 6, dtype=np.float32)).reshape(n, 3, 2)
+
+
+class PadConverter(Converter):
+    """Units u0..u4 of 5 + i frames, two cameras each; every track brings its pad map in `extra`.
+
+    arguments: crash_on (that unit raises KeyboardInterrupt: a kill mid-run), short (that unit's maps lack
+    a frame), drop (that unit's tracks bring no map).
+    """
+
+    name = "padtoy"
+
+    def store_attrs(self) -> dict:
+        return {"source_release": "padtoy-1", "pressure_unit": "kPa",
+                "contact_rule": {"kind": "force", "threshold": 1.0, "unit": "kPa"}, "mano_origin": "none",
+                "image_mode": "none", "licence": {"name": "test", "redistribution": "allowed"}}
+
+    def units(self) -> list[str]:
+        return [f"u{i}" for i in range(5)]
+
+    def frame_arrays(self) -> dict[str, FrameArraySpec]:
+        return {PAD: PAD_SPEC}
+
+    def convert_unit(self, unit: str):
+        if unit == self.arguments.get("crash_on"):
+            raise KeyboardInterrupt
+        n = 5 + int(unit[1:])
+        f = Track.empty_labels(n)
+        f["source_frame"] = np.arange(n, dtype=np.int64)
+        for camera in ("a", "b"):
+            pad = pad_values(unit, camera, n)[:-1 if unit == self.arguments.get("short") else n]
+            extra = {} if unit == self.arguments.get("drop") else {PAD: pad}
+            yield Track(f"{unit}:{camera}", "train", "right", camera, unit, f, [b""] * n, extra=extra)
+
+
+def _pad_files(store: Path) -> dict:
+    files = json.loads((store / "manifest.json").read_text())["files"]
+    return {k: v for k, v in files.items() if k.startswith(f"frames.zarr/{PAD}/")}
+
+
+def assert_pads(store_path: Path) -> None:
+    store = open_store(store_path)
+    assert store.num_frames == sum(2 * (5 + i) for i in range(5))
+    for t in store.tracks:
+        expected = pad_values(t.sequence, t.camera, t.length)
+        np.testing.assert_array_equal(store.read(PAD, t.start, t.start + t.length), expected, err_msg=t.track_id)
+        np.testing.assert_array_equal(store.clip(t.index, 1, 3, fields=[PAD], images=False)[PAD], expected[1:4])
+    assert validate_store(store_path) == []
+
+
+def test_frame_arrays_are_written_at_the_tracks_rows_and_resumed_the_same(tmp_path):
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    whole = tmp_path / "whole"
+    run_conversion(PadConverter(raw), whole, progress=False)
+    assert_pads(whole)
+    arr = zarr.open_group(whole / "frames.zarr", mode="r")[PAD]
+    assert arr.chunks == (4, 3, 2) and arr.metadata.dimension_names == ("frame", "pad_row", "pad_col")
+    assert np.isnan(arr.metadata.fill_value) and arr.dtype == np.float32
+    blosc = arr.metadata.codecs[-1].to_dict()["configuration"]
+    assert (blosc["cname"], blosc["clevel"], blosc["shuffle"]) == ("zstd", 3, "bitshuffle")
+    files = _pad_files(whole)
+    assert len([k for k in files if "/c/" in k]) == -(-arr.shape[0] // 4)  # every chunk written and listed
+
+    # A kill mid-run, then --resume: the same arrays, chunk for chunk, as the uninterrupted run.
+    out = tmp_path / "resumed"
+    with pytest.raises(KeyboardInterrupt):
+        run_conversion(PadConverter(raw, {"crash_on": "u3"}), out, progress=False, checkpoint_seconds=0)
+    conv = PadConverter(raw, {"crash_on": "u3"})
+    conv.convert_unit = PadConverter(raw).convert_unit  # the fault is gone; arguments unchanged
+    report = run_conversion(conv, out, resume=True, progress=False)
+    assert report.units_skipped_resume == 3 and report.units_converted == 2
+    assert_pads(out)
+    assert _pad_files(out) == files
+
+    # The manifest vouches for them: a changed chunk is found by validate.
+    chunk = whole / "frames.zarr" / PAD / "c" / "1" / "0" / "0"
+    chunk.write_bytes(chunk.read_bytes()[:-1] + b"\0")
+    assert any(f"frames.zarr/{PAD}/c/1/0/0" in d for d in validate_store(whole))
+
+
+def test_frame_arrays_written_past_the_last_checkpoint_are_redone_once(tmp_path):
+    """A crash after whole chunks of a frame array reached the disk, unrecorded: resume cuts them and
+    rewrites them, ending with the store an uninterrupted writer makes."""
+    conv = PadConverter(tmp_path)
+    units = {u: list(conv.convert_unit(u)) for u in conv.units()}
+
+    def writer(out, **kw):
+        return StoreWriter(out, FORCE_ATTRS, chunk_frames=16, frame_arrays={PAD: PAD_SPEC}, **kw)
+
+    w = writer(tmp_path / "whole")
+    for unit, tracks in units.items():
+        w.add_tracks(tracks, unit)
+        w.mark_unit_done(unit, len(tracks))
+    w.publish()
+    w = writer(tmp_path / "resumed", checkpoint_seconds=3600)
+    for unit in ("u0", "u1"):
+        w.add_tracks(units[unit], unit)
+        w.mark_unit_done(unit, 2)
+    w.checkpoint()
+    for unit in ("u2", "u3"):  # written (whole pad chunks reach the disk) but never checkpointed
+        w.add_tracks(units[unit], unit)
+        w.mark_unit_done(unit, 2)
+    assert len(_chunk_files(tmp_path / "resumed" / ".staging", PAD)) > 4
+    del w
+    w = writer(tmp_path / "resumed", resume=True, checkpoint_seconds=3600)
+    assert sorted(w.units_done) == ["u0", "u1"]
+    for unit in ("u2", "u3", "u4"):
+        w.add_tracks(units[unit], unit)
+        w.mark_unit_done(unit, 2)
+    w.publish()
+    for out in (tmp_path / "whole", tmp_path / "resumed"):
+        assert_pads(out)
+    assert _pad_files(tmp_path / "resumed") == _pad_files(tmp_path / "whole")
+
+
+def test_a_track_without_its_declared_frame_array_is_refused(tmp_path):
+    conv = PadConverter(tmp_path)
+    good = next(iter(conv.convert_unit("u0")))
+    w = StoreWriter(tmp_path / "s", FORCE_ATTRS, frame_arrays={PAD: PAD_SPEC})
+    cases = [({}, rf"track u0:a: field 'extra' lacks array '{PAD}'"),
+             ({PAD: good.extra[PAD][:4]}, rf"track u0:a: array '{PAD}' in field 'extra' has 4 frames, the track has 5"),
+             ({PAD: good.extra[PAD].reshape(5, 2, 3)}, rf"track u0:a: array '{PAD}' .* frames of shape \(2, 3\)"),
+             ({**good.extra, "pad/other": good.extra[PAD]}, "track u0:a: array 'pad/other' .* not declared")]
+    for extra, message in cases:
+        good.extra = extra
+        with pytest.raises(HopeError, match=message):
+            w.add_track(good)
+    w.close()
+    with pytest.raises(HopeError, match="frame array 'pressure/x': the name is not 'group/leaf'"):
+        StoreWriter(tmp_path / "t", FORCE_ATTRS, frame_arrays={"pressure/x": PAD_SPEC})
+
+    # In a conversion the unit is reported, naming the track and the array, and the others convert.
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    report = run_conversion(PadConverter(raw, {"short": "u2", "drop": "u4"}), tmp_path / "out", progress=False)
+    assert sorted(report.failed) == ["u2", "u4"]
+    assert f"u2: track u2:a: array '{PAD}' in field 'extra' has 6 frames, the track has 7" in report.failed["u2"]
+    assert f"u4: track u4:a: field 'extra' lacks array '{PAD}'" in report.failed["u4"]
+    store = open_store(tmp_path / "out")
+    for t in store.tracks:
+        np.testing.assert_array_equal(store.read(PAD, t.start, t.start + t.length),
+                                      pad_values(t.sequence, t.camera, t.length))
+    assert validate_store(tmp_path / "out") == []
+    # A resumed run must declare the same arrays.
+    with pytest.raises(KeyboardInterrupt):
+        run_conversion(PadConverter(raw, {"crash_on": "u1"}), tmp_path / "crashed", progress=False)
+    bare = PadConverter(raw, {"crash_on": "u1"})
+    bare.frame_arrays = lambda: {}
+    with pytest.raises(HopeError, match="field 'frame_arrays' differs"):
+        run_conversion(bare, tmp_path / "crashed", resume=True, progress=False)

@@ -102,7 +102,7 @@ def world_hands_in_cameras(seqs):
 def test_each_source_converts_with_the_printed_commands(tmp_path, mano_dir, source):
     from converters.cli import main
     from hope_data.mano import left_model_of
-    from hope_data.render import posed_vertices
+    from hope_data.pictures import posed_vertices
     from hope_data.store import open_store
 
     seqs = datasets.make_sequences(source, SIZES[source], 4, 0, mano_dir, width=48, height=36,

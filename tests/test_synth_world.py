@@ -6,8 +6,8 @@ import pytest
 
 from hope_data.geometry import point_triangle_distance
 from hope_data.synth import objects as obj
-from hope_data import raster
-from hope_data.synth import render as rnd
+from hope_data import mesh_rasterizer as raster
+from hope_data.synth import appearance as rnd
 from converters import registry, synth_datasets
 from converters.registry import NAMES
 from hope_data.synth import world

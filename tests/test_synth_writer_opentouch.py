@@ -192,7 +192,7 @@ def test_every_world_sequence_keeps_its_rendered_frames(tmp_path, mano_dir):
     """A scene file holds one head-camera calibration: release_constraints gives each sequence its
     scene's field of view, so every clip stores the frames the world rendered (before, clips other than
     a scene's first were drawn with their own field of view and written as grey frames with dots)."""
-    from hope_data import raster
+    from hope_data import mesh_rasterizer as raster
     from converters.synth_datasets import make_sequences
 
     seqs = make_sequences("opentouch", 4, 3, seed=5, mano_dir=mano_dir, width=64, height=48)

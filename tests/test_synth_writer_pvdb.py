@@ -10,7 +10,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from hope_data.raster import intrinsics, look_at
+from hope_data.mesh_rasterizer import intrinsics, look_at
 from hope_data.synth.sequence import SynthCamera, SynthHand, SynthSequence
 from converters.pvdb import synth as writer
 

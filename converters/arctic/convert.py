@@ -27,17 +27,15 @@ import typer
 from converters.distance_contact import (
     DEFAULT_CLAMP_MM,
     DEFAULT_THRESHOLD_MM,
-    ClampMmOption,
     DeformingSurface,
     DistanceLabeller,
     RigidPart,
-    ThresholdMmOption,
     pose_matrix,
     stored_distance,
 )
 from hope_data.checks import (MAX_ROTVEC_RAD, MAX_TRANSL_M, check_jpeg, mask_frames, mask_mano, plausible_mano,
                               unit_tracks)
-from converters.options import Format, Limit, ManoDir, Overwrite, Part, Resume, Split, Strict, Workers, exit_with, run_cli
+from converters.options import ClampMm, ManoDir, Split, ThresholdMm, source_command
 from converters.conversion import Converter
 from hope_data.errors import HopeError
 from hope_data.safe_pickle import load_saved_dict
@@ -553,30 +551,21 @@ class ArcticConverter(Converter):
         return w, h
 
 
+@source_command
 def command(
     raw: Annotated[Path, typer.Argument(help="arctic_data/data (holds raw_seqs/, meta/, images/) or a folder above it.")],
-    out: Annotated[Path, typer.Argument(help="Output HOPE store folder.")],
     mano_dir: ManoDir = None,
     views: Annotated[str, typer.Option("--views", help="all | ego (view 0, protocol p2) | allo (views 1-8, p1).")] = "all",
     images: Annotated[str, typer.Option("--images", help="images (full, with intrinsics; view 0 undistorted) | "
                                         "cropped_images (view 0: the 0.3 resize, undistorted, its K derived; "
                                         "views 1-8: K unknown, zeros).")] = "images",
-    threshold_mm: ThresholdMmOption = DEFAULT_THRESHOLD_MM,
-    clamp_mm: ClampMmOption = DEFAULT_CLAMP_MM,
+    threshold_mm: ThresholdMm = DEFAULT_THRESHOLD_MM,
+    clamp_mm: ClampMm = DEFAULT_CLAMP_MM,
     other_hand: Annotated[bool, typer.Option("--other-hand/--no-other-hand", help="Count the other hand as a contact "
                                              "surface too (HACO does).")] = True,
     articulated_part: Annotated[int, typer.Option("--articulated-part", help="parts.json value that articulates "
                                                   "(ARCTIC code: 0).")] = ARTICULATED_PART_VALUE,
     split: Split = None,
-    workers: Workers = 1,
-    limit: Limit = None,
-    resume: Resume = False,
-    overwrite: Overwrite = False,
-    part: Part = None,
-    strict: Strict = False,
-    fmt: Format = "zarr",
-) -> None:
-    converter = ArcticConverter(raw, mano_dir, views=views, images=images, threshold_mm=threshold_mm,
-                                clamp_mm=clamp_mm, other_hand=other_hand, articulated_part=articulated_part, split=split)
-    exit_with(run_cli(converter, out, workers=workers, limit=limit, resume=resume, overwrite=overwrite,
-                      part=part, strict=strict, fmt=fmt))
+) -> ArcticConverter:
+    return ArcticConverter(raw, mano_dir, views=views, images=images, threshold_mm=threshold_mm, clamp_mm=clamp_mm,
+                           other_hand=other_hand, articulated_part=articulated_part, split=split)

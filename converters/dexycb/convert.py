@@ -13,6 +13,7 @@ from __future__ import annotations
 import re
 import sys
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
@@ -23,15 +24,13 @@ import yaml
 from converters.distance_contact import (
     DEFAULT_CLAMP_MM,
     DEFAULT_THRESHOLD_MM,
-    ClampMmOption,
     DistanceLabeller,
     RigidPart,
-    ThresholdMmOption,
     pose_matrix,
     stored_distance,
 )
 from hope_data.checks import check_jpeg, plausible_mano, plausible_rigid, unit_tracks
-from converters.options import ManoDir, Split, source_command
+from converters.options import ClampMm, ManoDir, Split, ThresholdMm, source_command
 from converters.conversion import Converter
 from hope_data.errors import HopeError
 from hope_data.store import Track
@@ -167,7 +166,117 @@ def read_label(path: Path, num_objects: int) -> tuple[np.ndarray, np.ndarray]:
     return arrays["pose_m"][0].astype(np.float64), arrays["pose_y"].astype(np.float64)
 
 
+def read_cameras(seq_dir: Path, unit: str, meta: dict) -> tuple[np.ndarray, np.ndarray, list[list[bytes]], dict]:
+    """Every camera's pose_m (C, F, 51), pose_y (C, F, O, 3, 4) and JPEGs, and the cameras skipped for a JPEG
+    that does not decode ({track id: why}); HopeError for a camera that lacks files."""
+    serials, n_frames, n_objects = meta["serials"], meta["num_frames"], len(meta["ycb_ids"])
+    pose_m = np.zeros((len(serials), n_frames, 51))
+    pose_y = np.zeros((len(serials), n_frames, n_objects, 3, 4))
+    images: list[list[bytes]] = []
+    skipped: dict[str, str] = {}
+    for c, serial in enumerate(serials):
+        cam_dir = seq_dir / serial
+        if serial not in SERIALS:
+            raise HopeError(f"{seq_dir / 'meta.yml'}: field 'serials' lists {serial!r}, not a DexYCB camera")
+        n_img = len(list(cam_dir.glob("color_*.jpg"))) if cam_dir.is_dir() else 0
+        n_lab = len(list(cam_dir.glob("labels_*.npz"))) if cam_dir.is_dir() else 0
+        if n_img < n_frames or n_lab < n_frames:
+            raise HopeError(f"{cam_dir}: {n_img} colour images and {n_lab} label files for num_frames "
+                            f"{n_frames} in meta.yml (fewer images than annotations)")
+        for f in range(n_frames):
+            pose_m[c, f], pose_y[c, f] = read_label(cam_dir / f"labels_{f:06d}.npz", n_objects)
+        images.append([(cam_dir / f"color_{f:06d}.jpg").read_bytes() for f in range(n_frames)])
+        for f, data in enumerate(images[c]):
+            why = check_jpeg(data)
+            if why:  # the camera's track goes; its labels still serve the other cameras
+                skipped[f"{unit}/{serial}"] = f"{cam_dir / f'color_{f:06d}.jpg'}: {why}"
+                break
+    return pose_m, pose_y, images, skipped
+
+
+@dataclass
+class HandAnnotations:
+    """Every camera's hand, per frame (C, F): all-zero pose_m is the no-hand sentinel; a NaN or absurd one is
+    masked (and reported), never posed."""
+
+    pose_m: np.ndarray  # (C, F, 51), rows that are not finite zeroed
+    hand_pose: np.ndarray  # (C, F, 45) axis-angle, flat-hand-mean convention
+    bad: np.ndarray  # (C, F) bool: annotated, but NaN or implausible
+    valid: np.ndarray  # (C, F) bool: annotated and usable
+
+
+def hand_annotations(pose_m: np.ndarray, betas: np.ndarray, arrays) -> HandAnnotations:
+    from hope_data.mano import pca_to_axis_angle
+
+    cameras, n_frames = pose_m.shape[:2]
+    present = np.any(pose_m != 0, axis=-1)  # (C, F)
+    finite_m = np.isfinite(pose_m).all(-1)
+    pose_m = np.where(finite_m[..., None], pose_m, 0.0)
+    hand_pose = pca_to_axis_angle(pose_m[..., 3:48].reshape(-1, 45), arrays, flat_hand_mean=False)
+    hand_pose = np.asarray(hand_pose, np.float64).reshape(cameras, n_frames, 45)
+    plausible = plausible_mano(pose_m[..., 0:3].reshape(-1, 3), hand_pose.reshape(-1, 45),
+                               np.broadcast_to(betas, (pose_m[..., 0].size, 10)),
+                               pose_m[..., 48:51].reshape(-1, 3)).reshape(cameras, n_frames)
+    bad = present & ~(finite_m & plausible)
+    return HandAnnotations(pose_m, hand_pose, bad, present & ~bad)
+
+
+@dataclass
+class ObjectAnnotations:
+    """Every camera's object poses, per frame and object (C, F, O): all-zero = not annotated (documented); NaN or
+    not a rigid pose = unusable, so a frame that needs it is unlabelled, never "no contact"."""
+
+    pose_y: np.ndarray  # (C, F, O, 3, 4)
+    present: np.ndarray  # (C, F, O) bool
+    ok: np.ndarray  # (C, F, O) bool: a rigid pose
+    bad: np.ndarray  # (C, F, O) bool: annotated, but not a rigid pose
+
+
+def object_annotations(pose_y: np.ndarray) -> ObjectAnnotations:
+    present = np.any(pose_y != 0, axis=(-1, -2))
+    ok = plausible_rigid(pose_y[..., :3].reshape(-1, 3, 3), pose_y[..., 3].reshape(-1, 3)).reshape(present.shape)
+    return ObjectAnnotations(pose_y, present, ok, present & ~ok)
+
+
+@dataclass
+class FrameLabels:
+    """The contact labels of each frame, computed once from its reference camera and shared by every camera."""
+
+    labelled: np.ndarray  # (F,) bool: some camera sees both the hand and the objects
+    ref: np.ndarray  # (F,) int: the first such camera
+    contact: np.ndarray  # (F, 778) bool
+    distance: np.ndarray  # (F, 778) object_distance_mm as stored
+
+
+@dataclass
+class SequenceInfo:
+    """One sequence as its meta.yml and its place in the subject folder describe it, read once for its cameras."""
+
+    unit: str
+    subject: str
+    sequence: str
+    meta: dict
+    betas: np.ndarray  # (10,)
+    object_rows: list[int]  # the ycb_ids rows the contact rule measures against
+    subject_index: int
+    seq_index: int
+    split_reliable: bool  # the subject folder holds all its sequences (said once by `units`, in the main process)
+
+    @property
+    def side(self) -> str:
+        return self.meta["mano_sides"][0]
+
+    @property
+    def serials(self) -> list[str]:
+        return self.meta["serials"]
+
+    @property
+    def n_frames(self) -> int:
+        return self.meta["num_frames"]
+
+
 _WARNED_SUBJECTS: set[str] = set()
+
 
 class DexYCBConverter(Converter):
     name = "dexycb"
@@ -245,118 +354,101 @@ class DexYCBConverter(Converter):
 
     # -- one sequence ----------------------------------------------------------------------------
     def convert_unit(self, unit: str) -> list[Track]:
-        from hope_data.mano import get_layer, load_mano_arrays, mano_vertices, pca_to_axis_angle
+        from hope_data.mano import load_mano_arrays
 
-        subject, sequence = unit.split("/")
-        seq_dir = self.raw / subject / sequence
-        meta = read_meta(seq_dir / "meta.yml")
-        side = meta["mano_sides"][0]
-        n_frames, ids, grasp = meta["num_frames"], meta["ycb_ids"], meta["ycb_grasp_ind"]
-        betas = read_betas(self.raw, meta["mano_calib"][0])
-        object_rows = list(range(len(ids))) if self.all_objects else [grasp]
-        parts = [load_model(self.raw, ids[o]) for o in object_rows]
-        sequences = self._sequences(subject)
-        subject_index = SUBJECTS.index(subject) if subject in SUBJECTS else None
-        if subject_index is None:
-            raise HopeError(f"{seq_dir.parent}: subject folder name is not one of the 10 DexYCB subjects")
-        split_reliable = len(sequences) == SEQUENCES_PER_SUBJECT  # said once by `units`, in the main process
-        seq_index = sequences.index(sequence)
-
-        serials = meta["serials"]
-        pose_m = np.zeros((len(serials), n_frames, 51))
-        pose_y = np.zeros((len(serials), n_frames, len(ids), 3, 4))
-        images: list[list[bytes]] = []
-        skipped: dict[str, str] = {}
-        for c, serial in enumerate(serials):
-            cam_dir = seq_dir / serial
-            if serial not in SERIALS:
-                raise HopeError(f"{seq_dir / 'meta.yml'}: field 'serials' lists {serial!r}, not a DexYCB camera")
-            n_img = len(list(cam_dir.glob("color_*.jpg"))) if cam_dir.is_dir() else 0
-            n_lab = len(list(cam_dir.glob("labels_*.npz"))) if cam_dir.is_dir() else 0
-            if n_img < n_frames or n_lab < n_frames:
-                raise HopeError(f"{cam_dir}: {n_img} colour images and {n_lab} label files for num_frames "
-                                f"{n_frames} in meta.yml (fewer images than annotations)")
-            for f in range(n_frames):
-                pose_m[c, f], pose_y[c, f] = read_label(cam_dir / f"labels_{f:06d}.npz", len(ids))
-            images.append([(cam_dir / f"color_{f:06d}.jpg").read_bytes() for f in range(n_frames)])
-            for f, data in enumerate(images[c]):
-                why = check_jpeg(data)
-                if why:  # the camera's track goes; its labels still serve the other cameras
-                    skipped[f"{subject}/{sequence}/{serial}"] = f"{cam_dir / f'color_{f:06d}.jpg'}: {why}"
-                    break
-
-        arrays = load_mano_arrays(self.mano_dir, side, LEFT_MODEL)
-        # all-zero pose_m is the no-hand sentinel; a NaN or absurd one is masked (and reported)
-        present = np.any(pose_m != 0, axis=-1)  # (C, F)
-        finite_m = np.isfinite(pose_m).all(-1)
-        pose_m = np.where(finite_m[..., None], pose_m, 0.0)
-        hand_pose_all = pca_to_axis_angle(pose_m[..., 3:48].reshape(-1, 45), arrays, flat_hand_mean=False)
-        hand_pose_all = np.asarray(hand_pose_all, np.float64).reshape(len(serials), n_frames, 45)
-        plausible = plausible_mano(pose_m[..., 0:3].reshape(-1, 3), hand_pose_all.reshape(-1, 45),
-                                   np.broadcast_to(betas, (pose_m[..., 0].size, 10)),
-                                   pose_m[..., 48:51].reshape(-1, 3)).reshape(len(serials), n_frames)
-        hand_bad = present & ~(finite_m & plausible)
-        hand_valid = present & ~hand_bad
-        # objects: all-zero = not annotated (documented); NaN or not a rigid pose = unusable, so a
-        # frame that needs it is unlabelled, never "no contact"
-        obj_present = np.any(pose_y != 0, axis=(-1, -2))  # (C, F, O)
-        obj_ok = plausible_rigid(pose_y[..., :3].reshape(-1, 3, 3), pose_y[..., 3].reshape(-1, 3)).reshape(obj_present.shape)
-        obj_bad = obj_present & ~obj_ok
-        usable = hand_valid & obj_present[:, :, grasp] & obj_ok[:, :, grasp] & ~obj_bad[:, :, object_rows].any(-1)
-        labelled = usable.any(axis=0)
-        ref = np.argmax(usable, axis=0)  # per frame: the first camera that sees hand and object
-        frames_idx = np.arange(n_frames)
-
-        ref_pose_m = pose_m[ref, frames_idx]
-        ref_verts = mano_vertices(get_layer(self.mano_dir, side, left_model=LEFT_MODEL), ref_pose_m[:, 0:3],
-                                  hand_pose_all[ref, frames_idx], betas, ref_pose_m[:, 48:51])
-        part_poses = []
-        for o in object_rows:
-            rt = np.where(obj_ok[ref, frames_idx, o][:, None, None], pose_y[ref, frames_idx, o], 0.0)
-            mat = pose_matrix(rt[:, :, :3], rt[:, :, 3])
-            absent = ~obj_present[ref, frames_idx, o] | ~obj_ok[ref, frames_idx, o]
-            mat[absent] = pose_matrix(np.eye(3), np.full(3, 1e3))  # a missing object is out of reach
-            part_poses.append(mat)
-        labeller = DistanceLabeller(parts, threshold_mm=self.threshold_mm, clamp_mm=self.clamp_mm)
-        labels = labeller.label(ref_verts, part_poses, valid=labelled)
-        distance = stored_distance(labels.distance_mm, labels.contact, self.threshold_mm)
-
+        seq, parts = self._read_sequence(unit)
+        pose_m, pose_y, images, skipped = read_cameras(self.raw / seq.subject / seq.sequence, unit, seq.meta)
+        hands = hand_annotations(pose_m, seq.betas, load_mano_arrays(self.mano_dir, seq.side, LEFT_MODEL))
+        objects = object_annotations(pose_y)
+        labels = self._frame_labels(seq, parts, hands, objects)
         tracks = []
-        for c, serial in enumerate(serials):
-            cam_index = SERIALS.index(serial)
-            splits = {s: dexycb_split(s, subject_index, cam_index, seq_index) for s in SETUPS}
-            track_id = f"{subject}/{sequence}/{serial}"
+        for c, serial in enumerate(seq.serials):
+            splits = {s: dexycb_split(s, seq.subject_index, SERIALS.index(serial), seq.seq_index) for s in SETUPS}
+            track_id = f"{unit}/{serial}"
             if self.split is not None and splits[self.setup] != self.split:
                 skipped.pop(track_id, None)
                 continue
             if track_id in skipped:
                 continue
-            fr = Track.empty_labels(n_frames)
-            valid_c = hand_valid[c]
-            fr["mano_valid"][:] = valid_c
-            fr["mano_global_orient"][valid_c] = pose_m[c, valid_c, 0:3]
-            fr["mano_hand_pose"][valid_c] = hand_pose_all[c, valid_c]
-            fr["mano_transl"][valid_c] = pose_m[c, valid_c, 48:51]
-            fr["mano_betas"][valid_c] = betas
-            has_label = valid_c & labelled
-            fr["contact_valid"][has_label] = True
-            fr["contact"][has_label] = labels.contact[has_label]
-            fr["object_distance_mm"][has_label] = distance[has_label]
-            fr["camera_K"][:] = read_intrinsics(self.raw, serial)
-            fr["source_frame"][:] = frames_idx
-            fr["timestamp_ns"][:] = np.round(frames_idx * (1e9 / FPS)).astype(np.int64)
-            masked = {"mano": np.flatnonzero(hand_bad[c]).tolist(),
-                      "object_pose": np.flatnonzero(obj_bad[c][:, object_rows].any(-1)).tolist()}
-            tracks.append(Track(
-                track_id=track_id, split=splits[self.setup], side=side, camera=serial,
-                sequence=f"{subject}/{sequence}", frames=fr, images=images[c],
-                meta={"subject": subject, "subject_index": subject_index, "serial_index": cam_index,
-                      "sequence_index": seq_index, "split_index_reliable": split_reliable, "splits": splits,
-                      "ycb_ids": ids, "grasped_class": YCB_CLASSES[ids[grasp]],
-                      "label_camera": [serials[r] if ok else None for r, ok in zip(ref, labelled)],
-                      "masked_frames": {k: v for k, v in masked.items() if v}},
-            ))
+            tracks.append(self._camera_track(seq, c, splits, images[c], hands, objects, labels))
         return unit_tracks(unit, tracks, skipped)
+
+    def _read_sequence(self, unit: str) -> tuple[SequenceInfo, list[RigidPart]]:
+        """The sequence's meta.yml, betas and index in its subject folder, and the object models of its rule."""
+        subject, sequence = unit.split("/")
+        seq_dir = self.raw / subject / sequence
+        meta = read_meta(seq_dir / "meta.yml")
+        betas = read_betas(self.raw, meta["mano_calib"][0])
+        ids, grasp = meta["ycb_ids"], meta["ycb_grasp_ind"]
+        object_rows = list(range(len(ids))) if self.all_objects else [grasp]
+        parts = [load_model(self.raw, ids[o]) for o in object_rows]
+        sequences = self._sequences(subject)
+        if subject not in SUBJECTS:
+            raise HopeError(f"{seq_dir.parent}: subject folder name is not one of the 10 DexYCB subjects")
+        info = SequenceInfo(unit=unit, subject=subject, sequence=sequence, meta=meta, betas=betas,
+                            object_rows=object_rows, subject_index=SUBJECTS.index(subject),
+                            seq_index=sequences.index(sequence),
+                            split_reliable=len(sequences) == SEQUENCES_PER_SUBJECT)
+        return info, parts
+
+    def _frame_labels(self, seq: SequenceInfo, parts: list[RigidPart], hands: HandAnnotations,
+                      objects: ObjectAnnotations) -> FrameLabels:
+        """Each frame labelled once, from the first camera whose hand and object poses are usable."""
+        from hope_data.mano import get_layer, mano_vertices
+
+        grasp, object_rows = seq.meta["ycb_grasp_ind"], seq.object_rows
+        usable = (hands.valid & objects.present[:, :, grasp] & objects.ok[:, :, grasp]
+                  & ~objects.bad[:, :, object_rows].any(-1))
+        labelled = usable.any(axis=0)
+        ref = np.argmax(usable, axis=0)  # per frame: the first camera that sees hand and object
+        frames_idx = np.arange(seq.n_frames)
+
+        ref_pose_m = hands.pose_m[ref, frames_idx]
+        ref_verts = mano_vertices(get_layer(self.mano_dir, seq.side, left_model=LEFT_MODEL), ref_pose_m[:, 0:3],
+                                  hands.hand_pose[ref, frames_idx], seq.betas, ref_pose_m[:, 48:51])
+        part_poses = []
+        for o in object_rows:
+            rt = np.where(objects.ok[ref, frames_idx, o][:, None, None], objects.pose_y[ref, frames_idx, o], 0.0)
+            mat = pose_matrix(rt[:, :, :3], rt[:, :, 3])
+            absent = ~objects.present[ref, frames_idx, o] | ~objects.ok[ref, frames_idx, o]
+            mat[absent] = pose_matrix(np.eye(3), np.full(3, 1e3))  # a missing object is out of reach
+            part_poses.append(mat)
+        labeller = DistanceLabeller(parts, threshold_mm=self.threshold_mm, clamp_mm=self.clamp_mm)
+        labels = labeller.label(ref_verts, part_poses, valid=labelled)
+        distance = stored_distance(labels.distance_mm, labels.contact, self.threshold_mm)
+        return FrameLabels(labelled=labelled, ref=ref, contact=labels.contact, distance=distance)
+
+    def _camera_track(self, seq: SequenceInfo, c: int, splits: dict[str, str], images: list[bytes],
+                      hands: HandAnnotations, objects: ObjectAnnotations, labels: FrameLabels) -> Track:
+        """Camera c's track: its own hand poses, the frame labels where its hand is valid."""
+        serial, n_frames = seq.serials[c], seq.n_frames
+        frames_idx = np.arange(n_frames)
+        ids, grasp = seq.meta["ycb_ids"], seq.meta["ycb_grasp_ind"]
+        fr = Track.empty_labels(n_frames)
+        valid_c = hands.valid[c]
+        fr["mano_valid"][:] = valid_c
+        fr["mano_global_orient"][valid_c] = hands.pose_m[c, valid_c, 0:3]
+        fr["mano_hand_pose"][valid_c] = hands.hand_pose[c, valid_c]
+        fr["mano_transl"][valid_c] = hands.pose_m[c, valid_c, 48:51]
+        fr["mano_betas"][valid_c] = seq.betas
+        has_label = valid_c & labels.labelled
+        fr["contact_valid"][has_label] = True
+        fr["contact"][has_label] = labels.contact[has_label]
+        fr["object_distance_mm"][has_label] = labels.distance[has_label]
+        fr["camera_K"][:] = read_intrinsics(self.raw, serial)
+        fr["source_frame"][:] = frames_idx
+        fr["timestamp_ns"][:] = np.round(frames_idx * (1e9 / FPS)).astype(np.int64)
+        masked = {"mano": np.flatnonzero(hands.bad[c]).tolist(),
+                  "object_pose": np.flatnonzero(objects.bad[c][:, seq.object_rows].any(-1)).tolist()}
+        return Track(
+            track_id=f"{seq.unit}/{serial}", split=splits[self.setup], side=seq.side, camera=serial,
+            sequence=seq.unit, frames=fr, images=images,
+            meta={"subject": seq.subject, "subject_index": seq.subject_index, "serial_index": SERIALS.index(serial),
+                  "sequence_index": seq.seq_index, "split_index_reliable": seq.split_reliable, "splits": splits,
+                  "ycb_ids": ids, "grasped_class": YCB_CLASSES[ids[grasp]],
+                  "label_camera": [seq.serials[r] if ok else None for r, ok in zip(labels.ref, labels.labelled)],
+                  "masked_frames": {k: v for k, v in masked.items() if v}},
+        )
 
 
 def _is_subject_dir(name: str) -> bool:
@@ -368,8 +460,8 @@ def command(
     raw: Annotated[Path, typer.Argument(help="DexYCB root (holds the subject folders, calibration/, models/).")],
     mano_dir: ManoDir = None,
     setup: Annotated[str, typer.Option("--setup", help="Official split setup s0|s1|s2|s3 for track splits.")] = "s0",
-    threshold_mm: ThresholdMmOption = DEFAULT_THRESHOLD_MM,
-    clamp_mm: ClampMmOption = DEFAULT_CLAMP_MM,
+    threshold_mm: ThresholdMm = DEFAULT_THRESHOLD_MM,
+    clamp_mm: ClampMm = DEFAULT_CLAMP_MM,
     all_objects: Annotated[bool, typer.Option("--all-objects", help="Distance to every object in the scene, "
                                               "not only the grasped one.")] = False,
     split: Split = None,

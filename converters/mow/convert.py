@@ -26,10 +26,6 @@ metric). Conventions (../shared/formats/estimators_and_backbone.md section 5, ha
 """
 from __future__ import annotations
 
-import functools
-import json
-import re
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Iterator, Optional
 
@@ -37,378 +33,28 @@ import numpy as np
 import typer
 
 from converters.distance_contact import DistanceLabeller, RigidPart, stored_distance
-from converters.options import Format, Limit, ManoDir, Overwrite, Part, Resume, Strict, Workers, exit_with, run_cli
+from converters.options import ManoDir, source_command
 from converters.conversion import Converter
+from converters.mow.haco_files import haco_label_dirs, read_haco_label, read_split_file, split_name
+from converters.mow.hand import MowHand, is_rotation, mow_hand
+from converters.mow.image import mow_intrinsics, read_image
+from converters.mow.object_mesh import (WATERTIGHT_DIR, center_vertices, make_watertight,
+                                        normalise_like_neural_renderer, object_rest_mesh, read_obj_like_neural_renderer)
+from converters.mow.poses import (MAX_ABS_VALUE, MAX_ROTVEC_RAD, POSES_FILE, SCALE_RANGE, _ID_RE, MowEntry,
+                                  parse_entry, place, read_poses)
 from hope_data.errors import HopeError
 from hope_data.store import Track
+
+# the reading, object, hand and image steps live beside this file; their names stay importable from here
+__all__ = ["MOWConverter", "command", "DEFAULT_THRESHOLD", "DEFAULT_CLAMP", "DISTANCE_UNIT", "CONTACT_LABEL_MODES",
+           "POSES_FILE", "WATERTIGHT_DIR", "MAX_ABS_VALUE", "MAX_ROTVEC_RAD", "SCALE_RANGE", "MowEntry", "parse_entry",
+           "read_poses", "place", "read_haco_label", "read_split_file", "split_name", "haco_label_dirs",
+           "read_obj_like_neural_renderer", "normalise_like_neural_renderer", "center_vertices", "make_watertight",
+           "object_rest_mesh", "read_image", "mow_intrinsics", "MowHand", "is_rotation", "mow_hand"]
 
 DEFAULT_THRESHOLD = 0.035  # HACO cfg.MODEL.c_thres_in_the_wild, MOW units
 DEFAULT_CLAMP = 0.05  # stored distances are clamped here (MOW units)
 DISTANCE_UNIT = "mow_units"
-POSES_FILE = "poses.json"
-WATERTIGHT_DIR = "watertight_models"  # HACO's download ships these beside images/ and models/
-_ID_RE = re.compile(r"^[A-Za-z0-9_.-]+$")  # track ids allow [A-Za-z0-9_.:/-]
-_VECTOR_FIELDS = {"hand_pose": 48, "trans": 3, "hand_R": 9, "hand_t": 3, "R": 9, "t": 3}
-_SCALE_FIELDS = ("hand_s", "s")
-_ROTATION_TOL = 1e-4
-
-
-@dataclass
-class MowEntry:
-    """One validated poses.json entry (numbers as float64). Its structure is checked (fields, lengths,
-    types); a hand or object pose with NaN or implausible values is kept, its problems listed, so
-    that the image stays a sample (HACO's evaluation scores every listed image)."""
-
-    index: int
-    image_id: str
-    obj_instance: str
-    obj_name: str
-    hand_pose: np.ndarray  # (48,)
-    trans: np.ndarray  # (3,)
-    hand_R: np.ndarray  # (3, 3), applied as v @ hand_R
-    hand_t: np.ndarray  # (3,)
-    hand_s: float
-    R: np.ndarray  # (3, 3), applied as v @ R
-    t: np.ndarray  # (3,)
-    s: float
-    hand_problems: list[str] = field(default_factory=list)  # the hand cannot be placed
-    object_problems: list[str] = field(default_factory=list)  # the object cannot be placed
-
-
-# Beyond these a value is not a pose (MOW units are O(1..100)): it is garbage, not inaccuracy.
-MAX_ABS_VALUE = 1.0e4
-MAX_ROTVEC_RAD = 4 * np.pi
-SCALE_RANGE = (1.0e-6, 1.0e6)
-_HAND_FIELDS = ("hand_pose", "trans", "hand_R", "hand_t", "hand_s")
-
-
-# ------------------------------------------------------------------------------------------------
-# poses.json
-
-
-@functools.lru_cache(maxsize=4)
-def _read_json(path: str, mtime_ns: int) -> list:
-    try:
-        with open(path, encoding="utf-8") as f:
-            data = json.load(f)
-    except json.JSONDecodeError as e:
-        raise HopeError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(data, list):
-        raise HopeError(f"{path}: expected a JSON list of entries, got {type(data).__name__}")
-    return data
-
-
-def read_poses(path: Path) -> list:
-    """The raw entries of poses.json (cached per process and file version)."""
-    if not path.is_file():
-        raise HopeError(f"{path}: poses.json is missing (expected beside images/ and models/)")
-    return _read_json(str(path), path.stat().st_mtime_ns)
-
-
-def _numbers(value, count: int, where: str, name: str) -> np.ndarray:
-    """A list of `count` numbers (JSON NaN/Infinity included: those are value problems, not structure)."""
-    if not isinstance(value, list):
-        raise HopeError(f"{where}: field '{name}' is {type(value).__name__}, expected a list of {count} numbers")
-    if len(value) != count:
-        shape = " (a row-major 3x3 rotation)" if count == 9 else ""
-        raise HopeError(f"{where}: field '{name}' has {len(value)} values, expected {count}{shape}")
-    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
-        raise HopeError(f"{where}: field '{name}' holds a value that is not a number")
-    return np.asarray(value, dtype=np.float64)
-
-
-def value_problem(name: str, value) -> str | None:
-    """Why a field's value cannot be a MOW pose, or None (NaN/inf, beyond MAX_ABS_VALUE, a rotation
-    vector over MAX_ROTVEC_RAD, a scale outside SCALE_RANGE)."""
-    v = np.asarray(value, dtype=np.float64)
-    if not np.all(np.isfinite(v)):
-        return f"field '{name}' holds NaN or infinite values"
-    if name in _SCALE_FIELDS:
-        if not SCALE_RANGE[0] <= float(v) <= SCALE_RANGE[1]:
-            return f"field '{name}' is {float(v)!r}, expected a scale in [{SCALE_RANGE[0]:g}, {SCALE_RANGE[1]:g}]"
-        return None
-    if np.abs(v).max() > MAX_ABS_VALUE:
-        return f"field '{name}' holds {np.abs(v).max():.4g}, beyond {MAX_ABS_VALUE:.0e}"
-    if name == "hand_pose" and np.linalg.norm(v.reshape(16, 3), axis=1).max() > MAX_ROTVEC_RAD:
-        return f"field 'hand_pose' holds a rotation of {np.linalg.norm(v.reshape(16, 3), axis=1).max():.4g} rad"
-    return None
-
-
-def parse_entry(raw, index: int, where: str) -> MowEntry:
-    """Check one entry's structure (HopeError naming the file, the entry and the field) and list the
-    value problems of its hand and its object."""
-    if not isinstance(raw, dict):
-        raise HopeError(f"{where}: entry is {type(raw).__name__}, expected an object")
-    image_id = raw.get("image_id")
-    if not isinstance(image_id, str) or not _ID_RE.match(image_id):
-        raise HopeError(f"{where}: field 'image_id' is {image_id!r}, expected a name of [A-Za-z0-9_.-]")
-    where = f"{where} ({image_id})"
-    for name in (*_VECTOR_FIELDS, *_SCALE_FIELDS):
-        if name not in raw:
-            raise HopeError(f"{where}: field '{name}' is missing")
-    vec = {name: _numbers(raw[name], n, where, name) for name, n in _VECTOR_FIELDS.items()}
-    scales = {}
-    for name in _SCALE_FIELDS:  # JSON ints occur (21 hand_s values in the release)
-        v = raw[name]
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise HopeError(f"{where}: field '{name}' is {v!r}, expected a positive number")
-        scales[name] = float(v)
-    url = raw.get("obj_url")
-    if url is None:
-        instance = image_id
-    elif isinstance(url, str) and url.rstrip("/"):
-        instance = url.rstrip("/").split("/")[-1]
-        instance = instance[:-4] if instance.lower().endswith(".obj") else instance
-    else:
-        raise HopeError(f"{where}: field 'obj_url' is {url!r}, expected a URL ending in the model's file name")
-    if not _ID_RE.match(instance):
-        raise HopeError(f"{where}: field 'obj_url' names model {instance!r}, expected a name of [A-Za-z0-9_.-]")
-    name = raw.get("obj_name", "")
-    problems = {key: value_problem(key, value) for key, value in (*vec.items(), *scales.items())}
-    return MowEntry(index=index, image_id=image_id, obj_instance=instance, obj_name=name if isinstance(name, str) else "",
-                    hand_pose=vec["hand_pose"], trans=vec["trans"], hand_R=vec["hand_R"].reshape(3, 3),
-                    hand_t=vec["hand_t"], hand_s=scales["hand_s"], R=vec["R"].reshape(3, 3), t=vec["t"], s=scales["s"],
-                    hand_problems=[p for k, p in problems.items() if p and k in _HAND_FIELDS],
-                    object_problems=[p for k, p in problems.items() if p and k not in _HAND_FIELDS])
-
-
-def read_haco_label(path: Path) -> np.ndarray:
-    """One of HACO's released per-image labels (preprocessed_data/<split>/contact_data/<image_id>.npy):
-    778 values of 0 or 1 (np.save of float32 contact_h), read without pickle -> bool (778,)."""
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except ValueError as e:
-        why = "a pickled object array" if "allow_pickle" in str(e) else f"not a readable .npy file ({e})"
-        raise HopeError(f"{path}: HACO contact label is {why}") from None
-    except (OSError, EOFError) as e:
-        raise HopeError(f"{path}: HACO contact label is not a readable .npy file ({e})") from None
-    if arr.shape != (778,) or not np.issubdtype(arr.dtype, np.number):
-        raise HopeError(f"{path}: HACO contact label has dtype {arr.dtype} shape {arr.shape}, expected 778 numbers")
-    values = arr.astype(np.float64)
-    if not np.all((values == 0) | (values == 1)):
-        raise HopeError(f"{path}: HACO contact label holds values other than 0 and 1 (e.g. {values[(values != 0) & (values != 1)][0]!r})")
-    return values == 1
-
-
-def read_split_file(path: Path) -> list[str]:
-    """A mow_{train,test}.npy list of image ids. HACO reads it with np.load's default
-    allow_pickle=False, so the real file is a plain string array; an object array is refused."""
-    if not Path(path).is_file():
-        raise HopeError(f"{path}: split file not found")
-    try:
-        ids = np.load(path, allow_pickle=False)
-    except ValueError as e:
-        if "allow_pickle" in str(e):
-            raise HopeError(f"{path}: split file is a pickled object array; re-save it as a string array "
-                            "(np.save(path, np.array(ids, dtype=str)))") from None
-        raise HopeError(f"{path}: not a readable .npy file ({e})") from None
-    except (OSError, EOFError) as e:
-        raise HopeError(f"{path}: not a readable .npy file ({e})") from None
-    if ids.dtype.kind == "S":
-        ids = np.char.decode(ids, "utf-8")
-    if ids.dtype.kind != "U" or ids.ndim != 1:
-        raise HopeError(f"{path}: split file holds dtype {ids.dtype} shape {ids.shape}, expected a 1-D list of image ids")
-    return [str(x) for x in ids]
-
-
-def split_name(split_file: Path | None) -> str:
-    """mow_test.npy -> 'test', mow_train.npy -> 'train'; without a split file every image is 'all'."""
-    if split_file is None:
-        return "all"
-    stem = Path(split_file).stem.lower()
-    for name in ("test", "train", "val"):
-        if name in stem.split("_") or stem.endswith(name):
-            return name
-    return re.sub(r"[^a-z0-9_]", "_", stem)
-
-
-# ------------------------------------------------------------------------------------------------
-# object model
-
-
-def read_obj_like_neural_renderer(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Every 'v' line (x y z) and every 'f' line fan-triangulated (v0, vi, vi+1), as neural_renderer's
-    load_obj reads them. Hand-written: the normalisation below needs the raw vertex list, which mesh
-    loaders reorder or duplicate (texture seams, merging)."""
-    verts, faces = [], []
-    try:
-        text = path.read_text(encoding="utf-8", errors="replace")
-    except OSError as e:
-        raise HopeError(f"{path}: object model unreadable ({e})") from None
-    for n, line in enumerate(text.splitlines(), 1):
-        tok = line.split()
-        if not tok:
-            continue
-        if tok[0] == "v":
-            try:
-                verts.append([float(x) for x in tok[1:4]])
-            except ValueError:
-                raise HopeError(f"{path}: line {n}: vertex is not three numbers") from None
-            if len(verts[-1]) != 3:
-                raise HopeError(f"{path}: line {n}: vertex is not three numbers")
-        elif tok[0] == "f":
-            try:
-                given = [int(x.split("/")[0]) for x in tok[1:]]
-            except ValueError:
-                raise HopeError(f"{path}: line {n}: face index is not an integer") from None
-            # OBJ's relative (negative) indices count back from the last vertex read so far
-            idx = [i - 1 if i > 0 else len(verts) + i for i in given]
-            if len(idx) < 3 or 0 in given or min(idx) < 0:
-                raise HopeError(f"{path}: line {n}: face needs three or more valid vertex indices")
-            faces += [(idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1)]
-    if not verts or not faces:
-        raise HopeError(f"{path}: object model has {len(verts)} vertices and {len(faces)} faces, expected both")
-    v, f = np.asarray(verts, np.float64), np.asarray(faces, np.int64)
-    if f.max() >= len(v):
-        raise HopeError(f"{path}: a face refers to vertex {f.max() + 1}, the model has {len(v)}")
-    if not np.all(np.isfinite(v)):
-        raise HopeError(f"{path}: object model has NaN or infinite vertices")
-    return v, f
-
-
-def normalise_like_neural_renderer(v: np.ndarray, where: str) -> np.ndarray:
-    """neural_renderer load_obj(normalization=True): longest bounding-box side to [-1, 1], box-centred."""
-    v = v - v.min(axis=0)
-    extent = float(np.abs(v).max())
-    if not extent > 0:
-        raise HopeError(f"{where}: object model is a single point (zero extent)")
-    v = 2.0 * v / extent
-    return v - v.max(axis=0) / 2.0
-
-
-def center_vertices(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """MOW's center_vertices: subtract the vertex mean, negate y, reverse the face winding."""
-    v = v - v.mean(axis=0)
-    v[:, 1] *= -1.0
-    return v, f[:, ::-1].copy()
-
-
-def make_watertight(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
-    """trimesh stand-in for HACO's point_cloud_utils.make_mesh_watertight: merge seams, fill small
-    holes; if still open, fall back to the convex hull. Returns the method used."""
-    import trimesh
-
-    mesh = trimesh.Trimesh(v, f, process=False)
-    if mesh.is_watertight:
-        return v, f, "already_watertight"
-    mesh = trimesh.Trimesh(v, f, process=True)  # merge duplicate vertices so seams close
-    trimesh.repair.fill_holes(mesh)
-    if mesh.is_watertight:
-        return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64), "trimesh_fill_holes"
-    hull = mesh.convex_hull
-    return np.asarray(hull.vertices, np.float64), np.asarray(hull.faces, np.int64), "trimesh_convex_hull"
-
-
-def load_haco_watertight(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """HACO's shipped watertight model (already normalised), re-loaded and repaired as HACO does."""
-    import trimesh
-
-    try:
-        mesh = trimesh.load(path, force="mesh")
-    except Exception as e:  # trimesh raises many types for a broken file
-        raise HopeError(f"{path}: watertight model unreadable ({type(e).__name__}: {e})") from None
-    trimesh.repair.fix_normals(mesh)
-    trimesh.repair.fix_inversion(mesh)
-    trimesh.repair.fill_holes(mesh)
-    if len(mesh.faces) == 0:
-        raise HopeError(f"{path}: watertight model has no faces")
-    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
-
-
-def object_rest_mesh(raw: Path, instance: str, watertight: bool) -> tuple[np.ndarray, np.ndarray, str]:
-    """The object in MOW's rest frame (normalised, optionally watertight, centred, y negated)."""
-    path = raw / "models" / f"{instance}.obj"
-    if not path.is_file():
-        raise HopeError(f"{path}: object model is missing (poses.json field 'obj_url')")
-    v, f = read_obj_like_neural_renderer(path)
-    v = normalise_like_neural_renderer(v, str(path))
-    method = "as_released"
-    if watertight:
-        shipped = raw / WATERTIGHT_DIR / f"{instance}.obj"
-        if shipped.is_file():
-            (v, f), method = load_haco_watertight(shipped), "haco_watertight_models"
-        else:
-            v, f, method = make_watertight(v, f)
-    # HACO centres the watertight mesh on its own vertex mean (it calls center_vertices after repair)
-    v, f = center_vertices(v, f)
-    return v, f, method
-
-
-def place(v: np.ndarray, R: np.ndarray, t: np.ndarray, s: float) -> np.ndarray:
-    """MOW placement with row vectors, scale after translation: s * (v @ R + t)."""
-    return s * (v @ R + t)
-
-
-# ------------------------------------------------------------------------------------------------
-# image and hand
-
-
-def read_image(raw: Path, image_id: str) -> tuple[bytes, int, int, bool]:
-    """(JPEG bytes, height, width, re-encoded?) of images/<image_id>.jpg; HopeError if it does not decode."""
-    import cv2
-
-    path = raw / "images" / f"{image_id}.jpg"
-    if not path.is_file():
-        raise HopeError(f"{path}: image is missing (poses.json field 'image_id')")
-    data = path.read_bytes()
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
-    if img is None:
-        raise HopeError(f"{path}: image does not decode (poses.json field 'image_id' {image_id!r})")
-    if data[:3] != b"\xff\xd8\xff":  # the store holds JPEG: a PNG saved as .jpg is re-encoded
-        return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes(), img.shape[0], img.shape[1], True
-    return data, img.shape[0], img.shape[1], False
-
-
-def mow_intrinsics(height: int, width: int) -> np.ndarray:
-    """MOW's renderer: K = [[1,0,.5],[0,1,.5]] on the image zero-padded (bottom/right) to a square of
-    side L = max(H, W), i.e. f = L px and principal point (L/2, L/2) in the stored image (inferred)."""
-    side = float(max(height, width))
-    return np.array([[side, 0, side / 2], [0, side, side / 2], [0, 0, 1]], np.float32)
-
-
-@functools.lru_cache(maxsize=2)
-def _right_layer64(mano_dir: str):
-    from hope_data.mano import ManoLayer, load_mano_arrays
-
-    import torch
-
-    arrays = load_mano_arrays(mano_dir, "right")
-    return ManoLayer(arrays, dtype=torch.float64).eval(), arrays.hands_mean.copy()
-
-
-def is_rotation(m: np.ndarray, tol: float = _ROTATION_TOL) -> bool:
-    return bool(np.abs(m.T @ m - np.eye(3)).max() < tol and np.linalg.det(m) > 0)
-
-
-@dataclass
-class MowHand:
-    vertices: np.ndarray  # (778, 3) MOW units, placed
-    global_orient: np.ndarray  # (3,) folded (camera frame, the hand divided by hand_s)
-    hand_pose: np.ndarray  # (45,) absolute, flat-hand-mean convention
-    transl: np.ndarray  # (3,) folded, MANO metres
-    foldable: bool  # hand_R is a proper rotation, so the folded MANO reproduces the hand
-
-
-def mow_hand(entry: MowEntry, mano_dir: str) -> MowHand:
-    import torch
-    from scipy.spatial.transform import Rotation
-
-    layer, hands_mean = _right_layer64(mano_dir)
-    go = entry.hand_pose[:3]
-    pose_abs = entry.hand_pose[3:] + hands_mean  # MOW's flat_hand_mean=False layer adds the mean
-    as_t = lambda a: torch.as_tensor(np.asarray(a, np.float64)[None])  # noqa: E731
-    with torch.no_grad():
-        out = layer(as_t(go), as_t(pose_abs), as_t(np.zeros(10)), as_t(entry.trans))
-    v = out.vertices[0].numpy()
-    j0 = out.joints[0, 0].numpy() - entry.trans  # rest wrist joint: MANO rotates about it
-    H = entry.hand_R
-    foldable = is_rotation(H)
-    if foldable:  # v @ H + hand_t == MANO(H^T R_go, pose, (j0 + trans) @ H + hand_t - j0)
-        go_f = Rotation.from_matrix(H.T @ Rotation.from_rotvec(go).as_matrix()).as_rotvec()
-        transl_f = (j0 + entry.trans) @ H + entry.hand_t - j0
-    else:
-        go_f, transl_f = np.zeros(3), np.zeros(3)
-    return MowHand(place(v, H, entry.hand_t, entry.hand_s), go_f, pose_abs, transl_f, foldable)
 
 
 def _milli(x: float) -> float:
@@ -425,19 +71,6 @@ def _milli(x: float) -> float:
 
 
 CONTACT_LABEL_MODES = ("auto", "haco", "computed")
-
-
-def haco_label_dirs(raw: Path, split: str, explicit: Path | str | None = None) -> list[Path]:
-    """Folders of HACO's released labels: `explicit`, else HACO's layout found beside or inside RAW
-    (data/MOW/preprocessed_data/<split>/contact_data next to data/MOW/data = RAW)."""
-    if explicit is not None:
-        path = Path(explicit)
-        if not path.is_dir():
-            raise HopeError(f"{path}: --haco-labels folder not found")
-        return [path]
-    splits = [split] if split in ("test", "train") else ["test", "train"]
-    found = [base / "preprocessed_data" / s / "contact_data" for base in (Path(raw), Path(raw).parent) for s in splits]
-    return [d for d in found if d.is_dir()]
 
 
 class MOWConverter(Converter):
@@ -616,10 +249,10 @@ class MOWConverter(Converter):
                     sequence=entry.image_id, frames=fr, images=[jpeg], meta=meta)
 
 
+@source_command
 def command(
     raw: Annotated[Path, typer.Argument(help="MOW folder holding images/, models/ and poses.json "
                                         "(optionally HACO's watertight_models/).")],
-    out: Annotated[Path, typer.Argument(help="Output HOPE store folder.")],
     mano_dir: ManoDir = None,
     split_file: Annotated[Optional[Path], typer.Option("--split-file", help="A mow_test.npy-style list of image ids "
                           "to convert (HACO's evaluation subset); tracks get its split name (test/train).")] = None,
@@ -635,16 +268,7 @@ def command(
                               "them; computed: always the contact rule. Recorded per track.")] = "auto",
     haco_labels: Annotated[Optional[Path], typer.Option("--haco-labels", help="Folder of HACO's <image_id>.npy "
                            "labels (default: HACO's layout beside or inside RAW).")] = None,
-    workers: Workers = 1,
-    limit: Limit = None,
-    resume: Resume = False,
-    overwrite: Overwrite = False,
-    part: Part = None,
-    strict: Strict = False,
-    fmt: Format = "zarr",
-) -> None:
+) -> MOWConverter:
     """Convert MOW (in-the-wild images) to a contact-only HOPE store (HACO protocol)."""
-    converter = MOWConverter(raw, mano_dir, split_file=split_file, threshold=threshold, clamp=clamp,
-                             watertight=watertight, contact_labels=contact_labels, haco_labels=haco_labels)
-    exit_with(run_cli(converter, out, workers=workers, limit=limit, resume=resume, overwrite=overwrite,
-                      part=part, strict=strict, fmt=fmt))
+    return MOWConverter(raw, mano_dir, split_file=split_file, threshold=threshold, clamp=clamp,
+                        watertight=watertight, contact_labels=contact_labels, haco_labels=haco_labels)

@@ -35,7 +35,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from converters.mow.convert import mow_intrinsics
+from converters.mow.image import mow_intrinsics
 from hope_data.synth.dataset import SynthDataset, Video, camera_hand
 from hope_data.synth.estimates_writer import hand_in_camera
 from hope_data.synth.sequence import SynthSequence
@@ -86,7 +86,7 @@ def _zero_shape_hand(seq: SynthSequence, mano_dir, world_to_cam: np.ndarray):
 
 def entry_for(seq: SynthSequence, image_id: str, scale, mano_dir, *, rotated_hand: bool, rng) -> tuple[dict, dict]:
     """(poses.json entry, expected geometry in MOW units) for the first frame of ``seq``."""
-    from converters.mow.convert import mow_intrinsics
+    from converters.mow.image import mow_intrinsics
     from hope_data.mano import load_mano_arrays
 
     if seq.hand.side != "right":
@@ -209,7 +209,7 @@ def release_constraints(index: int, width: int = 640, height: int = 480) -> dict
 def write_dataset(raw, seqs, splits, mano_dir, flags):
     """Write ``seqs`` as a dataset with the given splits, stated as the release states them; returns the
     dataset's description and the videos that get estimates."""
-    from converters.mow.convert import mow_intrinsics
+    from converters.mow.image import mow_intrinsics
 
     records = write(raw, seqs, mano_dir=mano_dir, **flags)
     args = ["mow", raw, "STORE", "--mano-dir", mano_dir]

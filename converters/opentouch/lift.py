@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
+from converters.opentouch.release import DEFAULT_LEFT_GRID, GRID, LEFT_GRIDS
 from hope_data.errors import HopeError
 
-GRID = 16
 NUM_TAXELS = GRID * GRID
 NUM_VERTICES = 778
 # A subdivided vertex must lie this close to the template surface; the real pair is at 8.7e-9 m,
@@ -236,20 +236,6 @@ class LiftingOperator:
 
     def __getstate__(self):  # the cache is rebuilt in each worker
         return {**self.__dict__, "_cache": {}}
-
-
-# How a left-glove grid cell [r, c] finds its key in the (right-hand) layout. The official code
-# disagrees with itself: `export_tactile_mano` (preprocess/load_data.py), the one renderer that puts
-# the release's grids on the MANO mesh, reads `left_pressure` through the right layout as it is;
-# `export_tactile_voronoi`, the collection preview, indexes the left glove natively and the right one
-# through (y, x) -> (15 - x, 15 - y), so the right layout reads a left grid anti-transposed. The
-# release has no left-glove data to settle it (shared/formats/opentouch.md section 5).
-LEFT_GRIDS = {
-    "identity": "left cell [r, c] reads the right layout's key r-c, as the official export_tactile_mano does",
-    "anti-transpose": "left cell [r, c] reads the right layout's key (15-c)-(15-r), the mirror that the official "
-                      "export_tactile_voronoi (the collection preview) applies between the gloves",
-}
-DEFAULT_LEFT_GRID = "identity"
 
 
 def left_grid_as_right(grid: np.ndarray, convention: str = DEFAULT_LEFT_GRID) -> np.ndarray:

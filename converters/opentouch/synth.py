@@ -32,10 +32,15 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from converters.opentouch.release import GRID, LEFT_GRIDS, RAW_MAX
+from converters.opentouch.synth_glove import (ERASED, ERASED_WITH_DUPLICATES, SUBDIV_MAX_EDGE,  # noqa: F401
+                                              TAXEL_LIST_SIZES, exclusive_vertices, make_layout, raw_readings,
+                                              subdivide_template, taxel_operator, valid_cells, write_obj)
 from hope_data.errors import HopeError
 from hope_data.synth.dataset import SPLITS, SynthDataset, Video, camera_hand
 from hope_data.synth.sequence import SynthCamera, SynthHand, SynthSequence
@@ -50,17 +55,12 @@ CLEAN_FLAGS = dict(nan_landmark_frames=False, stale_landmark_frames=False, misma
                    low_rest_taxel=False, unlabelled_clip=False, timestamp_join_row=False)
 FULL_SCALE_KPA = 30.0  # the synthetic glove's p_max_kpa: --kpa-scale 30 turns its relative pressure into kPa
 
-GRID = 16
-RAW_MAX = 3072.0
 STEP_NS = 33_333_333
-ERASED = [f"{r}-{c}" for r in range(9) for c in (2, 5, 8, 11, 12, 13, 14, 15)] + \
-         [f"{r}-{c}" for r in (9, 10, 11) for c in range(11, 16)]
-ERASED_WITH_DUPLICATES = ERASED + [f"9-{c}" for c in range(11, 16)]  # the real file lists these twice
 LOW_REST_TAXEL = "12-5"  # rests at 2900, to exercise the baseline
 LOW_REST = 2900.0
 GRASP_ACTION = {"fingertip_press": ("pressing", "Tip Pinch"), "pinch": ("pinching", "Prismatic 2 Finger"),
                 "wrap": ("grasping", "Medium Wrap"), "palm_press": ("pressing", "Palmar")}
-LEFT_WIRINGS = ("identity", "anti-transpose")
+LEFT_WIRINGS = tuple(LEFT_GRIDS)  # "identity", "anti-transpose": the converter's --left-grid conventions
 TSV_SUBFOLDER = "tsv"
 TSV_KEY = "scene_clip"  # a key column other than clip_id, holding "<scene>_<clip>" keys
 CSV_COLUMNS = ["clip_id", "action", "grip_type", "object_name", "object_category", "environment", "description",
@@ -70,23 +70,8 @@ CSV_COLUMNS = ["clip_id", "action", "grip_type", "object_name", "object_category
 # i % len(SCENES), the writer's round-robin.
 SCENES = ("fablab_ml_p1", "office_ml_p1")
 SCENE_FOVS_DEG = (70.0, 66.0)
-# The real layout's density (handLayoutNewest_meshid.json with mano_right_neutral_subdiv.obj): 13,614
-# subdivided vertices; a live taxel lists 22.7 of them on average on the finger rows (<= 8) and 49.5
-# on the palm rows (>= 9), 38.1 over the 169 (the paper's "38 vertices per taxel"); 73.7 % of the
-# listed ids are listed by two or more taxels. The stand-in is subdivided to the same vertex count.
-SUBDIV_MAX_EDGE = 0.0028
-TAXEL_LIST_SIZES = (23, 50)  # ids a taxel lists: finger rows, palm rows
 LAYOUT_NAME = "handLayoutNewest_meshid.json"
 SUBDIV_NAME = "mano_right_neutral_subdiv.obj"
-
-
-def valid_cells() -> np.ndarray:
-    """(256,) bool, row-major: the real 169-taxel footprint."""
-    mask = np.ones(GRID * GRID, bool)
-    for key in ERASED:
-        r, c = map(int, key.split("-"))
-        mask[r * GRID + c] = False
-    return mask
 
 
 def press_sequence(mano_dir, frames: int = 12, seed: int = 0, seq_id: str = "toy", width: int = 160,
@@ -121,109 +106,6 @@ def press_sequence(mano_dir, frames: int = 12, seed: int = 0, seq_id: str = "toy
                      np.ones(frames, bool))
     return SynthSequence(seq_id, "pad", "palm_press", 30.0, hand, [], [SynthCamera("cam0", K, np.eye(4), width, height)],
                          contact=pressure > 0, pressure_kpa=pressure, distance_m=np.zeros_like(pressure))
-
-
-# ---------------------------------------------------------------------------------------------- mesh assets
-
-def subdivide_template(v_template: np.ndarray, faces: np.ndarray, *, max_edge: float = SUBDIV_MAX_EDGE,
-                       seed: int = 0, duplicates: int = 40):
-    """Subdivided template with shuffled vertex order and a few coincident duplicate vertices.
-
-    Returns (vertices (S,3), faces (Fs,3), bary (S,3) weights on MANO vertex ids src (S,3)).
-    """
-    import trimesh
-
-    verts, sub_faces, index = trimesh.remesh.subdivide_to_size(v_template, faces, max_edge=max_edge, return_index=True)
-    # Every subdivided vertex lies on its parent face: barycentric weights on the parent's corners.
-    src = np.zeros((len(verts), 3), np.int64)
-    src[sub_faces.reshape(-1)] = np.repeat(faces[index], 3, axis=0)
-    tri = v_template[src]
-    bary = trimesh.triangles.points_to_barycentric(tri, verts)
-    bary = np.clip(bary, 0, 1)
-    bary /= bary.sum(1, keepdims=True)
-    rng = np.random.default_rng(seed)
-    # Coincident duplicates, as in the real triangle-soup file: re-point one corner of some faces.
-    dup_faces = rng.choice(len(sub_faces), size=min(duplicates, len(sub_faces)), replace=False)
-    extra = sub_faces[dup_faces, 0]
-    sub_faces = sub_faces.copy()
-    sub_faces[dup_faces, 0] = len(verts) + np.arange(len(extra))
-    verts = np.concatenate([verts, verts[extra]])
-    src, bary = np.concatenate([src, src[extra]]), np.concatenate([bary, bary[extra]])
-    perm = rng.permutation(len(verts))  # new vertex i is old vertex perm[i]
-    inv = np.empty_like(perm)
-    inv[perm] = np.arange(len(perm))
-    return verts[perm], inv[sub_faces], bary[perm], src[perm]
-
-
-def write_obj(path: Path, verts: np.ndarray, faces: np.ndarray) -> None:
-    lines = [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in verts] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
-    Path(path).write_text("\n".join(lines) + "\n")
-
-
-def make_layout(sub_verts: np.ndarray, sub_palmar: np.ndarray, *, seed: int = 0) -> tuple[dict, list[np.ndarray]]:
-    """Layout JSON (real schema) with 169 live taxels on palmar subdivided vertices.
-
-    Taxel centres: farthest-point samples of the palmar vertices, ordered along the hand's long
-    axis so rows advance along it; each taxel lists its TAXEL_LIST_SIZES nearest palmar subdivided
-    vertices (finger rows <= 8, palm rows >= 9), the real file's mean list sizes per row group.
-    """
-    from scipy.spatial import cKDTree
-
-    cells = np.flatnonzero(valid_cells())
-    pal = np.flatnonzero(sub_palmar)
-    pts = sub_verts[pal]
-    rng = np.random.default_rng(seed)
-    chosen = [int(rng.integers(len(pts)))]
-    d = np.linalg.norm(pts - pts[chosen[0]], axis=1)
-    for _ in range(len(cells) - 1):
-        chosen.append(int(np.argmax(d)))
-        d = np.minimum(d, np.linalg.norm(pts - pts[chosen[-1]], axis=1))
-    centres = pts[chosen]
-    axis = np.linalg.svd(pts - pts.mean(0), full_matrices=False)[2][0]
-    centres = centres[np.argsort(centres @ axis)]
-    tree = cKDTree(pts)
-    positions = {}
-    ids_per_cell = [np.zeros(0, np.int64)] * (GRID * GRID)
-    for cell, centre in zip(cells, centres):
-        k = min(TAXEL_LIST_SIZES[0] if cell // GRID <= 8 else TAXEL_LIST_SIZES[1], len(pal))
-        ids_per_cell[cell] = np.sort(pal[np.atleast_1d(tree.query(centre, k)[1])])
-    for i in range(GRID * GRID):
-        r, c = divmod(i, GRID)
-        positions[f"{r}-{c}"] = {"x": 229.0 + c * (517 - 229) / 15, "y": 74.0 + r * (429 - 74) / 15,
-                                 "mano_vid": [int(v) for v in ids_per_cell[i]]}
-    return {"positions": positions, "erasedNodes": list(ERASED_WITH_DUPLICATES)}, ids_per_cell
-
-
-def exclusive_vertices(ids_per_cell: list[np.ndarray], sub_bary: np.ndarray, sub_src: np.ndarray,
-                       eps: float = 1e-6) -> list[np.ndarray]:
-    """Per taxel, the MANO vertex ids it reaches (a corner with barycentric weight > eps of one of its
-    subdivided vertices) and no other taxel reaches."""
-    reached = [np.unique(sub_src[ids][sub_bary[ids] > eps]) if len(ids) else np.zeros(0, np.int64)
-               for ids in ids_per_cell]
-    count = np.bincount(np.concatenate(reached), minlength=int(sub_src.max()) + 1)
-    return [r[count[r] == 1] for r in reached]
-
-
-def taxel_operator(ids_per_cell: list[np.ndarray], num_sub: int):
-    """(256, S) sparse: row t averages taxel t's listed subdivided vertices."""
-    import scipy.sparse as sp
-
-    rows = np.concatenate([np.full(len(ids), t) for t, ids in enumerate(ids_per_cell)])
-    cols = np.concatenate(ids_per_cell)
-    vals = np.concatenate([np.full(len(ids), 1.0 / len(ids)) for ids in ids_per_cell if len(ids)])
-    return sp.csr_matrix((vals, (rows, cols)), shape=(GRID * GRID, num_sub))
-
-
-def raw_readings(pressure_kpa: np.ndarray, taxel_avg, sub_bary: np.ndarray, sub_src: np.ndarray, *,
-                 p_max_kpa: float, rest: np.ndarray, dead: np.ndarray) -> np.ndarray:
-    """(F, 778) kPa -> (F, 16, 16) float32 integer-valued raw readings (3072 = unloaded); rest (256,)
-    or (F, 256)."""
-    sub = (pressure_kpa[:, sub_src] * sub_bary[None]).sum(-1)  # (F, S)
-    taxel = np.asarray(taxel_avg @ sub.T).T  # (F, 256)
-    raw = np.round(np.broadcast_to(rest, taxel.shape) * (1 - np.clip(taxel / p_max_kpa, 0, 1)))
-    live = valid_cells() & np.asarray(taxel_avg.sum(1)).ravel().astype(bool)
-    raw[:, ~live | dead] = 0.0
-    return raw.reshape(-1, GRID, GRID).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------------- images
@@ -283,31 +165,39 @@ def _axis_rotation(axis: int, angle: float) -> np.ndarray:
     return Rotation.from_rotvec(vec).as_matrix()
 
 
-def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None,
-          scenes: tuple[str, ...] = SCENES, jpeg_storage: str = "vlen_uint8",
-          p_max_kpa: float = 30.0, image_size: tuple[int, int] | None = None, nan_landmark_frames: bool = True,
-          stale_landmark_frames: bool = True, mismatched_lengths: bool = True, dead_taxels: int = 2,
-          low_rest_taxel: bool = True, unlabelled_clip: bool = True, timestamp_join_row: bool = True,
-          left_hand: bool = False, left_wiring: str = "identity", truncated_jpeg: bool = False,
-          empty_clip: bool = False,
-          write_labels_record: bool = True, full_press_taxel: bool = False, seed: int = 0) -> dict:
-    """Write the sequences as OpenTouch raw files under out_dir; returns what was written (paths,
-    per-clip awkward cases, and the taxel readings) so tests can check the converter against it."""
-    import h5py
+@dataclass
+class _Glove:
+    """What every clip of one write reads through: the taxel averaging, each taxel's rest and quirks, the full
+    scale, and the head camera's mount on the device."""
 
-    from hope_data.mano import load_mano_arrays, palm_side, resolve_mano_dir
+    taxel_avg: object  # (256, S) sparse: taxel_operator
+    sub_bary: np.ndarray
+    sub_src: np.ndarray
+    rest: np.ndarray  # (256,) raw value at rest
+    low: list[int]  # the low-rest taxel's cell (jitters per frame), if any
+    dead: np.ndarray  # (256,) bool
+    pressed: int  # full_press_taxel's cell, -1 without
+    p_max_kpa: float
+    t_device_camera: np.ndarray  # (4, 4)
 
-    if left_wiring not in LEFT_WIRINGS:
-        raise ValueError(f"left_wiring {left_wiring!r}: expected one of {', '.join(LEFT_WIRINGS)}")
-    out = Path(out_dir)
-    (out / "data" / "final_annotations").mkdir(parents=True, exist_ok=True)
-    (out / "assets").mkdir(parents=True, exist_ok=True)
-    if mano_dir is None:
-        mano_dir = next((s.extra.get("mano_dir") for s in sequences if s.extra.get("mano_dir")), None)
-    arrays = load_mano_arrays(resolve_mano_dir(mano_dir), "right")
+
+@dataclass(frozen=True)
+class _Quirks:
+    """The awkward cases of one write, and the clips that carry them: (scene, index) in writing order."""
+
+    flags: dict  # write's keyword flags (nan_landmark_frames, ..., jpeg_storage)
+    first: tuple | None  # one image too many (mismatched_lengths), the full-press taxel
+    second: tuple | None  # its row keyed to a merged scene, joined by timestamps (timestamp_join_row)
+    third: tuple | None  # one landmark frame too few (mismatched_lengths)
+    last: tuple | None  # the truncated JPEG, the clip without a row (unlabelled_clip)
+
+
+def _write_assets(out: Path, arrays, seed: int):
+    """The layout JSON and the meshes under OUT/assets: (layout path, subdivided mesh path, sub_bary, sub_src,
+    ids per taxel cell, the taxel averaging operator)."""
+    from hope_data.mano import palm_side
+
     v_t, faces = arrays.v_template, np.asarray(arrays.faces, np.int64)
-    rng = np.random.default_rng(seed)
-
     sub_v, sub_f, sub_bary, sub_src = subdivide_template(v_t, faces, seed=seed)
     palmar = palm_side(arrays).palmar
     sub_palmar = (palmar[sub_src] * sub_bary).sum(1) > 0.99  # all weight on palmar corners
@@ -316,9 +206,12 @@ def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None,
     layout_path.write_text(json.dumps(layout))
     write_obj(subdiv_path, sub_v, sub_f)
     write_obj(out / "assets" / "mano_right_neutral.obj", v_t, faces)
-    taxel_avg = taxel_operator(ids_per_cell, len(sub_v))
-    live_cells = np.flatnonzero(valid_cells() & np.array([len(i) > 0 for i in ids_per_cell]))
+    return layout_path, subdiv_path, sub_bary, sub_src, ids_per_cell, taxel_operator(ids_per_cell, len(sub_v))
 
+
+def _make_glove(ids_per_cell, sub_bary, sub_src, taxel_avg, rng, *, low_rest_taxel: bool, dead_taxels: int,
+                full_press_taxel: bool, p_max_kpa: float) -> _Glove:
+    live_cells = np.flatnonzero(valid_cells() & np.array([len(i) > 0 for i in ids_per_cell]))
     rest = np.full(GRID * GRID, RAW_MAX)
     low = []
     if low_rest_taxel:
@@ -337,9 +230,36 @@ def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None,
     t_device_camera = np.eye(4)
     t_device_camera[:3, :3] = _axis_rotation(2, np.pi / 2)  # Aria's RGB sensor is mounted rotated
     t_device_camera[:3, 3] = [0.01, -0.005, 0.002]
+    return _Glove(taxel_avg, sub_bary, sub_src, rest, low, dead, pressed, p_max_kpa, t_device_camera)
+
+
+def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None,
+          scenes: tuple[str, ...] = SCENES, jpeg_storage: str = "vlen_uint8",
+          p_max_kpa: float = 30.0, image_size: tuple[int, int] | None = None, nan_landmark_frames: bool = True,
+          stale_landmark_frames: bool = True, mismatched_lengths: bool = True, dead_taxels: int = 2,
+          low_rest_taxel: bool = True, unlabelled_clip: bool = True, timestamp_join_row: bool = True,
+          left_hand: bool = False, left_wiring: str = "identity", truncated_jpeg: bool = False,
+          empty_clip: bool = False,
+          write_labels_record: bool = True, full_press_taxel: bool = False, seed: int = 0) -> dict:
+    """Write the sequences as OpenTouch raw files under out_dir; returns what was written (paths,
+    per-clip awkward cases, and the taxel readings) so tests can check the converter against it."""
+    from hope_data.mano import load_mano_arrays, resolve_mano_dir
+
+    if left_wiring not in LEFT_WIRINGS:
+        raise ValueError(f"left_wiring {left_wiring!r}: expected one of {', '.join(LEFT_WIRINGS)}")
+    out = Path(out_dir)
+    (out / "data" / "final_annotations").mkdir(parents=True, exist_ok=True)
+    (out / "assets").mkdir(parents=True, exist_ok=True)
+    if mano_dir is None:
+        mano_dir = next((s.extra.get("mano_dir") for s in sequences if s.extra.get("mano_dir")), None)
+    arrays = load_mano_arrays(resolve_mano_dir(mano_dir), "right")
+    rng = np.random.default_rng(seed)
+    layout_path, subdiv_path, sub_bary, sub_src, ids_per_cell, taxel_avg = _write_assets(out, arrays, seed)
+    glove = _make_glove(ids_per_cell, sub_bary, sub_src, taxel_avg, rng, low_rest_taxel=low_rest_taxel,
+                        dead_taxels=dead_taxels, full_press_taxel=full_press_taxel, p_max_kpa=p_max_kpa)
 
     info = {"raw": out, "layout": layout_path, "subdiv_mesh": subdiv_path, "scenes": {}, "clips": {},
-            "dead_taxels": [f"{i // GRID}-{i % GRID}" for i in np.flatnonzero(dead)],
+            "dead_taxels": [f"{i // GRID}-{i % GRID}" for i in np.flatnonzero(glove.dead)],
             "full_press": None,
             "low_rest_taxel": LOW_REST_TAXEL if low_rest_taxel else None, "p_max_kpa": p_max_kpa,
             "sub_bary": sub_bary, "sub_src": sub_src, "ids_per_cell": ids_per_cell, "annotations": {},
@@ -348,130 +268,178 @@ def write(out_dir, sequences: list[SynthSequence], *, mano_dir=None,
     for i, seq in enumerate(sequences):
         by_scene[scenes[i % len(scenes)]].append(seq)
     order = [(s, j) for s in scenes for j in range(len(by_scene[s]))]
-    first = order[0] if order else None
-    last = order[-1] if order else None
-    ts_joined = order[1] if len(order) > 1 else None
-    truncated_at = order[-1] if order else None
-
+    quirks = _Quirks(dict(nan_landmark_frames=nan_landmark_frames, stale_landmark_frames=stale_landmark_frames,
+                          mismatched_lengths=mismatched_lengths, truncated_jpeg=truncated_jpeg,
+                          unlabelled_clip=unlabelled_clip, timestamp_join_row=timestamp_join_row,
+                          left_hand=left_hand, left_wiring=left_wiring, write_labels_record=write_labels_record,
+                          jpeg_storage=jpeg_storage),
+                     first=order[0] if order else None, second=order[1] if len(order) > 1 else None,
+                     third=order[2] if len(order) > 2 else None, last=order[-1] if order else None)
     for si, scene in enumerate(scenes):
-        seqs = by_scene[scene]
-        info["scenes"][scene] = []
-        rows = []
-        cam0 = seqs[0].cameras[0] if seqs else None
-        width, height = image_size or ((cam0.width, cam0.height) if cam0 else (64, 48))
-        with h5py.File(out / "data" / f"{scene}.hdf5", "w") as f:
-            rgb = f.create_group("calibration/rgb")
-            k0 = cam0.K * [[width / cam0.width], [height / cam0.height], [1]] if cam0 else np.diag([60.0, 60, 1])
-            focal = float(k0[0, 0])
-            rgb.create_dataset("focal_length", data=np.float64(focal))
-            rgb.create_dataset("principal_point", data=np.round(k0[:2, 2]).astype(np.int64))
-            rgb.create_dataset("image_size", data=np.array([width, height], np.int64))
-            rgb.create_dataset("T_device_camera", data=t_device_camera)
-            f.create_dataset("transform_slam_to_rgb", data=np.linalg.inv(t_device_camera))
-            data = f.create_group("data")
-            for j, seq in enumerate(seqs):
-                clip = f"demo_{j:02d}" if si == 0 else f"demo_{j:03d}"
-                key = f"{scene}::{clip}"
-                info["scenes"][scene].append(clip)
-                g = data.create_group(clip)
-                n = seq.num_frames
-                cam = seq.cameras[0]
-                world_to_cam = cam.world_to_cam
-                # p_cam = T_dc . inv(P) . p_world must equal world_to_cam . p_world
-                pose = np.linalg.inv(world_to_cam) @ t_device_camera
-                rest_t = np.repeat(rest[None], n, 0)
-                for cell in low:
-                    rest_t[:, cell] += rng.integers(-1, 2, n)
-                raw = raw_readings(seq.pressure_kpa.astype(np.float64), taxel_avg, sub_bary, sub_src,
-                                   p_max_kpa=p_max_kpa, rest=rest_t, dead=dead)
-                if full_press_taxel and (scene, j) == first:
-                    raw.reshape(n, -1)[:, pressed] = 0.0  # full scale through the whole clip
-                    info["full_press"] = {"clip": key, "taxel": f"{pressed // GRID}-{pressed % GRID}"}
-                lm = seq.hand.joints.astype(np.float64).copy()
-                lm[~seq.hand.present] = np.nan
-                clip_info = {"sequence_id": seq.sequence_id, "frames": n, "raw": raw, "rest": rest_t, "nan_frames": [],
-                             "stale_frames": [], "lengths": {}, "truncated_frame": None, "label": "scene::clip"}
-                if nan_landmark_frames and n >= 4:
-                    lm[n // 2] = np.nan
-                if stale_landmark_frames and n >= 4:
-                    lm[n // 3 + 1] = lm[n // 3]
-                clip_info["nan_frames"] = np.flatnonzero(~np.isfinite(lm).all(axis=(1, 2))).tolist()
-                fin = np.isfinite(lm).all(axis=(1, 2))
-                clip_info["stale_frames"] = [t for t in range(1, n) if fin[t] and np.array_equal(lm[t], lm[t - 1])]
-                k_int = np.array([[focal, 0, round(k0[0, 2])], [0, focal, round(k0[1, 2])], [0, 0, 1]], float)
-                jpegs = _frame_jpegs(seq, cam, k_int, width, height)
-                lengths = {k: n for k in ("timestamps", "rgb_images_jpeg", "right_pressure", "right_hand_landmarks",
-                                          "right_wrist_pos", "right_palm_pos", "camera_poses")}
-                if mismatched_lengths and (scene, j) == first:
-                    lengths["rgb_images_jpeg"] = n + 1
-                    jpegs = jpegs + [jpegs[-1]]
-                if mismatched_lengths and len(order) > 2 and (scene, j) == order[2]:
-                    lengths["right_hand_landmarks"] = n - 1
-                if truncated_jpeg and (scene, j) == truncated_at:
-                    clip_info["truncated_frame"] = n // 2
-                    jpegs[n // 2] = jpegs[n // 2][: len(jpegs[n // 2]) // 2]
-                clip_info["lengths"] = lengths
-                t0 = int(1.2e12) + si * 10**12 + j * 20 * 10**9
-                ts = t0 + np.arange(lengths["timestamps"], dtype=np.int64) * STEP_NS
-                g.create_dataset("timestamps", data=ts)
-                _store_jpegs(g, "rgb_images_jpeg", jpegs[: lengths["rgb_images_jpeg"]], jpeg_storage)
-                g.create_dataset("right_pressure", data=raw[: lengths["right_pressure"]])
-                g.create_dataset("right_hand_landmarks", data=lm[: lengths["right_hand_landmarks"]])
-                g.create_dataset("right_wrist_pos", data=lm[: lengths["right_wrist_pos"], 0])
-                g.create_dataset("right_palm_pos", data=0.5 * (lm[: lengths["right_palm_pos"], 0]
-                                                               + lm[: lengths["right_palm_pos"], 9]))
-                g.create_dataset("camera_poses", data=np.repeat(pose[None], lengths["camera_poses"], 0))
-                if write_labels_record:
-                    rec = np.zeros(1, dtype=[("low_light", "u1"), ("hand_out_of_frame", "u1")])
-                    g.create_dataset("labels", data=rec)
-                if left_hand:
-                    m = min(lengths["right_pressure"], lengths["right_hand_landmarks"])
-                    left = left_glove_grid(raw[:m], left_wiring)
-                    mirror = lm[:m] * [-1, 1, 1]
-                    g.create_dataset("left_pressure", data=np.ascontiguousarray(left))
-                    g.create_dataset("left_hand_landmarks", data=mirror)
-                    g.create_dataset("left_wrist_pos", data=mirror[:, 0])
-                    g.create_dataset("left_palm_pos", data=0.5 * (mirror[:, 0] + mirror[:, 9]))
-                clip_info["world_to_cam"] = world_to_cam
-                clip_info["K"] = k_int
-                total = seq.pressure_kpa.sum(1)
-                peak = int(np.argmax(total)) if n else 0
-                action, grip = GRASP_ACTION.get(seq.grasp, ("touching", "Unknown"))
-                row = {"clip_id": key, "action": action, "grip_type": grip, "object_name": seq.kind,
-                       "object_category": "synthetic", "environment": scene.split("_")[0],
-                       "description": f"synthetic {seq.grasp}, on a {seq.kind}", "peak_idx": peak,
-                       "onset_idx": max(peak - 5, 0), "post_idx": min(peak + 5, max(n - 1, 0)),
-                       "ts_start": int(ts[0]) if ts.size else t0, "ts_end": int(ts[-1]) if ts.size else t0}
-                if unlabelled_clip and (scene, j) == last:
-                    clip_info["label"] = None
-                elif timestamp_join_row and (scene, j) == ts_joined:
-                    row["clip_id"] = f"{scene}_p3_p4_merged_by_ts::demo_{j + 7:02d}"
-                    row["ts_start"], row["ts_end"] = int(ts[1]), int(ts[-2])
-                    clip_info["label"] = "timestamp"
-                    rows.append(row)
-                else:
-                    rows.append(row)
-                info["clips"][key] = clip_info
-            if empty_clip and si == 0:
-                _write_empty_clip(data.create_group(f"demo_{len(seqs):02d}"))
-                info["empty_clip"] = f"{scene}::demo_{len(seqs):02d}"
-        own = [r for r in rows if r["clip_id"].startswith(scene + "::")]
-        ann = out / "data" / "final_annotations"
-        if si == 1:  # a tab-separated table in a subfolder, keyed by scene_clip ("<scene>_<clip>")
-            path = ann / TSV_SUBFOLDER / f"{scene}_merged.tsv"
-            path.parent.mkdir(exist_ok=True)
-            keyed = [{TSV_KEY: r["clip_id"].replace("::", "_"), **{k: v for k, v in r.items() if k != "clip_id"}}
-                     for r in own]
-            _write_csv(path, keyed, columns=[TSV_KEY, *CSV_COLUMNS[1:]], delimiter="\t")
-            info["annotations"][scene] = {"path": path, "key_column": TSV_KEY}
-        else:
-            path = ann / f"{scene}_merged.csv"
-            _write_csv(path, own)
-            info["annotations"][scene] = {"path": path, "key_column": "clip_id"}
-        merged = [r for r in rows if not r["clip_id"].startswith(scene + "::")]
-        if merged:
-            _write_csv(out / "data" / "final_annotations" / f"{scene}_p3_p4_merged_by_ts_merged.csv", merged)
+        rows = _write_scene(out, si, scene, by_scene[scene], glove, quirks, rng, image_size, empty_clip, info)
+        _write_tables(out, si, scene, rows, info)
     return info
+
+
+def _write_scene(out: Path, si: int, scene: str, seqs: list[SynthSequence], glove: _Glove, quirks: _Quirks, rng,
+                 image_size, empty_clip: bool, info: dict) -> list[dict]:
+    """One scene's HDF5 file (its head camera's calibration, one clip per sequence); returns its annotation rows."""
+    import h5py
+
+    info["scenes"][scene] = []
+    rows = []
+    cam0 = seqs[0].cameras[0] if seqs else None
+    width, height = image_size or ((cam0.width, cam0.height) if cam0 else (64, 48))
+    with h5py.File(out / "data" / f"{scene}.hdf5", "w") as f:
+        rgb = f.create_group("calibration/rgb")
+        k0 = cam0.K * [[width / cam0.width], [height / cam0.height], [1]] if cam0 else np.diag([60.0, 60, 1])
+        focal = float(k0[0, 0])
+        rgb.create_dataset("focal_length", data=np.float64(focal))
+        rgb.create_dataset("principal_point", data=np.round(k0[:2, 2]).astype(np.int64))
+        rgb.create_dataset("image_size", data=np.array([width, height], np.int64))
+        rgb.create_dataset("T_device_camera", data=glove.t_device_camera)
+        f.create_dataset("transform_slam_to_rgb", data=np.linalg.inv(glove.t_device_camera))
+        data = f.create_group("data")
+        k_int = np.array([[focal, 0, round(k0[0, 2])], [0, focal, round(k0[1, 2])], [0, 0, 1]], float)
+        for j, seq in enumerate(seqs):
+            clip = f"demo_{j:02d}" if si == 0 else f"demo_{j:03d}"
+            info["scenes"][scene].append(clip)
+            _write_clip(data.create_group(clip), si, f"{scene}::{clip}", j, seq, glove, quirks, rng, k_int,
+                        (width, height), info, rows)
+        if empty_clip and si == 0:
+            _write_empty_clip(data.create_group(f"demo_{len(seqs):02d}"))
+            info["empty_clip"] = f"{scene}::demo_{len(seqs):02d}"
+    return rows
+
+
+def _clip_readings(seq: SynthSequence, glove: _Glove, rng, first: bool, key: str, info: dict):
+    """(raw (n, 16, 16), rest (n, 256)) of one clip; the full-press taxel reads 0 through the first clip."""
+    n = seq.num_frames
+    rest_t = np.repeat(glove.rest[None], n, 0)
+    for cell in glove.low:
+        rest_t[:, cell] += rng.integers(-1, 2, n)
+    raw = raw_readings(seq.pressure_kpa.astype(np.float64), glove.taxel_avg, glove.sub_bary, glove.sub_src,
+                       p_max_kpa=glove.p_max_kpa, rest=rest_t, dead=glove.dead)
+    if glove.pressed >= 0 and first:
+        raw.reshape(n, -1)[:, glove.pressed] = 0.0  # full scale through the whole clip
+        info["full_press"] = {"clip": key, "taxel": f"{glove.pressed // GRID}-{glove.pressed % GRID}"}
+    return raw, rest_t
+
+
+def _clip_landmarks(seq: SynthSequence, flags: dict, clip_info: dict) -> np.ndarray:
+    """The hand's 21 joints as landmarks: NaN where the hand is absent, and the NaN / stale frames of the flags."""
+    n = seq.num_frames
+    lm = seq.hand.joints.astype(np.float64).copy()
+    lm[~seq.hand.present] = np.nan
+    if flags["nan_landmark_frames"] and n >= 4:
+        lm[n // 2] = np.nan
+    if flags["stale_landmark_frames"] and n >= 4:
+        lm[n // 3 + 1] = lm[n // 3]
+    clip_info["nan_frames"] = np.flatnonzero(~np.isfinite(lm).all(axis=(1, 2))).tolist()
+    fin = np.isfinite(lm).all(axis=(1, 2))
+    clip_info["stale_frames"] = [t for t in range(1, n) if fin[t] and np.array_equal(lm[t], lm[t - 1])]
+    return lm
+
+
+def _write_clip(g, si: int, key: str, j: int, seq: SynthSequence, glove: _Glove, quirks: _Quirks, rng, k_int,
+                size: tuple[int, int], info: dict, rows: list[dict]) -> None:
+    """Clip j (`key`: "scene::clip") of scene si: its datasets under `g`, what it holds in info["clips"], its
+    annotation row in `rows`."""
+    scene = key.partition("::")[0]
+    flags, here = quirks.flags, (scene, j)
+    n = seq.num_frames
+    cam = seq.cameras[0]
+    world_to_cam = cam.world_to_cam
+    # p_cam = T_dc . inv(P) . p_world must equal world_to_cam . p_world
+    pose = np.linalg.inv(world_to_cam) @ glove.t_device_camera
+    raw, rest_t = _clip_readings(seq, glove, rng, here == quirks.first, key, info)
+    clip_info = {"sequence_id": seq.sequence_id, "frames": n, "raw": raw, "rest": rest_t, "nan_frames": [],
+                 "stale_frames": [], "lengths": {}, "truncated_frame": None, "label": "scene::clip"}
+    lm = _clip_landmarks(seq, flags, clip_info)
+    jpegs = _frame_jpegs(seq, cam, k_int, *size)
+    lengths = {k: n for k in ("timestamps", "rgb_images_jpeg", "right_pressure", "right_hand_landmarks",
+                              "right_wrist_pos", "right_palm_pos", "camera_poses")}
+    if flags["mismatched_lengths"] and here == quirks.first:
+        lengths["rgb_images_jpeg"] = n + 1
+        jpegs = jpegs + [jpegs[-1]]
+    if flags["mismatched_lengths"] and here == quirks.third:
+        lengths["right_hand_landmarks"] = n - 1
+    if flags["truncated_jpeg"] and here == quirks.last:
+        clip_info["truncated_frame"] = n // 2
+        jpegs[n // 2] = jpegs[n // 2][: len(jpegs[n // 2]) // 2]
+    clip_info["lengths"] = lengths
+    t0 = int(1.2e12) + si * 10**12 + j * 20 * 10**9
+    ts = t0 + np.arange(lengths["timestamps"], dtype=np.int64) * STEP_NS
+    _write_clip_datasets(g, flags, ts, jpegs, raw, lm, pose, lengths)
+    clip_info["world_to_cam"] = world_to_cam
+    clip_info["K"] = k_int
+    row = _annotation_row(seq, key, scene, ts, t0)
+    if flags["unlabelled_clip"] and here == quirks.last:
+        clip_info["label"] = None
+    elif flags["timestamp_join_row"] and here == quirks.second:
+        row["clip_id"] = f"{scene}_p3_p4_merged_by_ts::demo_{j + 7:02d}"
+        row["ts_start"], row["ts_end"] = int(ts[1]), int(ts[-2])
+        clip_info["label"] = "timestamp"
+        rows.append(row)
+    else:
+        rows.append(row)
+    info["clips"][key] = clip_info
+
+
+def _write_clip_datasets(g, flags: dict, ts, jpegs, raw, lm, pose, lengths: dict) -> None:
+    """A clip's datasets, each cut to its length in `lengths` (and the left glove's, with left_hand)."""
+    g.create_dataset("timestamps", data=ts)
+    _store_jpegs(g, "rgb_images_jpeg", jpegs[: lengths["rgb_images_jpeg"]], flags["jpeg_storage"])
+    g.create_dataset("right_pressure", data=raw[: lengths["right_pressure"]])
+    g.create_dataset("right_hand_landmarks", data=lm[: lengths["right_hand_landmarks"]])
+    g.create_dataset("right_wrist_pos", data=lm[: lengths["right_wrist_pos"], 0])
+    g.create_dataset("right_palm_pos", data=0.5 * (lm[: lengths["right_palm_pos"], 0]
+                                                   + lm[: lengths["right_palm_pos"], 9]))
+    g.create_dataset("camera_poses", data=np.repeat(pose[None], lengths["camera_poses"], 0))
+    if flags["write_labels_record"]:
+        rec = np.zeros(1, dtype=[("low_light", "u1"), ("hand_out_of_frame", "u1")])
+        g.create_dataset("labels", data=rec)
+    if flags["left_hand"]:
+        m = min(lengths["right_pressure"], lengths["right_hand_landmarks"])
+        left = left_glove_grid(raw[:m], flags["left_wiring"])
+        mirror = lm[:m] * [-1, 1, 1]
+        g.create_dataset("left_pressure", data=np.ascontiguousarray(left))
+        g.create_dataset("left_hand_landmarks", data=mirror)
+        g.create_dataset("left_wrist_pos", data=mirror[:, 0])
+        g.create_dataset("left_palm_pos", data=0.5 * (mirror[:, 0] + mirror[:, 9]))
+
+
+def _annotation_row(seq: SynthSequence, key: str, scene: str, ts: np.ndarray, t0: int) -> dict:
+    n = seq.num_frames
+    total = seq.pressure_kpa.sum(1)
+    peak = int(np.argmax(total)) if n else 0
+    action, grip = GRASP_ACTION.get(seq.grasp, ("touching", "Unknown"))
+    return {"clip_id": key, "action": action, "grip_type": grip, "object_name": seq.kind,
+            "object_category": "synthetic", "environment": scene.split("_")[0],
+            "description": f"synthetic {seq.grasp}, on a {seq.kind}", "peak_idx": peak,
+            "onset_idx": max(peak - 5, 0), "post_idx": min(peak + 5, max(n - 1, 0)),
+            "ts_start": int(ts[0]) if ts.size else t0, "ts_end": int(ts[-1]) if ts.size else t0}
+
+
+def _write_tables(out: Path, si: int, scene: str, rows: list[dict], info: dict) -> None:
+    """The scene's annotation table (the second scene's as TSV in a subfolder, keyed by scene_clip) and the rows
+    keyed to a merged scene in a table of their own."""
+    own = [r for r in rows if r["clip_id"].startswith(scene + "::")]
+    ann = out / "data" / "final_annotations"
+    if si == 1:  # a tab-separated table in a subfolder, keyed by scene_clip ("<scene>_<clip>")
+        path = ann / TSV_SUBFOLDER / f"{scene}_merged.tsv"
+        path.parent.mkdir(exist_ok=True)
+        keyed = [{TSV_KEY: r["clip_id"].replace("::", "_"), **{k: v for k, v in r.items() if k != "clip_id"}}
+                 for r in own]
+        _write_csv(path, keyed, columns=[TSV_KEY, *CSV_COLUMNS[1:]], delimiter="\t")
+        info["annotations"][scene] = {"path": path, "key_column": TSV_KEY}
+    else:
+        path = ann / f"{scene}_merged.csv"
+        _write_csv(path, own)
+        info["annotations"][scene] = {"path": path, "key_column": "clip_id"}
+    merged = [r for r in rows if not r["clip_id"].startswith(scene + "::")]
+    if merged:
+        _write_csv(out / "data" / "final_annotations" / f"{scene}_p3_p4_merged_by_ts_merged.csv", merged)
 
 
 def _write_empty_clip(g) -> None:

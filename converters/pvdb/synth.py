@@ -21,7 +21,9 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from converters.pvdb.release import FOLD_PARTICIPANTS, IMAGE_SIZE, KPA_PER_COUNT, SPLIT_OF_FOLDER
 from hope_data.errors import HopeError
+from hope_data.pad import PAD_COLS, PAD_EXTENT_X, PAD_EXTENT_Z, PAD_ROWS
 from hope_data.synth import estimates_writer as est
 from hope_data.synth.dataset import SPLITS, SynthDataset, Video, camera_hand
 from hope_data.synth.sequence import SynthSequence
@@ -32,11 +34,8 @@ from hope_data.synth.world import PRESS_GRASPS
 PLAN = {"name": "pvdb", "kinds": ("pad",), "grasps": PRESS_GRASPS, "cameras": 4, "style": "orbit", "left": 0.3}
 FOLDS = {"train": "train_fold_1", "val": "val_fold_5", "test": "test"}  # the fold folder each split is written to
 
-PAD_ROWS, PAD_COLS = 105, 185
-SYNTH_PITCH_M = 0.00125
-PV_COL_M, PV_ROW_M = 0.235 / 185, 0.135 / 105
-KPA_PER_COUNT = 1.0 / 1736.0 / 0.00125 ** 2 / 1000.0
-IMAGE_SIZE = (1920, 1080)
+SYNTH_PITCH_M = 0.00125  # the synthetic world's sensel pitch
+PV_COL_M, PV_ROW_M = PAD_EXTENT_Z / PAD_COLS, PAD_EXTENT_X / PAD_ROWS  # PV's sensel spacing on its pad rectangle
 # Pad frame -> PV world: X = 0.149 - y, Y = -0.001 - z, Z = 0.016 + x (a proper rotation; "up" is -Y).
 PAD_TO_PV_WORLD = np.array([[0.0, -1.0, 0.0, 0.149], [0.0, 0.0, -1.0, -0.001], [1.0, 0.0, 0.0, 0.016],
                             [0.0, 0.0, 0.0, 1.0]])
@@ -236,8 +235,6 @@ def release_constraints(index: int, width: int = 640, height: int = 480) -> dict
 def write_dataset(raw, seqs, splits, mano_dir, flags):
     """Write ``seqs`` as a dataset with the given splits, stated as the release states them; returns the
     dataset's description and the videos that get estimates."""
-    from converters.pvdb.convert import FOLD_PARTICIPANTS, SPLIT_OF_FOLDER
-
     if "split" in flags or "participant" in flags:  # one fold folder of the user's choosing
         groups = [(flags.get("split", "test"), flags.get("participant", "9099_test_person"), list(range(len(seqs))))]
         flags = {k: v for k, v in flags.items() if k not in ("split", "participant")}

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from hope_data.hand_estimates import Estimates, flip_to_left, require_numeric
+from hope_data.hand_estimates.estimates import Estimates, flip_to_left, require_numeric
 from hope_data.errors import HopeError
 from hope_data.safe_pickle import load_plain_npz
 
@@ -62,6 +62,44 @@ def rotmats_to_axis_angle(mats: np.ndarray, path: Path, field: str) -> np.ndarra
 
 
 def load_hamer(path: Path, *, fmt: str, side: str | None, num_frames: int | None) -> Estimates:
+    d, is_right, frames = _read_detections(path, fmt)
+    m = d["frame"].shape[0]
+    if side is None:
+        sides = set(np.where(is_right == 1, "right", "left"))
+        if len(sides) != 1:
+            raise HopeError(f"{path}: holds {'both hands' if sides else 'no hand'}; say which side to read")
+        side = sides.pop()
+    n = num_frames if num_frames is not None else (int(frames.max()) + 1 if m else 0)
+    if m and frames.max() >= n:
+        raise HopeError(f"{path}: field 'frame' reaches frame {int(frames.max())}, the video has {n} frames: "
+                        "an estimates file for another video?")
+    notes = []
+    cam_t, focal, img_size = _full_image_translation(path, d, is_right, notes)
+    keep = _one_detection_per_frame(path, d, is_right, frames, side, notes)
+    go = rotmats_to_axis_angle(d["global_orient"][keep], path, "global_orient").reshape(-1, 3)
+    hp = rotmats_to_axis_angle(d["hand_pose"][keep], path, "hand_pose").reshape(-1, 45)
+    if side == "left":
+        go, hp = flip_to_left(go), flip_to_left(hp)
+    out = {k: np.zeros((n, w)) for k, w in (("global_orient", 3), ("hand_pose", 45), ("betas", 10), ("transl", 3))}
+    valid = np.zeros(n, bool)
+    f = frames[keep]
+    out["global_orient"][f], out["hand_pose"][f] = go, hp
+    out["betas"][f], out["transl"][f] = d["betas"][keep], cam_t[keep]
+    valid[f] = True
+    Ks = np.zeros((keep.size, 3, 3))
+    if keep.size:
+        Ks[:, 0, 0] = Ks[:, 1, 1] = focal[keep]
+        Ks[:, 0, 2], Ks[:, 1, 2] = img_size[keep, 0] / 2, img_size[keep, 1] / 2
+        Ks[:, 2, 2] = 1
+        if np.abs(Ks - Ks[0]).max() > 1e-6:
+            raise HopeError(f"{path}: field 'img_size'/'focal_length' changes within one video")
+    return Estimates(valid=valid, side=side, frame_ids=np.arange(n, dtype=np.int64), source=fmt, path=str(path),
+                     camera_K=Ks[0] if keep.size else None, notes=notes, **out)
+
+
+def _read_detections(path: Path, fmt: str) -> tuple[dict, np.ndarray, np.ndarray]:
+    """(the npz's fields, is_right (M,) as 0/1 floats, frame (M,) int64), every field's presence, type and shape
+    checked."""
     d = load_plain_npz(path, label=str(path))
     required = ("frame", "is_right", "global_orient", "hand_pose", "betas", "pred_cam", "box_center", "box_size",
                 "img_size")
@@ -84,15 +122,14 @@ def load_hamer(path: Path, *, fmt: str, side: str | None, num_frames: int | None
     frames = d["frame"].astype(np.int64)
     if frames.size and frames.min() < 0:
         raise HopeError(f"{path}: field 'frame' has negative frame numbers")
-    if side is None:
-        sides = set(np.where(is_right == 1, "right", "left"))
-        if len(sides) != 1:
-            raise HopeError(f"{path}: holds {'both hands' if sides else 'no hand'}; say which side to read")
-        side = sides.pop()
-    n = num_frames if num_frames is not None else (int(frames.max()) + 1 if m else 0)
-    if m and frames.max() >= n:
-        raise HopeError(f"{path}: field 'frame' reaches frame {int(frames.max())}, the video has {n} frames: "
-                        "an estimates file for another video?")
+    return d, is_right, frames
+
+
+def _full_image_translation(path: Path, d: dict, is_right: np.ndarray,
+                            notes: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cam_t (M, 3), focal (M,), img_size (M, 2)): each detection's translation in the full image, checked against
+    a saved cam_t where there is one."""
+    m = d["frame"].shape[0]
     img_size = d["img_size"].astype(np.float64)
     focal = d["focal_length"].astype(np.float64) if "focal_length" in d else full_image_focal(img_size)
     if focal.shape != (m,):
@@ -104,7 +141,6 @@ def load_hamer(path: Path, *, fmt: str, side: str | None, num_frames: int | None
     raw_cam = d["pred_cam"].astype(np.float64)
     cam_t = cam_crop_to_full(raw_cam * np.stack([np.ones(m), sign, np.ones(m)], 1), d["box_center"].astype(np.float64),
                              d["box_size"].astype(np.float64), img_size, focal)
-    notes = []
     if "cam_t" in d and m:
         given = d["cam_t"].astype(np.float64)
         tol = 1e-4 * np.maximum(1, np.abs(given))
@@ -119,30 +155,17 @@ def load_hamer(path: Path, *, fmt: str, side: str | None, num_frames: int | None
                 worst = int(np.argmax(np.abs(given - cam_t).max(axis=1)))
                 raise HopeError(f"{path}: field 'cam_t' row {worst} disagrees with pred_cam/box_center/box_size/"
                                 f"img_size under cam_crop_to_full (focal {focal[worst]:.1f})")
+    return cam_t, focal, img_size
+
+
+def _one_detection_per_frame(path: Path, d: dict, is_right: np.ndarray, frames: np.ndarray, side: str,
+                             notes: list[str]) -> np.ndarray:
+    """Rows of the side's detections, one per frame: the most confident (or the largest box), in frame order."""
     want = 1.0 if side == "right" else 0.0
     rows = np.flatnonzero(is_right == want)
     score = d["score"].astype(np.float64) if "score" in d else d["box_size"].astype(np.float64)
-    # One detection per frame: the most confident (or the largest box).
     order = rows[np.lexsort((-score[rows], frames[rows]))]
     keep = order[np.r_[True, np.diff(frames[order]) != 0]] if order.size else order
     if keep.size < rows.size:
         notes.append(f"{path}: {rows.size - keep.size} extra {side} detection(s) in shared frames dropped")
-    go = rotmats_to_axis_angle(d["global_orient"][keep], path, "global_orient").reshape(-1, 3)
-    hp = rotmats_to_axis_angle(d["hand_pose"][keep], path, "hand_pose").reshape(-1, 45)
-    if side == "left":
-        go, hp = flip_to_left(go), flip_to_left(hp)
-    out = {k: np.zeros((n, w)) for k, w in (("global_orient", 3), ("hand_pose", 45), ("betas", 10), ("transl", 3))}
-    valid = np.zeros(n, bool)
-    f = frames[keep]
-    out["global_orient"][f], out["hand_pose"][f] = go, hp
-    out["betas"][f], out["transl"][f] = d["betas"][keep], cam_t[keep]
-    valid[f] = True
-    Ks = np.zeros((keep.size, 3, 3))
-    if keep.size:
-        Ks[:, 0, 0] = Ks[:, 1, 1] = focal[keep]
-        Ks[:, 0, 2], Ks[:, 1, 2] = img_size[keep, 0] / 2, img_size[keep, 1] / 2
-        Ks[:, 2, 2] = 1
-        if np.abs(Ks - Ks[0]).max() > 1e-6:
-            raise HopeError(f"{path}: field 'img_size'/'focal_length' changes within one video")
-    return Estimates(valid=valid, side=side, frame_ids=np.arange(n, dtype=np.int64), source=fmt, path=str(path),
-                     camera_K=Ks[0] if keep.size else None, notes=notes, **out)
+    return keep

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from hope_data.hand_estimates import LEFT_MODEL, Estimates
+from hope_data.hand_estimates.estimates import LEFT_MODEL, Estimates
 from hope_data.hand_estimates.hamer import rotmats_to_axis_angle
 from hope_data.errors import HopeError
 from hope_data.safe_pickle import load_plain_npz, restricted_joblib_load

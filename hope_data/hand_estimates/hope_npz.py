@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hope_data.hand_estimates import Estimates, require_numeric
+from hope_data.hand_estimates.estimates import Estimates, require_numeric
 from hope_data.errors import HopeError
 from hope_data.safe_pickle import load_plain_npz
 

@@ -20,14 +20,16 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from hope_data import geometry, raster
+from hope_data import geometry
+from hope_data import mesh_rasterizer as raster
 from hope_data.errors import HopeError
+from hope_data.synth import appearance as rnd
 from hope_data.synth import objects as obj
-from hope_data.synth import render as rnd
 from hope_data.synth.grasps import (PRESS_DIRECTIONS, Grasp, NoGrasp, apply_tf, hold_vertices, inv_tf, pinch_grasp,
                                     press_grasp, tf, unit, wrap_grasp)
 from hope_data.synth.hand_rig import hand_rig, rigid_to_mano
-from hope_data.synth.sequence import SynthCamera, SynthHand, SynthPart, SynthSequence
+from hope_data.synth.scene_cameras import place_cameras, render_frames
+from hope_data.synth.sequence import SynthHand, SynthPart, SynthSequence
 
 KINDS = ("box", "sphere", "cylinder", "articulated_box", "pad")
 GRASPS = ("fingertip_press", "pinch", "wrap", "palm_press")
@@ -215,113 +217,6 @@ def pad_pressure_image(verts, faces, pressure_kpa, pad_to_world, blur_sigma_sens
 
 
 # ------------------------------------------------------------------------------------------------
-# cameras and rendering
-
-
-RIG_TARGET = np.array([0.0, 0.0, 0.04])  # a fixed rig looks at the table's centre, where objects rest
-
-
-def _cameras(rng, n, style, target, hand_dir, width, height, rig_rng=None, fovs=None, K=None) -> list[SynthCamera]:
-    """``rig_rng``: the orbit cameras are a fixed rig, drawn from it alone and aimed at RIG_TARGET.
-    ``fovs``: each camera's fixed horizontal field of view (degrees) instead of a drawn one.
-    ``K``: every camera's fixed intrinsics (3x3 pixels) instead of a centred one of that field of view."""
-    cams = []
-    orbit_rng = rng if rig_rng is None else rig_rng
-    az0 = orbit_rng.uniform(0, 2 * np.pi)
-    for c in range(n):
-        ego = style == "ego" or (style == "ego+orbit" and c == 0)
-        if ego:  # behind and above the hand, looking down at the work (a head-mounted view)
-            back = hand_dir.copy()
-            back[2] = 0.0
-            back = unit(back) if np.linalg.norm(back) > 1e-6 else np.array([1.0, 0, 0])
-            eye = target + back * rng.uniform(0.18, 0.3) + np.array([0, 0, rng.uniform(0.3, 0.42)])
-            fov = rng.uniform(62, 78)
-        else:
-            r, aim = orbit_rng, (target if rig_rng is None else RIG_TARGET)
-            az = az0 + 2 * np.pi * c / max(n, 1) + r.uniform(-0.3, 0.3)
-            el = r.uniform(np.radians(25), np.radians(65))
-            dist = r.uniform(0.32, 0.5)
-            eye = aim + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-            fov = r.uniform(45, 60)
-        r, aim = (rng, target) if ego or rig_rng is None else (rig_rng, RIG_TARGET)
-        w2c = raster.look_at(eye, aim + r.normal(0, 0.01, 3))
-        if fovs is not None:  # drawn all the same, so that the other draws do not move
-            fov = float(fovs[c])
-        intrinsics = raster.intrinsics(width, height, fov) if K is None else np.array(K, np.float64)
-        cams.append(SynthCamera(f"cam{c}", intrinsics, w2c, width, height))
-    return cams
-
-
-def _part_colors(prim: obj.Primitive, base: np.ndarray, rng) -> np.ndarray:
-    """Per-render-vertex colour: the base colour with a procedural band pattern in the part frame."""
-    v, _, _ = prim.render_mesh()
-    freq, phase = rng.uniform(20, 60), rng.uniform(0, 2 * np.pi)
-    axis = unit(rng.normal(size=3))
-    band = 0.85 + 0.15 * np.sign(np.sin(v @ axis * freq + phase))
-    if prim.kind == "pad":  # a dark sensor with a faint sensel grid
-        band = 0.9 + 0.1 * ((np.floor(v[:, 0] / 0.01) + np.floor(v[:, 1] / 0.01)) % 2)
-    return base[None] * band[:, None]
-
-
-def _render_frames(seq_rng, rig_by_hand, hands, part_list, part_poses, cameras, light, skins):
-    """JPEG bytes into every camera's ``images`` (one per frame). Parts that never move are drawn
-    once per camera and composited under the per-frame hand."""
-    meshes = []
-    for part in part_list:
-        v, f, n = part.prim.render_mesh()
-        meshes.append((v, f, n, _part_colors(part.prim, part.color, seq_rng)))
-    backgrounds = [rnd.procedural_background(int(seq_rng.integers(2**31)), c.width, c.height) for c in cameras]
-    n_frames = part_poses[0].shape[0]
-    static = [bool(np.allclose(pose, pose[:1])) for pose in part_poses]
-
-    def part_mesh(indices, t):
-        vs, fs, cs, off = [], [], [], 0
-        for i in indices:
-            v, f, n, c = meshes[i]
-            pose = part_poses[i][t]
-            vs.append(apply_tf(pose, v)), fs.append(f + off), cs.append(raster.shade(c, n @ pose[:3, :3].T, light))
-            off += len(v)
-        return np.concatenate(vs), np.concatenate(fs), np.concatenate(cs)
-
-    # Per camera, pre-drawn backgrounds: with the never-moving parts, and with every part at its
-    # first pose (used for the frames where nothing has moved yet or everything is back).
-    at_rest = np.stack([np.all(np.isclose(pose, pose[:1]), axis=(1, 2)) for pose in part_poses]).all(axis=0)
-    never_moving = [i for i, st in enumerate(static) if st]
-    moving = [i for i, st in enumerate(static) if not st]
-
-    def base(cam, bg, ids):
-        near = np.full(cam.width * cam.height, -np.inf, np.float32)
-        if ids:
-            sv, sf, sc = part_mesh(ids, 0)
-            layer = raster.rasterize_layer(sv, sf, sc, cam.K, cam.world_to_cam, cam.width, cam.height, True)
-            bg = raster.composite([layer], cam.width, cam.height, bg, near)
-        return bg, near
-
-    bases = [base(cam, bg, never_moving) for cam, bg in zip(cameras, backgrounds)]
-    rest_bases = [base(cam, bg, list(range(len(part_list)))) for cam, bg in zip(cameras, backgrounds)] \
-        if moving and at_rest.any() else bases
-    for t in range(n_frames):
-        verts, faces, colors, offset = [], [], [], 0
-        for (hand, pressure), rig, skin in zip(hands, rig_by_hand, skins):
-            hv = hand.vertices[t]
-            spread = pressure[t]
-            for _ in range(4):  # blanching reaches past the contact patch (pulp sides, nail bed)
-                spread = rig.smooth_op @ spread
-            load = pressure[t] + 3.0 * spread
-            verts.append(hv), faces.append(rig.outward_faces + offset)
-            colors.append(raster.shade(rnd.blanch(skin, load), rig.posed_normals(hv), light))
-            offset += len(hv)
-        if moving and not at_rest[t]:
-            mv, mf, mc = part_mesh(moving, t)
-            verts.append(mv), faces.append(mf + offset), colors.append(mc)
-        V, Fc, C = np.concatenate(verts), np.concatenate(faces), np.concatenate(colors)
-        for cam, (bg, near) in zip(cameras, rest_bases if at_rest[t] else bases):
-            layer = raster.rasterize_layer(V, Fc, C, cam.K, cam.world_to_cam, cam.width, cam.height, True)
-            img = raster.composite([layer], cam.width, cam.height, bg, near.copy())
-            cam.images.append(raster.encode_jpeg(img))
-
-
-# ------------------------------------------------------------------------------------------------
 # public API
 
 
@@ -443,9 +338,61 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
            contact_threshold_m, stiffness, render, two_hands, camera_style, sequence_id, fingers=None,
            depth_m=CONTACT_DEPTH_M, press_direction="drawn", rig_seed=None, camera_fovs=None,
            object_seed=None, camera_K=None, left_model="fixed") -> SynthSequence:
+    # every helper draws from rng in the order of the steps below: the sequence is fixed by the seed
     rig = hand_rig(mano_dir, side, left_model)
     betas = rng.normal(0.0, 0.5, 10)
     depth = rng.uniform(*depth_m)
+    parts, contact_face, grasp, body, angle0 = _solve_grasp(kind, grasp_name, rig, betas, depth, rng, object_seed,
+                                                            fingers, press_direction)
+    timing, tau, articulation, part_poses = _object_motion(kind, grasp_name, grasp, parts, angle0, frames, rng)
+    n_frames = frames
+
+    go, hand_pose, transl = _hand_trajectory(rig, betas, grasp, tau, timing, rng, part_poses[body])
+    verts, joints = rig.forward(go, hand_pose, np.broadcast_to(betas, (n_frames, 10)), transl)
+    parts_world = [(p.prim, pose) for p, pose in zip(parts, part_poses)]
+    dist, signed, contact, pressure = _label_checked(verts, parts_world, contact_threshold_m, stiffness)
+    hand = SynthHand(side, betas.astype(np.float64), go, hand_pose, transl, verts, joints, np.ones(n_frames, bool))
+    hand.contact, hand.pressure_kpa, hand.distance_m = contact, pressure, dist
+
+    other_hands = []
+    if two_hands and kind == "articulated_box":
+        other_hands.append(_second_hand(mano_dir, side, left_model, contact_face, parts, part_poses, parts_world, tau,
+                                        rng, contact_threshold_m, stiffness, press_direction))
+
+    pad_pressure = pad_to_world = None
+    if kind == "pad":
+        pad_to_world = part_poses[0][0]
+        pad_pressure = np.stack([pad_pressure_image(verts[t], rig.faces, pressure[t], pad_to_world)
+                                 for t in range(n_frames)])
+
+    cameras = _scene_cameras(rng, parts, part_poses, verts, tau, timing, num_cameras, camera_style, width, height,
+                             rig_seed, camera_fovs, camera_K)
+    if render:
+        _render_scene(rng, [(hand, rig)] + other_hands, parts, part_poses, cameras)
+
+    synth_parts = [SynthPart(p.name, p.prim.vertices, p.prim.faces, pose) for p, pose in zip(parts, part_poses)]
+    extra = {
+        "primitives": [{"name": p.name, "kind": p.prim.kind, **p.prim.params} for p in parts],
+        "mano_dir": mano_dir,
+        "contact_threshold_m": contact_threshold_m,
+        "stiffness_kpa_per_mm": stiffness,
+        "target_depth_m": grasp.depth,
+        "press_direction": press_direction,
+        "phases": {"touch": timing.touch, "hold": timing.hold, "release": timing.release, "leave": timing.leave},
+        "tau": tau,
+        "signed_distance_m": signed.astype(np.float32),
+    }
+    if kind == "articulated_box":
+        extra["articulation_axis"] = "angle * (0, 0, -1) about the canonical origin, applied to part 'top'"
+        extra["articulated_dims"] = contact_face["dims"]
+    return SynthSequence(sequence_id, kind, grasp_name, float(fps), hand, synth_parts, cameras,
+                         contact, pressure, dist, articulation=articulation, pad_pressure_kpa=pad_pressure,
+                         pad_to_world=pad_to_world, extra=extra, other_hands=[h for h, _ in other_hands])
+
+
+def _solve_grasp(kind, grasp_name, rig, betas, depth, rng, object_seed, fingers, press_direction):
+    """(parts, contact_face, grasp, index of the contacted part, hold-start articulation angle): the object and
+    the grasp solved in the hand's frame."""
     shape_rng = None if object_seed is None else np.random.default_rng([int(object_seed), 5151])
     parts, contact_face = _object_parts(kind, rng, grasp_name, shape_rng)
     if grasp_name in PRESS_GRASPS:
@@ -462,7 +409,12 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
         fn = pinch_grasp if grasp_name == "pinch" else wrap_grasp
         grasp, prim = fn(rig, betas, rng, kind, depth)
         parts = [_Part("body", prim, rng.uniform(0.15, 0.9, 3))]
+    return parts, contact_face, grasp, body, angle0
 
+
+def _object_motion(kind, grasp_name, grasp, parts, angle0, frames, rng):
+    """(timing, tau, articulation or None, per-part poses (F, 4, 4)): the object at rest on the table, carried
+    during a wrap or pinch, and its lid's articulation."""
     # world: the object rests on the table (z = 0), the hand comes from above or the side
     R_rest_obj = _choose_rest(kind, rng, grasp.T_hand_body[:3, :3], grasp.u)  # body (or canonical) -> world
     n_frames = frames
@@ -494,70 +446,50 @@ def _build(kind, grasp_name, frames, rng, mano_dir, side, num_cameras, width, he
     if kind == "articulated_box":
         lid = np.stack([tf(obj.rotation_z(-a)) for a in articulation])
         part_poses[1] = obj_to_world @ lid
-    body_to_world = part_poses[body]
+    return timing, tau, articulation, part_poses
 
-    go, hand_pose, transl = _hand_trajectory(rig, betas, grasp, tau, timing, rng, body_to_world)
-    verts, joints = rig.forward(go, hand_pose, np.broadcast_to(betas, (n_frames, 10)), transl)
-    parts_world = [(p.prim, pose) for p, pose in zip(parts, part_poses)]
-    dist, signed, contact, pressure = _label_checked(verts, parts_world, contact_threshold_m, stiffness)
-    hand = SynthHand(side, betas.astype(np.float64), go, hand_pose, transl, verts, joints, np.ones(n_frames, bool))
-    hand.contact, hand.pressure_kpa, hand.distance_m = contact, pressure, dist
 
-    other_hands = []
-    if two_hands and kind == "articulated_box":
-        other_side = "left" if side == "right" else "right"
-        rig2 = hand_rig(mano_dir, other_side, left_model)
-        betas2 = rng.normal(0.0, 0.5, 10)
-        dims = contact_face["dims"]
-        q2 = np.array([-dims["length"] * rng.uniform(0.35, 0.65), -dims["height"] * rng.uniform(0.4, 0.6), dims["width"] / 2])
-        g2 = press_grasp(rig2, betas2, rng, "palm_press", [(parts[0].prim, np.eye(4))], q2, np.array([0, 0, 1.0]),
-                          rng.uniform(0.0008, 0.003), direction=press_direction)
-        t2 = _timing(rng)
-        go2, hp2, tr2 = _hand_trajectory(rig2, betas2, g2, tau, t2, rng, part_poses[0])
-        v2, j2 = rig2.forward(go2, hp2, np.broadcast_to(betas2, (n_frames, 10)), tr2)
-        d2, _, c2, p2 = _label_checked(v2, parts_world, contact_threshold_m, stiffness)
-        h2 = SynthHand(other_side, betas2, go2, hp2, tr2, v2, j2, np.ones(n_frames, bool))
-        h2.contact, h2.pressure_kpa, h2.distance_m = c2, p2, d2
-        other_hands.append((h2, rig2))
+def _second_hand(mano_dir, side, left_model, contact_face, parts, part_poses, parts_world, tau, rng,
+                 contact_threshold_m, stiffness, press_direction):
+    """(hand, rig) of the other hand pressing the articulated box's body, with its own labels."""
+    n_frames = len(tau)
+    other_side = "left" if side == "right" else "right"
+    rig2 = hand_rig(mano_dir, other_side, left_model)
+    betas2 = rng.normal(0.0, 0.5, 10)
+    dims = contact_face["dims"]
+    q2 = np.array([-dims["length"] * rng.uniform(0.35, 0.65), -dims["height"] * rng.uniform(0.4, 0.6),
+                   dims["width"] / 2])
+    g2 = press_grasp(rig2, betas2, rng, "palm_press", [(parts[0].prim, np.eye(4))], q2, np.array([0, 0, 1.0]),
+                      rng.uniform(0.0008, 0.003), direction=press_direction)
+    t2 = _timing(rng)
+    go2, hp2, tr2 = _hand_trajectory(rig2, betas2, g2, tau, t2, rng, part_poses[0])
+    v2, j2 = rig2.forward(go2, hp2, np.broadcast_to(betas2, (n_frames, 10)), tr2)
+    d2, _, c2, p2 = _label_checked(v2, parts_world, contact_threshold_m, stiffness)
+    h2 = SynthHand(other_side, betas2, go2, hp2, tr2, v2, j2, np.ones(n_frames, bool))
+    h2.contact, h2.pressure_kpa, h2.distance_m = c2, p2, d2
+    return h2, rig2
 
-    pad_pressure = pad_to_world = None
-    if kind == "pad":
-        pad_to_world = part_poses[0][0]
-        pad_pressure = np.stack([pad_pressure_image(verts[t], rig.faces, pressure[t], pad_to_world) for t in range(n_frames)])
 
+def _scene_cameras(rng, parts, part_poses, verts, tau, timing, num_cameras, camera_style, width, height, rig_seed,
+                   camera_fovs, camera_K):
+    """The cameras, aimed between the object and the hand at the middle of the hold."""
     hold_frame = int(np.argmin(np.abs(tau - 0.5 * (timing.hold + timing.release))))
-    obj_centre = np.mean([apply_tf(pose[hold_frame], p.prim.vertices).mean(0) for p, pose in zip(parts, part_poses)], axis=0)
+    obj_centre = np.mean([apply_tf(pose[hold_frame], p.prim.vertices).mean(0) for p, pose in zip(parts, part_poses)],
+                         axis=0)
     hand_centre = verts[hold_frame].mean(axis=0)
     target = 0.6 * obj_centre + 0.4 * hand_centre
     rig_rng = None if rig_seed is None else np.random.default_rng([int(rig_seed), 4242])
-    cameras = _cameras(rng, num_cameras, camera_style, target, hand_centre - obj_centre, width, height, rig_rng,
-                       camera_fovs, camera_K)
-    if render:
-        light = unit(np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.8, 2.0)]))
-        all_hands = [(hand, rig)] + other_hands
-        skin = rnd.SKIN_TONES_RGB[rng.integers(0, len(rnd.SKIN_TONES_RGB))] * rng.uniform(0.92, 1.05)
-        skins = [np.clip(skin[None] * rng.uniform(0.97, 1.03, (778, 1)), 0, 1) for _ in all_hands]
-        _render_frames(rng, [r for _, r in all_hands], [(h, h.pressure_kpa) for h, _ in all_hands],
-                       parts, part_poses, cameras, light, skins)
+    return place_cameras(rng, num_cameras, camera_style, target, hand_centre - obj_centre, width, height, rig_rng,
+                    camera_fovs, camera_K)
 
-    synth_parts = [SynthPart(p.name, p.prim.vertices, p.prim.faces, pose) for p, pose in zip(parts, part_poses)]
-    extra = {
-        "primitives": [{"name": p.name, "kind": p.prim.kind, **p.prim.params} for p in parts],
-        "mano_dir": mano_dir,
-        "contact_threshold_m": contact_threshold_m,
-        "stiffness_kpa_per_mm": stiffness,
-        "target_depth_m": grasp.depth,
-        "press_direction": press_direction,
-        "phases": {"touch": timing.touch, "hold": timing.hold, "release": timing.release, "leave": timing.leave},
-        "tau": tau,
-        "signed_distance_m": signed.astype(np.float32),
-    }
-    if kind == "articulated_box":
-        extra["articulation_axis"] = "angle * (0, 0, -1) about the canonical origin, applied to part 'top'"
-        extra["articulated_dims"] = contact_face["dims"]
-    return SynthSequence(sequence_id, kind, grasp_name, float(fps), hand, synth_parts, cameras,
-                         contact, pressure, dist, articulation=articulation, pad_pressure_kpa=pad_pressure,
-                         pad_to_world=pad_to_world, extra=extra, other_hands=[h for h, _ in other_hands])
+
+def _render_scene(rng, all_hands, parts, part_poses, cameras) -> None:
+    """Every camera's frames of the scene: one light and one skin tone drawn per sequence."""
+    light = unit(np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.8, 2.0)]))
+    skin = rnd.SKIN_TONES_RGB[rng.integers(0, len(rnd.SKIN_TONES_RGB))] * rng.uniform(0.92, 1.05)
+    skins = [np.clip(skin[None] * rng.uniform(0.97, 1.03, (778, 1)), 0, 1) for _ in all_hands]
+    render_frames(rng, [r for _, r in all_hands], [(h, h.pressure_kpa) for h, _ in all_hands],
+                   parts, part_poses, cameras, light, skins)
 
 
 def _label_checked(verts, parts_world, threshold, stiffness):

@@ -1,0 +1,74 @@
+"""Files the writer makes: JSON written atomically, sha256 of files, and a failing disk as one line."""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from hope_data.errors import HopeError
+
+
+def _atomic_write_json(path: Path, obj, indent: int | None = 1) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(obj, f, indent=indent, sort_keys=True, default=_json_default)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+
+
+def _plain(obj):
+    return json.loads(json.dumps(obj, default=_json_default))
+
+
+def sha256_file(path: Path, bufsize: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(bufsize):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def file_checksums(root: Path, sub: str) -> dict[str, dict]:
+    """{relative path: {bytes, sha256}} for every file below root/sub."""
+    out = {}
+    base = root / sub
+    for p in sorted(base.rglob("*")):
+        if p.is_file():
+            out[p.relative_to(root).as_posix()] = {"bytes": p.stat().st_size, "sha256": sha256_file(p)}
+    return out
+
+
+class StoreWriteError(HopeError):
+    """The disk refused a write (full, read-only, quota, file-size limit): fatal for the whole run, not
+    the fault of the unit being written."""
+
+
+@contextlib.contextmanager
+def _disk_errors(where):
+    """A failing disk becomes one line naming the file (StoreWriteError)."""
+    try:
+        yield
+    except OSError as e:
+        what = e.filename or where
+        raise StoreWriteError(f"{what}: cannot write the store ({e.strerror or e}); free space or fix permissions, "
+                              "then run again with --resume") from None
