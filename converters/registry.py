@@ -11,6 +11,7 @@ NAMES = (
     "dexycb",
     "arctic",
     "mow",
+    "contactpose",
 )
 
 

@@ -113,6 +113,10 @@ def _fmt_rule(rule: dict) -> str:
         thr = rule.get("threshold_mm", rule.get("threshold"))
         unit = "mm" if "threshold_mm" in rule else rule.get("unit", "")
         return f"contact = unsigned hand-vertex to object-surface distance < {thr} {unit} (HACO protocol)"
+    if rule.get("kind") == "transfer":
+        return (f"contact = {rule.get('name', 'an object-side contact map carried onto the hand')}: object points with "
+                f"value {rule.get('comparison', '>=')} {rule.get('object_threshold')} mark the MANO vertices within "
+                f"{rule.get('radius_mm')} mm")
     return "no contact labels"
 
 

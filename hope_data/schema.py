@@ -1,4 +1,4 @@
-"""Schema v1, read from the language-neutral file schemas/hope_schema_v1.json.
+"""The schema, read from the language-neutral file schemas/hope_schema.json (its "version" says which).
 
 Nothing here restates the field list: every name, dtype and dimension comes from that file.
 """
@@ -13,7 +13,7 @@ import numpy as np
 
 from hope_data.errors import HopeError
 
-SCHEMA_PATH = Path(__file__).resolve().parents[1] / "schemas" / "hope_schema_v1.json"
+SCHEMA_PATH = Path(__file__).resolve().parents[1] / "schemas" / "hope_schema.json"
 
 
 @dataclass(frozen=True)
@@ -24,6 +24,12 @@ class FieldSpec:
     tail_shape: tuple[int, ...]  # sizes of every dimension after the first
     unit: str | None
     description: str
+
+
+# force: contact = pressure > threshold; distance: hand-vertex to object distance < threshold (both re-checked on
+# the stored fields); transfer: an object-side contact map carried onto the hand (ContactPose), whose inputs the
+# store does not hold; none: no contact labels
+CONTACT_RULE_KINDS = ("force", "distance", "transfer", "none")
 
 
 @lru_cache(maxsize=1)
@@ -75,8 +81,9 @@ def check_attrs(attrs: dict, where: str) -> None:
     if attrs["pressure_unit"] not in PRESSURE_UNITS:
         raise HopeError(f"{where}: field 'pressure_unit' is {attrs['pressure_unit']!r}, expected one of {PRESSURE_UNITS}")
     rule = attrs["contact_rule"]
-    if not isinstance(rule, dict) or rule.get("kind") not in ("force", "distance", "none"):
-        raise HopeError(f"{where}: field 'contact_rule' must be an object with kind force|distance|none, got {rule!r}")
+    if not isinstance(rule, dict) or rule.get("kind") not in CONTACT_RULE_KINDS:
+        raise HopeError(f"{where}: field 'contact_rule' must be an object with kind {'|'.join(CONTACT_RULE_KINDS)}, "
+                        f"got {rule!r}")
     if rule["kind"] == "force" and rule.get("unit") != attrs["pressure_unit"]:
         raise HopeError(f"{where}: field 'contact_rule' unit {rule.get('unit')!r} differs from pressure_unit "
                         f"{attrs['pressure_unit']!r}")

@@ -11,7 +11,6 @@ import pytest
 from converters.conversion import run_conversion
 from converters.egopressure import synth
 from converters.egopressure.convert import EgoPressureConverter, command
-from converters.egopressure.release import KPA_PER_COUNT
 from converters.egopressure.uv import read_mano_uv, sample_vertex_pressure
 from hope_data.errors import HopeError
 from hope_data.store import open_store
@@ -30,8 +29,8 @@ def _rot(axis, deg):
     return Rotation.from_rotvec(np.radians(deg) * np.asarray(axis, float)).as_matrix()
 
 
-def known_sequence(root, mano_dir, *, side="right", z=-0.03, mean_pose=False, mvm_in_metres=False, gesture="press_palm_low_x5",
-                   participant="p_001"):
+def known_sequence(root, mano_dir, *, side="right", z=-0.03, mean_pose=False, mvm_in_metres=False,
+                   gesture="press_palm_low_x5", participant="p_001"):
     """3 frames (1..3), frame 1 unannotated; camera 1 drops frame 2; the ego camera moves per frame."""
     from hope_data.mano import get_layer, load_mano_arrays, mano_vertices
 
@@ -61,7 +60,8 @@ def known_sequence(root, mano_dir, *, side="right", z=-0.03, mean_pose=False, mv
     counts[:, 40:60, 80:100] = 27.125  # 10 kPa
     pmap = np.zeros((n, 224, 224))
     pmap[:, :, :112] = 0.5  # the palmar chart (u < 0.5) at half the maximum
-    pressure = {"force": counts, "map": pmap, "map_max": np.full(n, 2.7125 * 8), "has_map": np.array([False, True, True])}
+    pressure = {"force": counts, "map": pmap, "map_max": np.full(n, 2.7125 * 8),
+                "has_map": np.array([False, True, True])}
     K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
     cams = [{"token": "d", "K": K, "size": (64, 48), "frames": np.arange(1, 4), "jpegs": [_jpeg()] * 3},
             {"token": "1", "K": K, "size": (64, 48), "w2c": mvm, "frames": np.array([1, 3]), "jpegs": [_jpeg()] * 2}]
@@ -173,12 +173,14 @@ def test_known_pressure_map_gives_known_vertex_kpa_and_contact(tmp_path, mano_di
     corners = _corners_from_obj(tmp_path / "raw/mano_uv/MANO_UV_right.obj")
     # map 0.5 on the palmar chart (u < 0.5), 0 elsewhere; range max 8 x 2.7125 counts -> 0.5 x 8 = 4 kPa
     palmar_chart_only = np.array([all(u < 0.5 for u, _ in corners[v]) for v in range(778)])
-    on_seam = np.array([any(u < 0.5 for u, _ in corners[v]) and any(u > 0.5 for u, _ in corners[v]) for v in range(778)])
+    on_seam = np.array([any(u < 0.5 for u, _ in corners[v]) and any(u > 0.5 for u, _ in corners[v])
+                        for v in range(778)])
     np.testing.assert_allclose(uv_kpa[1:, palmar_chart_only], 4.0, atol=1e-4)
     np.testing.assert_allclose(uv_kpa[1:, on_seam], 4.0, atol=1e-4)  # max over the seam's corners
     np.testing.assert_allclose(uv_kpa[1:, ~(palmar_chart_only | on_seam)], 0.0, atol=1e-4)
     assert np.isnan(uv_kpa[0]).all()  # frame 1: no annotation, no map
-    pressure, valid, contact = (store.read(k, t.start, t.start + t.length) for k in ("pressure", "pressure_valid", "contact"))
+    pressure, valid, contact = (store.read(k, t.start, t.start + t.length)
+                                for k in ("pressure", "pressure_valid", "contact"))
     assert not valid[0].any() and valid[1:].any()
     np.testing.assert_array_equal(contact, valid & (pressure > 1.0))
     np.testing.assert_allclose(pressure[valid], uv_kpa[valid])
@@ -231,7 +233,8 @@ def test_world_labels_match_the_ground_truth(world):
         seq = seqs[r["index"]]
         for t in (t for t in store.tracks if t.sequence == r["unit"]):
             frames = store.read("source_frame", t.start, t.start + t.length)
-            p, v = store.read("pressure", t.start, t.start + t.length), store.read("pressure_valid", t.start, t.start + t.length)
+            p = store.read("pressure", t.start, t.start + t.length)
+            v = store.read("pressure_valid", t.start, t.start + t.length)
             gt = seq.pressure_kpa[frames - 1]
             assert v.any()
             err = np.abs(p[v] - gt[v])
@@ -250,8 +253,8 @@ def test_images_are_the_released_jpeg_bytes(world):
     released = pq.read_table(root / "raw/data" / t.sequence / "cam-1.color.parquet")
     frames = store.read("source_frame", t.start, t.start + t.length)
     assert frames.tolist() == released.column("frame").to_pylist()
-    for i, data in enumerate(released.column("image").combine_chunks().field("bytes").to_pylist()):
-        assert store.image(t.start + i) == data
+    released_bytes = released.column("image").combine_chunks().field("bytes").to_pylist()
+    assert store.images(t.start, t.start + t.length) == released_bytes
 
 
 # ---------------------------------------------------------------- validity, splits, CLI

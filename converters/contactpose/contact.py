@@ -110,10 +110,9 @@ def transfer_labels(object_points: np.ndarray, raw: np.ndarray, hand_vertices: n
     return TransferLabels(contact, contact | ~could_be, int(in_contact.sum()), int(unobserved.sum()))
 
 
-def transfer_rule(kind: str = "none") -> dict:
-    """The store's ``contact_rule`` for the transfer rule. ``kind``: the schema knows force | distance | none, and
-    none of the first two describes this rule, so it is recorded as "none" (no rule the stored fields re-check)
-    with ``method`` naming it."""
+def transfer_rule(kind: str = "transfer") -> dict:
+    """The store's ``contact_rule`` for the transfer rule (schema kind "transfer": its inputs, the object-side map,
+    are not in the store, so validate does not re-check it as it does force and distance rules)."""
     return {"kind": kind, "method": "transfer",
             "name": "ContactPose object-to-hand transfer (scripts/data_analysis/hand_contact_prob.py)",
             "object_value": f"texture_proc(raw, a={TEXTURE_A}) of the contact map's vertex colour channel 0 in [0, 1]",

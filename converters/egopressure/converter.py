@@ -58,7 +58,8 @@ class EgoPressureConverter(Converter):
         if not data.is_dir():
             raise HopeError(f"{data}: EgoPressure data/ folder not found (RAW holds configs/ and data/)")
         units = [f"{p.parent.name}/{p.name}" for p in sorted(data.glob("*/*")) if p.is_dir()]
-        return [u for u in units if self.split is None or self.split_for(u) == self.split]
+        splits = {u: self.split_for(u) for u in units}  # a unit in no split of --split-file fails here, at once
+        return [u for u in units if self.split is None or splits[u] == self.split]
 
     def split_for(self, unit: str) -> str:
         participant = unit.split("/")[0]

@@ -116,7 +116,8 @@ def read_annotation(path: Path, side: str) -> Annotation:
         has = batch.column("has_annotation").fill_null(False).to_numpy(zero_copy_only=False).astype(bool)
         sides = set(batch.column("hand_side").drop_null().to_pylist())
         if sides - {side}:
-            raise HopeError(f"{path}: field 'hand_side' is {sorted(sides - {side})[0]!r}, the sequence name says {side!r}")
+            other = sorted(sides - {side})[0]
+            raise HopeError(f"{path}: field 'hand_side' is {other!r}, the sequence name says {side!r}")
         for name in (*MANO_COLUMNS, *EGO_COLUMNS):
             rows, present = list_rows(batch.column(name), ANNOTATION_SHAPES[name], path, name, frames)
             finite = np.isfinite(rows.reshape(len(rows), -1)).all(1)

@@ -89,7 +89,8 @@ def sequence_labels(annotation: Path, pressure: Path, side: str, mano_dir: str, 
     agreement = Agreement()
     agreement.add(uv_kpa, pad_kpa, valid, CONTACT_KPA)
     with_map = np.isfinite(uv_kpa).any(1)
-    summary |= {"frames": n, "frames_with_map": maps, "frames_annotated_without_map": int((anno.annotated & ~with_map).sum()),
+    summary |= {"frames": n, "frames_with_map": maps,
+                "frames_annotated_without_map": int((anno.annotated & ~with_map).sum()),
                 "negative_texels_clipped": negative,
                 "vertex_frames_valid": int(valid.sum()),
                 "vertex_frames_not_sensed": int((with_map[:, None] & palmar[None] & ~valid).sum()),

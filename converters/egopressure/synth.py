@@ -144,14 +144,17 @@ def write_sequence_files(root: Path, participant: str, sequence: str, hand: dict
     n = len(frames)
     write_shard(seq_dir / "annotation.parquet", {
         "frame": pa.array(frames), "has_annotation": pa.array(ann), "hand_side": pa.array([hand["side"]] * n),
-        **{k: list_column(hand[k], ann) for k in ("vertices", "betas", "full_pose", "transl", "normals", "displacement")},
-        "joint_position": list_column(np.zeros((n, 21, 3)), ann), "visible_vertices": list_column(np.ones((n, 7, 778)), ann),
+        **{k: list_column(hand[k], ann)
+           for k in ("vertices", "betas", "full_pose", "transl", "normals", "displacement")},
+        "joint_position": list_column(np.zeros((n, 21, 3)), ann),
+        "visible_vertices": list_column(np.ones((n, 7, 778)), ann),
         "ego_R": list_column(hand["ego_w2c"][:, :3, :3]), "ego_T": list_column(hand["ego_w2c"][:, :3, 3])})
     has_map = np.asarray(pressure["has_map"], bool)
     ranges = np.stack([np.zeros(n), pressure["map_max"]], 1)
     write_shard(seq_dir / "pressure.parquet", {
         "frame": pa.array(frames), "force": list_column(pressure["force"]),
-        "pressure_map": list_column(pressure["map"][..., None], has_map), "pressure_map_range": list_column(ranges, has_map)})
+        "pressure_map": list_column(pressure["map"][..., None], has_map),
+        "pressure_map_range": list_column(ranges, has_map)})
     calib = {}
     for cam in cameras:
         K = np.asarray(cam["K"], np.float64)
@@ -306,7 +309,8 @@ def _null_pose_row(path: Path) -> None:
     table = pq.read_table(path)
     rows = table.column("full_pose").to_pylist()
     rows = [None if r is not None and any(np.isnan(r)) else r for r in rows]
-    table = table.set_column(table.schema.get_field_index("full_pose"), "full_pose", pa.array(rows, pa.list_(pa.float32())))
+    column = pa.array(rows, pa.list_(pa.float32()))
+    table = table.set_column(table.schema.get_field_index("full_pose"), "full_pose", column)
     pq.write_table(table, path, row_group_size=ROW_GROUP)
 
 

@@ -5,7 +5,7 @@ after every array is complete, so an interrupted run never looks like a finished
 writer per store: the writer holds ``hope_data.lock.exclusive_lock`` from before it touches the
 staging area until it publishes or closes.
 
-Layout (schema 2; ``schemas/hope_schema_v1.json`` "array_layout" says it for readers):
+Layout (schema 2; ``schemas/hope_schema.json`` "array_layout" says it for readers):
 - frame-axis arrays are buffered per field and written as whole chunks (a partial last chunk only
   at checkpoints), with no empty-chunk scan; every chunk is written, so a missing chunk is damage,
   never a fill value;
