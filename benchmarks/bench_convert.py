@@ -64,7 +64,9 @@ BENCH = {
     "arctic": SourceBench(3, (8, 30), 3, (2000, 2800, 310), "**/images/**/*.jpg",
                           "2.1M images, 9 views (649 GB full resolution)", 2_100_000),
 }
-SEPARATE = {"mow": "bench_mow.py (single images: seconds per entry against HACO's labelling)"}
+SEPARATE = {"mow": "bench_mow.py (single images: seconds per entry against HACO's labelling)",
+            "contactpose": "bench_contactpose.py (its release holds PNGs, which this bench's JPEG swap does not fit)",
+            "egopressure": "bench_egopressure.py (camera-frames per second and memory as sequences grow)"}
 
 
 def benchmarked_sources() -> tuple[list[str], list[str]]:

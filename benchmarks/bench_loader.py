@@ -314,9 +314,10 @@ def precision_rows(quick: bool) -> list[dict]:
     from hope_model.train import train
 
     config = demo.load_config()
+    # use_rgb off: the store is built without features, which each precision below extracts into its own copy
     size = replace(config.sizes["full"], train_sequences=4 if quick else 12, test_sequences=2 if quick else 4,
-                   frames=20 if quick else 30, cameras=1 if quick else 2, robustness=False, predict_video=False,
-                   pictures=False)
+                   frames=20 if quick else 30, cameras=1 if quick else 2, use_rgb=False, robustness=False,
+                   predict_video=False, pictures=False)
     steps = 20 if quick else 300
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -2,8 +2,8 @@
 and the issue's budget: four sources x 2 sequences x 30 frames at 640x480, written, in under 30 s.
 
 Frames/s counts sequence frames (one time step, all its cameras). Every registered source's writer
-(converters.registry) is timed; all but the evaluation sets (OUTSIDE_BUDGET) count towards the budget.
-A source whose writer cannot be imported is reported as skipped.
+(converters.registry) is timed; the budget counts the issue's four (BUDGET_SOURCES). A source whose
+writer cannot be imported is reported as skipped.
 """
 from __future__ import annotations
 
@@ -16,8 +16,7 @@ import numpy as np
 from converters.registry import NAMES
 from converters.registry import source as registered
 
-OUTSIDE_BUDGET = ("mow",)  # an evaluation set of single images: not one of the issue's four training sources
-BUDGET_SOURCES = tuple(n for n in NAMES if n not in OUTSIDE_BUDGET)
+BUDGET_SOURCES = ("opentouch", "pvdb", "dexycb", "arctic")  # the four sources the issue's budget names
 BUDGET_S = 30.0
 
 
@@ -28,12 +27,41 @@ def _writer(source: str):
         return None
 
 
-def run(quick: bool) -> list[dict]:
+def time_writers(tmp: Path, mano_dir: Path, n_seq: int, frames: int) -> tuple[list[dict], float, float, list[str]]:
+    """Every registered source's make + render + write: (rows, the budget sources' wall and CPU seconds, the
+    sources without a writer). The budget's four render at the issue's 640x480, the others at hope-synth's size."""
     import inspect
 
+    from converters import synth_datasets
+    from converters.synthesize import render_size
+
+    rows, total, total_cpu, missing = [], 0.0, 0.0, [s for s in BUDGET_SOURCES if s not in NAMES]
+    for source in NAMES:
+        module = _writer(source)
+        if module is None:
+            missing.append(source)
+            continue
+        width, height = (640, 480) if source in BUDGET_SOURCES else render_size(source, module, None, None)
+        out = tmp / source
+        t0, c0 = time.perf_counter(), time.process_time()
+        seqs = synth_datasets.make_sequences(source, n_seq, frames, 0, mano_dir, width=width, height=height)
+        t_make = time.perf_counter() - t0
+        kwargs = {"mano_dir": mano_dir} if "mano_dir" in inspect.signature(module.write).parameters else {}
+        module.write(out, seqs, **kwargs)
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+        n_frames = sum(s.num_frames for s in seqs)
+        n_images = sum(len(c.images) for s in seqs for c in s.cameras)
+        rows.append({"name": f"{source}: make + render + write ({n_images} images)", "value": n_frames / dt,
+                     "unit": "frames/s", "reference": f"{t_make:.1f} s of {dt:.1f} s in make_sequences"})
+        if source in BUDGET_SOURCES:
+            total += dt
+            total_cpu += cpu
+    return rows, total, total_cpu, missing
+
+
+def run(quick: bool) -> list[dict]:
     import torch
 
-    from converters import synth_datasets
     from hope_data import mesh_rasterizer as raster
     from hope_data.standin import write_standin_mano
     from hope_data.synth import appearance as rnd
@@ -71,26 +99,8 @@ def run(quick: bool) -> list[dict]:
         rows.append({"name": "render_mesh, hand only, 640x480", "value": t_render * 1000, "unit": "ms/image", "target": 40.0})
         rows.append({"name": "JPEG encode 640x480 q90", "value": t_jpeg * 1000, "unit": "ms/image"})
 
-        total, total_cpu, missing = 0.0, 0.0, []
-        for source in NAMES:
-            module = _writer(source)
-            if module is None:
-                missing.append(source)
-                continue
-            out = Path(tmp) / source
-            t0, c0 = time.perf_counter(), time.process_time()
-            seqs = synth_datasets.make_sequences(source, n_seq, frames, 0, mano_dir)
-            t_make = time.perf_counter() - t0
-            kwargs = {"mano_dir": mano_dir} if "mano_dir" in inspect.signature(module.write).parameters else {}
-            module.write(out, seqs, **kwargs)
-            dt, cpu = time.perf_counter() - t0, time.process_time() - c0
-            n_frames = sum(s.num_frames for s in seqs)
-            n_images = sum(len(c.images) for s in seqs for c in s.cameras)
-            rows.append({"name": f"{source}: make + render + write ({n_images} images)", "value": n_frames / dt,
-                         "unit": "frames/s", "reference": f"{t_make:.1f} s of {dt:.1f} s in make_sequences"})
-            if source in BUDGET_SOURCES:
-                total += dt
-                total_cpu += cpu
+        writers, total, total_cpu, missing = time_writers(Path(tmp), mano_dir, n_seq, frames)
+        rows += writers
         if not set(missing) & set(BUDGET_SOURCES):
             rows.append({"name": f"{'/'.join(BUDGET_SOURCES)} x {n_seq} seq x {frames} frames, total", "value": total,
                          "unit": "s", "target": BUDGET_S if not quick else None,

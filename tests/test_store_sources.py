@@ -78,8 +78,20 @@ def _mow(root, mano_dir):
     return MOWConverter(root, mano_dir)
 
 
+def _contactpose(root, mano_dir):
+    from converters.contactpose import synth as writer
+    from converters.contactpose.convert import ContactPoseConverter
+    from converters.synth_datasets import make_sequences
+
+    # 16:9 like the Kinect sensor; the fits the writer wrote with the world's hand exactly (SYNTH_MANO_FITS)
+    seqs = make_sequences("contactpose", 2, 12, 0, mano_dir, render=False, width=160, height=90, num_cameras=2)
+    writer.write(root, seqs, mano_dir=mano_dir)
+    return ContactPoseConverter(root, mano_dir, mano_fits=writer.SYNTH_MANO_FITS)
+
+
 # source name -> (root, mano_dir) -> its converter on a small raw dataset the builder wrote under root
-BUILDERS = {"opentouch": _opentouch, "pvdb": _pvdb, "dexycb": _dexycb, "arctic": _arctic, "mow": _mow}
+BUILDERS = {"opentouch": _opentouch, "pvdb": _pvdb, "dexycb": _dexycb, "arctic": _arctic, "mow": _mow,
+            "contactpose": _contactpose}
 # fixtures that show both hands in every view, one track per hand (the store holds half the image bytes)
 HANDS_PER_VIEW = {"arctic": 2}
 
