@@ -29,7 +29,7 @@ test: $(STAMP)
 # a 4 GiB address-space limit and a 10 s alarm per input; new inputs each run. FUZZ_EXAMPLES per reader.
 FUZZ_EXAMPLES ?= 3000
 fuzz: $(STAMP)
-	$(PY) tests/test_fuzz_readers.py --examples $(FUZZ_EXAMPLES) --random --memory 4
+	$(PY) tests/hope_data/test_fuzz_readers.py --examples $(FUZZ_EXAMPLES) --random --memory 4
 
 demo: $(STAMP)
 	$(PY) -m hope_apps.demo --out demo_out

@@ -12,6 +12,7 @@ NAMES = (
     "arctic",
     "mow",
     "contactpose",
+    "egopressure",
 )
 
 

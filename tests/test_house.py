@@ -7,6 +7,7 @@ applications (hope_apps) on top of all three.
 from __future__ import annotations
 
 import ast
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -113,7 +114,7 @@ def test_the_checks_catch_what_they_look_for(tmp_path, monkeypatch):
         (tmp_path / package).mkdir()
         for name, text in files.items():
             (tmp_path / package / name).write_text(text)
-    monkeypatch.setattr(__import__(__name__), "ROOT", tmp_path)
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
     edges, upward = import_graph()
     assert upward == ["hope_model/m.py:1 imports converters"]
     assert cycles(edges) == [["hope_data.a", "hope_data.b"]]
