@@ -43,6 +43,8 @@ def stage_of(key: tuple) -> str | None:
     path = path.replace("\\", "/")
     if name == "check_jpeg":
         return "image check"
+    if name == "decode_jpeg_strict":  # simplejpeg's C decode shows as this caller's own time
+        return "image decode"
     if path.startswith("<frozen importlib") or (name == "__init__" and path.endswith("/hope_data/store/writer.py")):
         return "start"
     if name == "read_bytes" and path.endswith("/pathlib.py"):

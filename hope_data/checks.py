@@ -2,7 +2,8 @@
 
 Shared by every converter (and by `hope-convert validate` for images). A bad frame is masked, a
 bad image costs its track, never a plausible zero:
-- `check_jpeg(data)`: why a JPEG is unusable (no start marker, truncated, does not decode), or None.
+- `check_jpeg(data)`: why a JPEG is unusable (no start marker, truncated, does not decode, damaged entropy-coded
+  data), or None; `decode_jpeg_strict(data)` its pixels, refusing what libjpeg only warns about.
 - `finite_mano_mask(frames)`: frames whose MANO inputs are finite and physically plausible
   (`plausible_mano` on raw arrays); `plausible_rigid(R, t)` for object poses.
 - `mask_mano(frames, bad)`, `mask_labels(frames, bad)`, `mask_frames(frames, bad)`: set a frame's
@@ -41,15 +42,33 @@ LABEL_FIELDS = ("pressure", "pressure_valid", "contact", "contact_valid", "objec
 MANO_PARAMS = ("mano_hand_pose", "mano_global_orient", "mano_transl", "mano_betas")
 
 
+def decode_jpeg_strict(data: bytes, *, grey: bool = False, eighth: bool = False) -> tuple[np.ndarray | None, str]:
+    """(pixels, "") or (None, libjpeg's reason): a JPEG decoded by libjpeg-turbo (simplejpeg) with its
+    warnings taken as errors. OpenCV (and Pillow) return an image for damaged entropy-coded data (flipped
+    bytes, a missing middle, zeros): libjpeg only warns ("Corrupt JPEG data: ...") and fills the rest with
+    grey, a plausible frame. Colour comes as BGR (the converters' OpenCV order), `grey` as (H, W, 1);
+    `eighth` decodes at 1/8 scale, which still reads every entropy-coded byte but skips most of the inverse
+    DCT (about a third of a full decode). EXIF orientation is ignored, as the raw pixels."""
+    import simplejpeg
+
+    try:
+        if eighth:
+            return simplejpeg.decode_jpeg(data, "GRAY" if grey else "BGR", min_height=1, min_width=1, min_factor=8,
+                                          strict=True), ""
+        return simplejpeg.decode_jpeg(data, "GRAY" if grey else "BGR", strict=True), ""
+    except ValueError as e:  # libjpeg's error or warning, one line
+        return None, " ".join(str(e).split())[:160]
+
+
 def check_jpeg(data: bytes, *, decode: bool = True, expect_size: tuple[int, int] | None = None) -> str | None:
     """None for a usable JPEG, else the reason in a few words.
 
-    cv2.imdecode returns an image for a truncated JPEG (libjpeg pads the missing rows), so the
-    end-of-image marker is checked first, within the last END_WINDOW bytes (encoders and fixed-size
-    HDF5 storage may pad after it; FF D9 cannot occur inside entropy-coded data). The decode runs
-    at 1/8 scale, which still reads every entropy-coded byte but skips most of the inverse DCT, so
-    it costs about a third of a full decode. `decode=False` checks the markers only;
-    `expect_size=(width, height)` also refuses an image of another size.
+    The start and end-of-image markers are checked first (the end within the last END_WINDOW bytes:
+    encoders and fixed-size HDF5 storage may pad after it; FF D9 cannot occur inside entropy-coded
+    data). Then the whole image is decoded at 1/8 scale with libjpeg's warnings as errors
+    (`decode_jpeg_strict`), so damaged entropy-coded data is refused, not stored as a grey-filled frame.
+    `decode=False` checks the markers only; `expect_size=(width, height)` also refuses an image of
+    another size (read from the frame header).
     """
     if len(data) < 4 or data[:2] != JPEG_START:
         return "not a JPEG (no FF D8 start-of-image marker)"
@@ -57,16 +76,15 @@ def check_jpeg(data: bytes, *, decode: bool = True, expect_size: tuple[int, int]
         return f"truncated JPEG (no FF D9 end-of-image marker, {len(data)} bytes)"
     if not decode:
         return None
-    import cv2
-
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
+    img, why = decode_jpeg_strict(data, grey=True, eighth=True)
     if img is None or img.size == 0:
-        return "JPEG does not decode"
+        return f"JPEG does not decode ({why})" if why else "JPEG does not decode"
     if expect_size is not None:
-        want = (-(-expect_size[1] // 8), -(-expect_size[0] // 8))  # libjpeg rounds the 1/8 scale up
-        if img.shape[:2] != want:
-            return (f"JPEG decodes to about {img.shape[1] * 8}x{img.shape[0] * 8}, expected "
-                    f"{expect_size[0]}x{expect_size[1]}")
+        import simplejpeg
+
+        height, width = simplejpeg.decode_jpeg_header(data)[:2]
+        if (width, height) != tuple(expect_size):
+            return f"JPEG is {width}x{height}, expected {expect_size[0]}x{expect_size[1]}"
     return None
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hope_data.checks import check_jpeg
+from hope_data.checks import check_jpeg, decode_jpeg_strict
 from hope_data.errors import HopeError
 
 EGO_JPEG_QUALITY = 95  # an undistorted egocentric frame is re-encoded at this quality (as OpenTouch/MOW crops)
@@ -42,12 +42,11 @@ def undistortion_maps(K: np.ndarray, dist8: np.ndarray, width: int, height: int)
 
 
 def decode_colour(data: bytes, path: Path) -> np.ndarray:
-    """A frame's JPEG decoded to BGR (EXIF orientation ignored, as the raw pixels the lens model describes)."""
-    import cv2
-
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    """A frame's JPEG decoded to BGR (EXIF orientation ignored, as the raw pixels the lens model describes);
+    damaged entropy-coded data is refused (decode_jpeg_strict), not re-encoded as a grey-filled frame."""
+    img, why = decode_jpeg_strict(data)
     if img is None or img.size == 0:
-        raise HopeError(f"{path}: JPEG does not decode")
+        raise HopeError(f"{path}: JPEG does not decode ({why})")
     return img
 
 

@@ -18,9 +18,11 @@ def crop_box(points_px: np.ndarray, width: int, height: int, margin: float = 1.6
 def crop_image(jpeg: bytes, box, size: int, where: str) -> bytes:
     import cv2
 
-    img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    from hope_data.checks import decode_jpeg_strict
+
+    img, why = decode_jpeg_strict(jpeg)  # damaged data is refused, not cropped from a grey-filled frame
     if img is None:
-        raise HopeError(f"{where}: JPEG does not decode")
+        raise HopeError(f"{where}: JPEG does not decode ({why})")
     x0, y0, side = box
     s = size / side
     # pixel centres at integers in both images: u' = s (u - x0)

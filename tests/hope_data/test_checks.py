@@ -26,7 +26,33 @@ def test_check_jpeg():
     assert checks.check_jpeg(good[:-10]) == f"truncated JPEG (no FF D9 end-of-image marker, {len(good) - 10} bytes)"
     assert checks.check_jpeg(good[2:]) == "not a JPEG (no FF D8 start-of-image marker)"
     assert checks.check_jpeg(b"") == "not a JPEG (no FF D8 start-of-image marker)"
-    assert checks.check_jpeg(b"\xff\xd8" + b"\x11" * 200 + b"\xff\xd9") == "JPEG does not decode"
+    assert checks.check_jpeg(b"\xff\xd8" + b"\x11" * 200 + b"\xff\xd9").startswith("JPEG does not decode (")
+
+
+@pytest.mark.attack("JPEGs whose entropy-coded data is damaged with every marker intact: bytes flipped after the "
+                    "start of scan, the middle half cut out, a run of zeros (OpenCV decodes each to a grey-filled "
+                    "frame)",
+                    "check_jpeg refuses each with libjpeg's warning; decode_jpeg_strict gives OpenCV's pixels for "
+                    "an intact JPEG")
+def test_check_jpeg_refuses_damaged_entropy_data():
+    yy, xx = np.mgrid[0:240, 0:320]
+    texture = np.stack([xx % 37 * 7, yy % 23 * 11, (xx + yy) % 51 * 5], axis=-1).astype(np.uint8)
+    good = cv2.imencode(".jpg", texture, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+    sos, n = good.find(b"\xff\xda"), len(good)
+    flipped = bytearray(good)
+    flipped[sos + 40 : sos + 48] = bytes(b ^ 0x5A for b in flipped[sos + 40 : sos + 48])
+    zeros = bytearray(good)
+    zeros[n // 2 : n // 2 + 2000] = bytes(2000)
+    damaged = {"flipped": bytes(flipped), "middle cut": good[: n // 4] + good[3 * n // 4 :], "zeros": bytes(zeros)}
+    for name, data in damaged.items():
+        assert cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) is not None, name  # the attack is real
+        why = checks.check_jpeg(data)
+        assert why is not None and why.startswith("JPEG does not decode (") and len(why) > 24, (name, why)
+        assert checks.decode_jpeg_strict(data)[0] is None, name
+    assert checks.check_jpeg(good) is None and checks.check_jpeg(good, expect_size=(320, 240)) is None
+    assert checks.check_jpeg(good, expect_size=(240, 320)) == "JPEG is 320x240, expected 240x320"
+    pixels, why = checks.decode_jpeg_strict(good)
+    assert why == "" and np.array_equal(pixels, cv2.imdecode(np.frombuffer(good, np.uint8), cv2.IMREAD_COLOR))
 
 
 def test_plausible_mano_and_rigid():

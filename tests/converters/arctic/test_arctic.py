@@ -1,6 +1,8 @@
 """ARCTIC converter: both hands, articulated object, other hand as a surface, ioi_offset, views, bad input."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -295,6 +297,38 @@ def test_truncated_image_costs_its_view(world, tmp_path):
     skipped = store.tracks[0].meta["skipped_tracks"]
     assert skipped[f"{unit}/1/right"] == f"{jpg}: truncated JPEG (no FF D9 end-of-image marker, " \
                                          f"{jpg.stat().st_size} bytes)"
+
+
+def _damage_entropy_data(jpg: Path) -> None:
+    """Zero a run of entropy-coded bytes after the start of scan, the markers kept: OpenCV still returns a
+    (grey-filled) frame for it, so only a decoder that takes libjpeg's warnings as errors refuses it."""
+    data = bytearray(jpg.read_bytes())
+    sos = data.find(b"\xff\xda")
+    middle = (sos + len(data)) // 2
+    data[middle : middle + max(64, (len(data) - sos) // 4)] = bytes(max(64, (len(data) - sos) // 4))
+    jpg.write_bytes(bytes(data))
+    assert decode(bytes(data)) is not None  # the attack is real: OpenCV decodes it without a word
+
+
+@pytest.mark.attack("ARCTIC frames whose entropy-coded data is damaged (zeroed bytes; markers intact, so OpenCV "
+                    "decodes a grey-filled frame)",
+                    "refused by libjpeg's warning: the view's two tracks (allocentric: stored as released; "
+                    "egocentric: re-encoded) are skipped and reported, naming the file; the other view converts")
+@pytest.mark.parametrize("view, other", [("1", "0"), ("0", "1")])
+def test_damaged_image_data_costs_its_view(world, tmp_path, view, other):
+    _, root, records, conv, _ = world
+    raw = _copy(root, tmp_path)
+    unit = records[0]["unit"]
+    jpg = raw / "arctic_data/data/images" / unit / view / f"{IOI + 2:05d}.jpg"
+    _damage_entropy_data(jpg)
+    report = run_conversion(ac.ArcticConverter(raw, conv.mano_dir), tmp_path / "s", progress=False, limit=1)
+    from hope_data.store import open_store
+
+    store = open_store(tmp_path / "s")
+    assert report.failed == {} and {t.camera for t in store.tracks} == {other}
+    skipped = store.tracks[0].meta["skipped_tracks"]
+    for side in ("right", "left"):
+        assert skipped[f"{unit}/{view}/{side}"].startswith(f"{jpg}: JPEG does not decode (Corrupt JPEG data")
 
 
 def test_stored_distances_reproduce_the_stored_contact(world):
