@@ -11,9 +11,23 @@ from converters.conversion import Converter
 from converters.egopressure.cameras import camera_calibration, read_config
 from converters.egopressure.labels import VALIDITY_RULE, Agreement
 from converters.egopressure.reading import read_color
-from converters.egopressure.release import (CAMERAS, CONTACT_KPA, LEFT_MODEL, LICENCE, SPLIT_RULE, SPLITS,
-                                            annotation_path, color_path, config_path, default_split, gesture_of,
-                                            is_grasp_edge, pressure_path, read_split_file, sequence_side)
+from converters.egopressure.release import (
+    CAMERAS,
+    CONTACT_KPA,
+    LEFT_MODEL,
+    LICENCE,
+    SPLIT_RULE,
+    SPLITS,
+    annotation_path,
+    color_path,
+    config_path,
+    default_split,
+    gesture_of,
+    is_grasp_edge,
+    pressure_path,
+    read_split_file,
+    sequence_side,
+)
 from converters.egopressure.sequence import sequence_labels
 from converters.egopressure.tracks import FRAME_ARRAYS, camera_track, usable_images
 from converters.egopressure.uv import SEAM_RULE, check_faces, read_mano_uv
@@ -151,7 +165,8 @@ class EgoPressureConverter(Converter):
             if not frames.size:
                 skipped[f"{unit}/cam-{c}"] = f"{path}: no usable frame ({next(iter(bad.values()), 'empty shard')})"
                 continue
-            track_meta = {**meta, "frames_dropped_bad_jpeg": {str(k): v for k, v in list(bad.items())[:20]}}
+            track_meta = {**meta, "frames_dropped_bad_jpeg": {str(k): v for k, v in list(bad.items())[:20]},
+                          "frames_dropped_bad_jpeg_count": len(bad)}  # the list keeps only the first 20
             tracks.append(camera_track(unit, side, self.split_for(unit), calibs[c], frames, images, labels, rest_wrist,
                                        track_meta))
         return unit_tracks(unit, tracks, skipped)
@@ -162,10 +177,13 @@ class EgoPressureConverter(Converter):
 
 def written_summary(tracks) -> dict:
     """The manifest's `egopressure` entry: the UV labels against the pad projection pooled over the store's
-    sequences (each once), the nominal-vs-released mesh offsets, frames and the split of each participant."""
+    sequences (each once), the nominal-vs-released mesh offsets, frames, the camera-frames dropped for a bad JPEG
+    (over every track) and the split of each participant."""
     agreement, seen, offsets, counts, splits = Agreement(), set(), [], {}, {}
+    bad_jpegs = 0
     for t in tracks:
         splits.setdefault(t.meta.get("participant"), t.split)
+        bad_jpegs += int(t.meta.get("frames_dropped_bad_jpeg_count", 0))  # per camera: every track counts
         if t.sequence in seen:
             continue
         seen.add(t.sequence)
@@ -177,5 +195,6 @@ def written_summary(tracks) -> dict:
                   "negative_texels_clipped", "vertex_frames_valid", "vertex_frames_not_sensed"):
             counts[k] = counts.get(k, 0) + int(s.get(k, 0))
     return {"pad_cross_check": agreement.summary(), "sequences": len(seen), **counts,
+            "camera_frames_dropped_bad_jpeg": bad_jpegs,
             "nominal_to_released_mean_mm": float(np.mean(offsets)) if offsets else None,
             "split_of_participant": dict(sorted(splits.items()))}

@@ -38,13 +38,14 @@ def open_shard(path: Path, columns: tuple[str, ...]):
     return shard
 
 
-def iter_batches(path: Path, columns: tuple[str, ...], batch_rows: int = BATCH_ROWS) -> Iterator:
-    """The shard's record batches with only `columns`; a row group that cannot be read is a HopeError."""
+def iter_batches(path: Path, columns: tuple[str, ...], batch_rows: int | None = None) -> Iterator:
+    """The shard's record batches (BATCH_ROWS rows unless told) with only `columns`; a row group that cannot be
+    read is a HopeError."""
     import pyarrow as pa
 
     shard = open_shard(path, columns)
     try:
-        yield from shard.iter_batches(batch_size=batch_rows, columns=list(columns))
+        yield from shard.iter_batches(batch_size=batch_rows or BATCH_ROWS, columns=list(columns))
     except (pa.ArrowException, OSError) as e:
         raise HopeError(f"{path}: field '{columns[0]}': a row group does not read, the file is truncated or "
                         f"damaged ({_short(e)})") from None
@@ -113,7 +114,7 @@ def read_annotation(path: Path, side: str) -> Annotation:
     parts: dict[str, list] = {k: [] for k in ("frame", "has_annotation", *MANO_COLUMNS, *EGO_COLUMNS)}
     for batch in iter_batches(path, ANNOTATION_COLUMNS):
         frames = frame_numbers(batch, path)
-        has = batch.column("has_annotation").fill_null(False).to_numpy(zero_copy_only=False).astype(bool)
+        has = annotated_flags(batch.column("has_annotation"), path, frames)
         sides = set(batch.column("hand_side").drop_null().to_pylist())
         if sides - {side}:
             other = sorted(sides - {side})[0]
@@ -140,12 +141,27 @@ def read_annotation(path: Path, side: str) -> Annotation:
                       pick["betas"], pick["full_pose"], pick["transl"], pick["ego_R"], pick["ego_T"])
 
 
+def annotated_flags(col, path: Path, frames: np.ndarray) -> np.ndarray:
+    """(n,) bool has_annotation; a null is refused, not read as False (that would drop an annotated frame)."""
+    if col.null_count:
+        null = np.flatnonzero(col.is_null().to_numpy(zero_copy_only=False))
+        raise HopeError(f"{path}: field 'has_annotation' is null at frame {frames[null[0]]}")
+    return col.to_numpy(zero_copy_only=False).astype(bool)
+
+
 def check_frames(frames: np.ndarray, path: Path) -> None:
     """Frame numbers start at 1 and occur once (DATA.md): a 0 or a repeat means another numbering."""
     if frames.size and frames.min() < 1:
         raise HopeError(f"{path}: field 'frame' holds {int(frames.min())}, expected frame numbers from 1")
-    if np.unique(frames).size != frames.size:
-        raise HopeError(f"{path}: field 'frame' repeats a frame number")
+    values, counts = np.unique(frames, return_counts=True)
+    if values.size != frames.size:
+        raise HopeError(f"{path}: field 'frame' repeats frame {int(values[counts > 1][0])}")
+
+
+def first_not_finite(rows: np.ndarray, need: np.ndarray) -> int | None:
+    """Index of the first row in `need` holding a NaN or an infinity, None if there is none."""
+    bad = np.flatnonzero(need & ~np.isfinite(rows.reshape(len(rows), -1)).all(1))
+    return int(bad[0]) if bad.size else None
 
 
 @dataclass
@@ -161,27 +177,37 @@ PRESSURE_COLUMNS = ("frame", "force", "pressure_map", "pressure_map_range")
 
 
 def stream_pressure(path: Path) -> Iterator[PressureBatch]:
-    """pressure.parquet batch by batch; pressure_map is checked to be normalised (<= 1 after a uint8 export's
-    /255), its range[1] to be finite and >= 0, the force grid 105 x 185."""
+    """pressure.parquet batch by batch; its frame numbers are checked as the other shards' (from 1, unique over
+    the whole shard), the force grid to be 105 x 185 and finite, pressure_map to be finite and normalised (<= 1
+    after a uint8 export's /255), its range[1] to be finite and >= 0."""
     import pyarrow as pa
 
     from converters.egopressure.release import FORCE_SHAPE
 
+    seen = np.zeros(0, np.int64)
     for batch in iter_batches(path, PRESSURE_COLUMNS):
         frames = frame_numbers(batch, path)
+        seen = np.concatenate([seen, frames])
+        check_frames(seen, path)  # a repeat in a later batch is a repeat too
         force, force_ok = list_rows(batch.column("force"), FORCE_SHAPE, path, "force", frames)
         if not force_ok.all():
             raise HopeError(f"{path}: field 'force' is null at frame {frames[np.argmin(force_ok)]}")
+        bad = first_not_finite(force, force_ok)  # a NaN cell would read like "no sensel under the vertex"
+        if bad is not None:
+            raise HopeError(f"{path}: field 'force' is not finite at frame {frames[bad]}")
         col = batch.column("pressure_map")
         maps, has_map = list_rows(col, PRESSURE_MAP_SHAPE + (1,), path, "pressure_map", frames)
         maps = maps[..., 0]
+        bad = first_not_finite(maps, has_map)  # a NaN texel would make valid vertices "not sensed"
+        if bad is not None:
+            raise HopeError(f"{path}: field 'pressure_map' is not finite at frame {frames[bad]}")
         if pa.types.is_integer(col.type.value_type):
             maps = maps / 255.0  # an earlier uint8 export (the original visualiser divides by 255)
         rng, has_range = list_rows(batch.column("pressure_map_range"), (2,), path, "pressure_map_range", frames)
         lost = np.flatnonzero(has_map & ~has_range)
         if lost.size:
             raise HopeError(f"{path}: field 'pressure_map_range' is null at frame {frames[lost[0]]} that has a map")
-        over = np.flatnonzero(has_map & (np.nanmax(np.where(has_map[:, None, None], maps, 0), axis=(1, 2)) > 1 + 1e-4))
+        over = np.flatnonzero(has_map & (np.where(has_map[:, None, None], maps, 0).max(axis=(1, 2)) > 1 + 1e-4))
         if over.size:
             raise HopeError(f"{path}: field 'pressure_map' exceeds 1 at frame {frames[over[0]]}: not normalised as "
                             "pressure_map_range assumes")

@@ -17,6 +17,8 @@ from hope_data.errors import HopeError
 # The nominal MANO mesh is about 1 mm (at most about 8 mm at a vertex) from the refined released one (mano.py
 # docstring); a mean beyond this means the pose is read in another convention (e.g. the mean pose added).
 MAX_NOMINAL_MEAN_MM = 5.0
+# One frame's own mean beyond this is a bad fit (or a misread row) the sequence mean would hide.
+MAX_FRAME_MEAN_MM = 10.0
 MANO_BATCH = 256
 
 
@@ -56,12 +58,18 @@ def check_world_frame(anno: Annotation, offsets_mm: np.ndarray) -> dict:
     if mean > MAX_NOMINAL_MEAN_MM:
         raise HopeError(f"{anno.path}: field 'full_pose' posed flat-hand (no mean pose, no PCA) lies {mean:.1f} mm "
                         f"from field 'vertices' on average (expected about 1 mm): another pose convention")
+    worst = int(np.nanargmax(offsets_mm))
+    if offsets_mm[worst] > MAX_FRAME_MEAN_MM:
+        raise HopeError(f"{anno.path}: field 'full_pose' posed flat-hand lies {offsets_mm[worst]:.1f} mm from field "
+                        f"'vertices' at frame {int(anno.frames[worst])} (mean over the frame's 778 vertices; at most "
+                        f"{MAX_FRAME_MEAN_MM:g} mm in any frame, about 1 mm expected): a bad fit on that frame")
     z = float(np.median(anno.vertices[anno.annotated][..., 2]))
     if z >= 0:
         raise HopeError(f"{anno.path}: field 'vertices' has median z {z:+.4f} m; the hand should be above the pad "
                         "at z < 0 (+z points down through the pad)")
     return {"frames_annotated": int(anno.annotated.sum()), "median_vertex_z_m": z,
-            "nominal_to_released_mm": {"mean": mean, "max_frame_mean": float(np.nanmax(offsets_mm))}}
+            "nominal_to_released_mm": {"mean": mean, "max_frame_mean": float(offsets_mm[worst]),
+                                       "max_frame": int(anno.frames[worst])}}
 
 
 def sequence_labels(annotation: Path, pressure: Path, side: str, mano_dir: str, uv: ManoUV,
@@ -74,6 +82,9 @@ def sequence_labels(annotation: Path, pressure: Path, side: str, mano_dir: str, 
     negative = maps = 0
     for batch in stream_pressure(pressure):
         rows, found = anno.rows_of(batch.frames)
+        if not found.all():  # the annotation shard has a row for every released frame (has_annotation or not)
+            raise HopeError(f"{pressure}: field 'frame' holds frame {int(batch.frames[~found][0])}, which has no row "
+                            f"in {anno.path.name}")
         use = found & anno.annotated[rows] & np.isfinite(batch.map_max)
         if not use.any():
             continue

@@ -30,12 +30,13 @@ def _rot(axis, deg):
 
 
 def known_sequence(root, mano_dir, *, side="right", z=-0.03, mean_pose=False, mvm_in_metres=False,
-                   gesture="press_palm_low_x5", participant="p_001"):
-    """3 frames (1..3), frame 1 unannotated; camera 1 drops frame 2; the ego camera moves per frame."""
+                   gesture="press_palm_low_x5", participant="p_001", num_frames=3):
+    """`num_frames` frames (1..n, default 3), frame 1 unannotated; camera 1 drops frame 2; the ego camera moves
+    per frame."""
     from hope_data.mano import get_layer, load_mano_arrays, mano_vertices
 
     arrays = load_mano_arrays(mano_dir, side, "as-released")
-    n = 3
+    n = num_frames
     pose = np.zeros((n, 48))
     pose[:, :3] = [np.pi / 2, 0, 0]
     pose[:, 3:] = np.linspace(0, 0.3, 45)
@@ -45,15 +46,16 @@ def known_sequence(root, mano_dir, *, side="right", z=-0.03, mean_pose=False, mv
     verts = mano_vertices(get_layer(mano_dir, side, left_model="as-released"), pose[:, :3], hand_pose, betas, transl)
     ego = np.tile(np.eye(4), (n, 1, 1))
     for f in range(n):
-        ego[f, :3, :3] = _rot([1, 0, 0], 20 + 10 * f)
-        ego[f, :3, 3] = [0.0, 0.1 * f, 0.6]
+        ego[f, :3, :3] = _rot([1, 0, 0], 20 + 10 * (f % 3))  # three poses in turn, however long
+        ego[f, :3, 3] = [0.0, 0.1 * (f % 3), 0.6]
     static = np.eye(4)
     static[:3, :3] = _rot([0, 0, 1], 30)
     static[:3, 3] = [0.05, -0.02, 0.5]
     mvm = static.copy()
     if mvm_in_metres:
         mvm[:3, 3] /= 1000.0  # the writer multiplies by 1000: stored metres would look like this
-    hand = {"frames": np.arange(1, n + 1), "annotated": np.array([False, True, True]), "side": side,
+    annotated = np.arange(1, n + 1) != 1
+    hand = {"frames": np.arange(1, n + 1), "annotated": annotated, "side": side,
             "vertices": verts, "normals": np.zeros_like(verts), "displacement": np.zeros((n, 778)), "betas": betas,
             "full_pose": pose, "transl": transl, "ego_w2c": ego}
     counts = np.zeros((n, 105, 185))
@@ -61,10 +63,12 @@ def known_sequence(root, mano_dir, *, side="right", z=-0.03, mean_pose=False, mv
     pmap = np.zeros((n, 224, 224))
     pmap[:, :, :112] = 0.5  # the palmar chart (u < 0.5) at half the maximum
     pressure = {"force": counts, "map": pmap, "map_max": np.full(n, 2.7125 * 8),
-                "has_map": np.array([False, True, True])}
+                "has_map": annotated.copy()}
     K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
-    cams = [{"token": "d", "K": K, "size": (64, 48), "frames": np.arange(1, 4), "jpegs": [_jpeg()] * 3},
-            {"token": "1", "K": K, "size": (64, 48), "w2c": mvm, "frames": np.array([1, 3]), "jpegs": [_jpeg()] * 2}]
+    static_frames = np.setdiff1d(np.arange(1, n + 1), [2])
+    cams = [{"token": "d", "K": K, "size": (64, 48), "frames": np.arange(1, n + 1), "jpegs": [_jpeg()] * n},
+            {"token": "1", "K": K, "size": (64, 48), "w2c": mvm, "frames": static_frames,
+             "jpegs": [_jpeg()] * len(static_frames)}]
     for side_ in ("right", "left"):
         synth.write_mano_uv(root / "mano_uv" / f"MANO_UV_{side_}.obj", load_mano_arrays(mano_dir, side_, "as-released"))
     unit = synth.write_sequence_files(root, participant, f"{participant}_{gesture}_{side}", hand, pressure, cams)
