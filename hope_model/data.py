@@ -405,21 +405,22 @@ class StoreClips(Dataset):
         return {name: array[offset : offset + length].copy() for name, array in block.items()}
 
     def contact_counts(self, chunk: int = 4096) -> dict:
-        """Over every frame of the selected tracks, read without the other arrays (model.contact_prior's
-        start): per vertex, the frames labelled in contact ("hits") and the frames labelled at all
-        ("labelled", Omega^c; frames without a hand input excluded as in a sample), the frames with a
-        hand input ("frames") and the number of tracks ("tracks")."""
-        hits, labelled = np.zeros(778, dtype=np.int64), np.zeros(778, dtype=np.int64)
-        frames = 0
-        for track in self.tracks:
+        """model.contact_prior's start, over the frames training labels (under a subset, only its frames), read
+        without the other arrays. Per vertex: "hits" (labelled in contact), "labelled" (Omega^c, frames with a
+        hand input as in a sample); "frames" with a hand input and "tracks" counted."""
+        hits, labelled, frames = np.zeros(778, dtype=np.int64), np.zeros(778, dtype=np.int64), 0
+        tracks = [t for t in self.tracks if not self.subset or t.index in self.subset.selected]
+        for track in tracks:
             for a in range(track.start, track.start + track.length, chunk):
                 b = min(a + chunk, track.start + track.length)
                 hand = self.store.read(self.arrays["mano_valid"], a, b).astype(bool)
+                if self.subset:  # the subset's other frames are model input only, never a label
+                    hand &= self.subset.selected[track.index][a - track.start : b - track.start]
                 valid = self.store.read(self.arrays["contact_valid"], a, b).astype(bool) & hand[:, None]
                 hits += (self.store.read(self.arrays["contact"], a, b).astype(bool) & valid).sum(0)
                 labelled += valid.sum(0)
                 frames += int(hand.sum())
-        return {"hits": hits, "labelled": labelled, "frames": frames, "tracks": len(self.tracks)}
+        return {"hits": hits, "labelled": labelled, "frames": frames, "tracks": len(tracks)}
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
         track_index, start, length, first_new = self.windows[i]

@@ -176,6 +176,33 @@ def test_training_clips_take_the_subsets_step_and_count_only_its_labels(stores):
     assert {k: sorted(v) for k, v in counted.items()} == {k: v.rows.tolist() for k, v in sub.tracks.items()}
 
 
+def test_contact_prior_counts_only_the_subsets_frames(stores):
+    """model.contact_prior's start counts the frames the subset labels, not every frame of its tracks:
+    checked against the selection's rows read one frame at a time."""
+    from hope_model.data import StoreClips
+
+    path = stores[1]["dexycb"]
+    store = open_store(path)
+    sub = select_subset(store, "haco")
+    counts = StoreClips(path, clip_len=4, stride=2, split="train", use_rgb=False, subset="haco").contact_counts()
+    hits, labelled, frames = np.zeros(778, np.int64), np.zeros(778, np.int64), 0
+    for index, chosen in sub.tracks.items():
+        t = store.tracks[index]
+        for f in chosen.rows:
+            row = t.start + int(f)
+            if not store.read("mano_valid", row, row + 1)[0]:
+                continue
+            valid = store.read("contact_valid", row, row + 1)[0].astype(bool)
+            hits += valid & store.read("contact", row, row + 1)[0].astype(bool)
+            labelled += valid
+            frames += 1
+    assert 0 < frames < sum(store.tracks[i].length for i in sub.tracks)  # the subset is a strict part
+    assert counts["frames"] == frames and counts["tracks"] == len(sub.tracks)
+    np.testing.assert_array_equal(counts["hits"], hits)
+    np.testing.assert_array_equal(counts["labelled"], labelled)
+    assert hits.sum() > 0
+
+
 def test_config_knows_the_subset_names():
     from hope_model.config import config_from_dict
 
