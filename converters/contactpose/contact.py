@@ -18,8 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from converters.contactpose.release import (TEXTURE_A, TRANSFER_MAX_NEIGHBOURS, TRANSFER_RADIUS_M,
-                                            TRANSFER_THRESHOLD)
+from converters.contactpose.release import TEXTURE_A, TRANSFER_MAX_NEIGHBOURS, TRANSFER_RADIUS_M, TRANSFER_THRESHOLD
 
 _EXTRA_CANDIDATES = 6  # nearest candidates fetched beyond the cap, so that ties at the cap are seen
 

@@ -23,13 +23,24 @@ import typer
 
 from converters.contactpose import release as cp
 from converters.contactpose.contact import DegenerateMap, transfer_labels, transfer_rule
-from converters.contactpose.files import (Annotations, check_map_on_model, read_annotations, read_contact_map,
-                                          read_mano_fits, read_object_model)
+from converters.contactpose.files import (
+    Annotations,
+    check_map_on_model,
+    read_annotations,
+    read_contact_map,
+    read_mano_fits,
+    read_object_model,
+)
 from converters.contactpose.hands import PosedFit, pose_fit, rigid_inverse
 from converters.contactpose.images import read_camera_images
 from converters.conversion import Converter
-from converters.distance_contact import (DEFAULT_CLAMP_MM, DEFAULT_THRESHOLD_MM, DistanceLabeller, RigidPart,
-                                         stored_distance)
+from converters.distance_contact import (
+    DEFAULT_CLAMP_MM,
+    DEFAULT_THRESHOLD_MM,
+    DistanceLabeller,
+    RigidPart,
+    stored_distance,
+)
 from converters.options import ClampMm, ManoDir, Split, ThresholdMm, source_command
 from hope_data.checks import plausible_mano, unit_tracks
 from hope_data.errors import HopeError
@@ -139,11 +150,13 @@ class ContactPoseConverter(Converter):
         }
 
     def _assumptions(self) -> list[str]:
-        rule = ("contact: ContactPose's transfer rule (contact_rule.method 'transfer'; the schema has no rule kind for "
-                "it, so kind is 'none': no stored field re-checks it); raw value 0 = not seen, never a negative"
+        rule = ("contact: ContactPose's transfer rule (contact_rule kind and method 'transfer'; its input, the "
+                "object-side thermal map, is not in the store, so no stored field re-checks it); raw value 0 = not "
+                "seen, never a negative"
                 if self.contact_rule == "transfer" else
                 f"contact: HACO's rule, distance to object_models/<object>.ply (mm -> m) < {self.threshold_mm:g} mm; "
-                "the thermal map's values are not used")
+                "the thermal map's values are not used: a grasp's map (a separate download) is read where present, "
+                "to check it is this object's mesh, and where absent the track meta says contact_map 'absent'")
         return [
             rule,
             f"{cp.mano_fits_name(self.mano_fits)}: pose = 3 global axis-angle + N PCA coefficients relative to the "
@@ -170,8 +183,11 @@ class ContactPoseConverter(Converter):
         fits = read_mano_fits(grasp_dir / cp.mano_fits_name(self.mano_fits), self.mano_fits)
         model_path = self.models_root / cp.object_model_name(object_name)
         model_v, model_f = read_object_model(model_path)
-        cmap = read_contact_map(grasp_dir / cp.contact_map_name(object_name))
-        check_map_on_model(cmap, model_path, model_v)
+        map_path = grasp_dir / cp.contact_map_name(object_name)
+        cmap = None  # the distance rule does not use the map's values: it is only checked, where present
+        if self.contact_rule == "transfer" or map_path.exists():
+            cmap = read_contact_map(map_path)
+            check_map_on_model(cmap, model_path, model_v)
         hands = [h for h in (0, 1) if ann.hand_valid[h] and fits[h] is not None]
         if not hands:
             raise HopeError(f"{grasp_dir / cp.ANNOTATIONS}: field 'hands' has no hand that is valid there and in "
@@ -182,7 +198,8 @@ class ContactPoseConverter(Converter):
         labels = {h: self._labels(posed[h], placement[h], ann.hand_moving[h], cmap, model_v, model_f) for h in hands}
         splits = {p: cp.official_split(p, participant, object_name) for p in cp.PROTOCOLS}
         base_meta = {"participant": participant, "intent": intent, "object": object_name, "splits": splits,
-                     "mano_fits": self.mano_fits, "contact_map_encoding": cmap.encoding,
+                     "mano_fits": self.mano_fits, "contact_map": "read" if cmap is not None else "absent",
+                     "contact_map_encoding": cmap.encoding if cmap is not None else None,
                      "hands_valid": {"annotations": list(ann.hand_valid), "mano_fits": [f is not None for f in fits]},
                      "object_pose_not_optimized": int((~ann.object_pose_optimized).sum())}
         tracks, skipped = [], {}

@@ -1,7 +1,8 @@
 """Readers of one ContactPose grasp's files: annotations.json, mano_fits_<N>.json, the contact map and the object
 model (../shared/formats/contactpose.md sections 3, 5, 6). Each checks what the converter relies on and raises a
-one-line HopeError naming the file and the field; a per-frame value that is missing or not a pose (a null
-annotation) is returned as such, for the converter to mask that frame."""
+one-line HopeError naming the file and the field; a per-frame pose that is explicitly null or not a pose (NaN,
+zero quaternion: a null annotation) is returned as such, for the converter to mask that frame, while a missing key
+or a malformed list is an error."""
 from __future__ import annotations
 
 import functools
@@ -26,12 +27,19 @@ def read_json(path: Path):
         raise HopeError(f"{path}: not valid JSON ({' '.join(str(e).split())[:120]})") from None
 
 
+def _what(value) -> str:
+    """A JSON value for a message: its type and a short repr."""
+    return "null" if value is None else f"{type(value).__name__} {repr(value)[:40]}"
+
+
 def _numbers(value, count: int, where: str, name: str) -> np.ndarray:
     """`count` numbers (NaN included: a value problem, not a structure one)."""
-    if (not isinstance(value, list) or len(value) != count
-            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+    if not isinstance(value, list) or len(value) != count:
         got = f"{len(value)} values" if isinstance(value, list) else type(value).__name__
         raise HopeError(f"{where}: field '{name}' is {got}, expected a list of {count} numbers")
+    for k, v in enumerate(value):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise HopeError(f"{where}: field '{name}' element {k} is {_what(v)}, expected a number")
     return np.asarray(value, np.float64)
 
 
@@ -68,7 +76,7 @@ class Camera:
     cx: float
     cy: float
     sensor: tuple[int, int]  # (W, H) the intrinsics are for: K's width/height where given, else 960 x 540
-    wTc: np.ndarray | None  # camera pose w.r.t. the world; None where it is not a pose
+    wTc: np.ndarray | None  # camera pose w.r.t. the world; None where it is not a pose or the camera is invalid
 
 
 @dataclass
@@ -88,12 +96,19 @@ class Annotations:
 
 
 def _camera(name: str, value, where: str) -> Camera:
-    if name not in CAMERAS:
-        raise HopeError(f"{where}: field 'cameras' names {name!r}, not a ContactPose camera ({', '.join(CAMERAS)})")
+    """A camera entry. Of an invalid one only `valid` is read, as the release's loader reads K and wTc of valid
+    cameras only (dataset.py valid_cameras): its K may be null or zeros and its name need not be a ContactPose one."""
     field = f"cameras.{name}"
-    if not isinstance(value, dict) or not isinstance(value.get("valid"), bool) or not isinstance(value.get("K"), dict):
-        raise HopeError(f"{where}: field '{field}' must hold 'valid' (true/false) and 'K' {{fx, fy, cx, cy}}")
-    K = value["K"]
+    if not isinstance(value, dict) or not isinstance(value.get("valid"), bool):
+        raise HopeError(f"{where}: field '{field}' must be an object with 'valid' true/false")
+    if not value["valid"]:
+        return Camera(name, False, math.nan, math.nan, math.nan, math.nan, sensor=SENSOR_SIZE, wTc=None)
+    if name not in CAMERAS:
+        raise HopeError(f"{where}: field 'cameras' names {name!r}, valid but not a ContactPose camera "
+                        f"({', '.join(CAMERAS)})")
+    K = value.get("K")
+    if not isinstance(K, dict):
+        raise HopeError(f"{where}: field '{field}.K' is {_what(K)}, expected {{fx, fy, cx, cy}} for a valid camera")
     numbers = {}
     for key in ("fx", "fy", "cx", "cy"):
         v = K.get(key)
@@ -108,8 +123,8 @@ def _camera(name: str, value, where: str) -> Camera:
         if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (w, h)):
             raise HopeError(f"{where}: field '{field}.K' width/height are {w!r}/{h!r}, expected positive integers")
         sensor = (w, h)
-    wTc = parse_pose(value.get("wTc"), where, f"{field}.wTc") if value["valid"] else None
-    return Camera(name, value["valid"], sensor=sensor, wTc=wTc, **numbers)
+    wTc = parse_pose(value.get("wTc"), where, f"{field}.wTc")
+    return Camera(name, True, sensor=sensor, wTc=wTc, **numbers)
 
 
 def _frame_poses(frames: list, where: str, moving: tuple[bool, bool]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -122,19 +137,33 @@ def _frame_poses(frames: list, where: str, moving: tuple[bool, bool]) -> tuple[n
             continue
         if not isinstance(fr, dict):
             raise HopeError(f"{where}: field 'frames[{i}]' is {type(fr).__name__}, expected an object")
-        T = parse_pose(fr.get("oTw"), where, f"frames[{i}].oTw")
+        if "oTw" not in fr:  # only an explicit null is a null annotation
+            raise HopeError(f"{where}: field 'frames[{i}].oTw' is missing")
+        T = parse_pose(fr["oTw"], where, f"frames[{i}].oTw")
         if T is not None:
             oTw[i] = T
         optimized[i] = fr.get("object_pose_optimized") is True
-        for h in (0, 1):
-            if not moving[h]:
-                continue
-            poses = fr.get("hTo")
-            value = poses[h] if isinstance(poses, list) and len(poses) == 2 else None
-            T = parse_pose(value, where, f"frames[{i}].hTo[{h}]")
+        if any(moving):
+            _hand_poses(fr, i, where, moving, hTo)
+    return oTw, optimized, hTo
+
+
+def _hand_poses(fr: dict, i: int, where: str, moving: tuple[bool, bool], hTo: np.ndarray) -> None:
+    """Frame i's hTo of each moving hand into hTo[h, i]; an explicit null (the list's or a hand's) leaves NaN."""
+    field = f"frames[{i}].hTo"
+    if "hTo" not in fr:
+        raise HopeError(f"{where}: field '{field}' is missing (a hand is moving)")
+    poses = fr["hTo"]
+    if poses is None:
+        return
+    if not isinstance(poses, list) or len(poses) != 2:
+        got = len(poses) if isinstance(poses, list) else type(poses).__name__
+        raise HopeError(f"{where}: field '{field}' must be a list of 2 ([left, right]), got {got}")
+    for h in (0, 1):
+        if moving[h]:
+            T = parse_pose(poses[h], where, f"{field}[{h}]")
             if T is not None:
                 hTo[h, i] = T
-    return oTw, optimized, hTo
 
 
 def read_annotations(path: Path) -> Annotations:
@@ -228,25 +257,25 @@ class ContactMap:
     path: Path
     vertices: np.ndarray  # (M, 3) object frame, metres
     faces: np.ndarray
-    raw: np.ndarray  # (M,) float64 in [0, 1]: channel 0 of the vertex colour; exactly 0 = not observed
-    encoding: str  # 'uint8/255' or the PLY's float type
+    raw: np.ndarray  # (M,) float64 in [0, 1]: channel 0 of the vertex colour / 255; exactly 0 = not observed
+    encoding: str  # '<the PLY type of red>/255', e.g. 'uint8/255'
 
 
 def read_contact_map(path: Path) -> ContactMap:
-    """The grasp's contact map: vertex colour channel 0 as open3d reads it (uint8 / 255, or the float itself)."""
+    """The grasp's contact map: vertex colour channel 0 as open3d reads it. Its PLY reader (FilePLY.cpp,
+    ReadColorCallback) stores value / 255 whatever the property's type, so a float colour is divided by 255 too
+    (a float map in 0..255 reads as 0..1); the value must lie in [0, 255]."""
     vertices, faces, vertex = _read_ply(path)
     names = vertex.keys() if isinstance(vertex, dict) else (getattr(vertex, "dtype", np.dtype(float)).names or ())
     if "red" not in names:
         raise HopeError(f"{path}: field 'red' (vertex colour) is missing; a contact map holds contact as colour")
     red = np.asarray(vertex["red"]).reshape(-1)
-    if red.dtype == np.uint8:
-        raw, encoding = red.astype(np.float64) / 255.0, "uint8/255"
-    elif red.dtype.kind == "f":
-        raw, encoding = red.astype(np.float64), str(red.dtype)
-    else:
-        raise HopeError(f"{path}: field 'red' has type {red.dtype}, expected uchar or float")
+    if red.dtype.kind not in "uif":
+        raise HopeError(f"{path}: field 'red' has type {red.dtype}, expected a number type (uchar, float, ...)")
+    raw, encoding = red.astype(np.float64) / 255.0, f"{red.dtype}/255"
     if not np.all(np.isfinite(raw)) or raw.min() < 0 or raw.max() > 1:
-        raise HopeError(f"{path}: field 'red' holds values outside [0, 1] (or NaN) for a {encoding} colour")
+        raise HopeError(f"{path}: field 'red' holds values outside [0, 255] (or NaN) for a {red.dtype} colour "
+                        "(read as value / 255, as open3d reads it)")
     if len(raw) != len(vertices):
         raise HopeError(f"{path}: field 'red' has {len(raw)} values for {len(vertices)} vertices")
     return ContactMap(path, vertices, faces, raw, encoding)

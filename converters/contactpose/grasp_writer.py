@@ -143,8 +143,12 @@ def sensor_intrinsics(cam) -> np.ndarray:
     return K
 
 
-def annotations(seq, fit: GraspFit, cameras: list, *, null_frame: int, with_size: bool) -> dict:
+def annotations(seq, fit: GraspFit, cameras: list, *, null_frame: int, with_size: bool,
+                invalid_cameras: dict | None = None) -> dict:
+    """``invalid_cameras``: camera name -> the K written for it (None: ``K: null``), marked ``valid: false`` with a
+    null ``wTc`` (the release's loader reads nothing but ``valid`` of an invalid camera)."""
     part = seq.parts[0]
+    invalid_cameras = invalid_cameras or {}
     frames = []
     for k, wf in enumerate(fit.frames):
         if k == null_frame:
@@ -154,7 +158,9 @@ def annotations(seq, fit: GraspFit, cameras: list, *, null_frame: int, with_size
                        "hTo": [pose_dict(np.eye(4)), pose_dict(np.eye(4))]})
     cams = {}
     for c, name in enumerate(cp.CAMERAS):
-        if c < len(cameras):
+        if name in invalid_cameras:
+            cams[name] = {"valid": False, "K": invalid_cameras[name], "wTc": None}
+        elif c < len(cameras):
             K = sensor_intrinsics(cameras[c])
             entry_K = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
             if with_size:
@@ -185,13 +191,13 @@ def sensor_image(cam, world_frame: int, K: np.ndarray, marker_cam: np.ndarray | 
 
 
 def write_images(grasp_dir: Path, seq, fit: GraspFit, *, dropped_frame: int, missing_camera: bool,
-                 marker: bool) -> None:
+                 marker: bool, invalid_cameras: tuple = ()) -> None:
     """Colour PNGs of each camera, stored rotated; the last camera lacks ``dropped_frame``'s PNG; with
-    ``missing_camera`` the first camera's folder is not written at all."""
+    ``missing_camera`` the first camera's folder is not written at all, nor are ``invalid_cameras``' folders."""
     part, cameras = seq.parts[0], seq.cameras
     for c, cam in enumerate(cameras):
         name = cp.CAMERAS[c]
-        if missing_camera and c == 0:
+        if (missing_camera and c == 0) or name in invalid_cameras:
             continue
         folder = grasp_dir / cp.IMAGE_DIR / name / "color"
         folder.mkdir(parents=True, exist_ok=True)

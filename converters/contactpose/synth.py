@@ -10,7 +10,8 @@ transposed and the middle one rotated, intrinsics for the unrotated sensor, "not
 map, a dropped frame (the last camera's PNG of ``dropped_frame``) and a null annotation (``null_annotation_frame``).
 Opt-in awkward cases are extra copies of the first sequence: ``mismatched_contact_map`` (one vertex fewer than
 its object model), ``null_mano_row`` (the hand's fit row is null), ``missing_camera`` (a valid camera without
-its image folder). ``write`` returns one record per grasp.
+its image folder). ``invalid_cameras`` marks cameras of every grasp ``valid: false`` with a null or zero ``K``
+and no images (which cameras are present is per grasp in the release). ``write`` returns one record per grasp.
 """
 from __future__ import annotations
 
@@ -66,7 +67,7 @@ def write_special_folders(session_dir: Path) -> None:
 
 def write_grasp(root: Path, seq, grasp: tuple[int, str, str], index: int, mano_dir, *, case: str = "",
                 dropped_frame: int = 0, null_annotation_frame: int = 1, marker: bool = False,
-                seed: int = 0, dense: tuple | None = None) -> dict:
+                seed: int = 0, dense: tuple | None = None, invalid_cameras: dict | None = None) -> dict:
     """Write one grasp; returns its record (what a test needs to compute the expected labels another way)."""
     participant, intent, obj = grasp
     rng = np.random.default_rng([seed, index, participant])
@@ -85,27 +86,33 @@ def write_grasp(root: Path, seq, grasp: tuple[int, str, str], index: int, mano_d
     gw.write_ply(grasp_dir / cp.contact_map_name(obj), map_v, map_f, map_grey)
     n = len(fit.frames)
     null_frame = null_annotation_frame if 0 <= null_annotation_frame < n and n > 1 else -1
+    invalid_cameras = dict(invalid_cameras or {})
     gw.write_json(grasp_dir / cp.ANNOTATIONS, gw.annotations(seq, fit, seq.cameras, null_frame=null_frame,
-                                                             with_size=index % 2 == 0))
+                                                             with_size=index % 2 == 0,
+                                                             invalid_cameras=invalid_cameras))
     for num_pca in FITS_WRITTEN:
         gw.write_json(grasp_dir / cp.mano_fits_name(num_pca), gw.mano_rows(fit, num_pca, case == "null_mano_row"))
     dropped = dropped_frame if 0 <= dropped_frame < n and n > 1 else -1
     gw.write_images(grasp_dir, seq, fit, dropped_frame=dropped, missing_camera=case == "missing_camera",
-                    marker=marker)
+                    marker=marker, invalid_cameras=tuple(invalid_cameras))
+    cameras = [c for c in cp.CAMERAS[:len(seq.cameras)] if c not in invalid_cameras]
+    last = cp.CAMERAS[len(seq.cameras) - 1]
     write_special_folders(root / cp.GRASPS_DIR / session)
     return {"unit": f"{session}/{obj}", "index": index, "case": case, "participant": participant, "intent": intent,
             "object": obj, "side": fit.side, "world_frames": fit.frames.tolist(), "num_frames": n,
-            "cameras": list(cp.CAMERAS[:len(seq.cameras)]), "null_frame": null_frame,
-            "dropped": {cp.CAMERAS[len(seq.cameras) - 1]: [dropped]} if dropped >= 0 else {},
+            "cameras": cameras, "null_frame": null_frame,
+            "dropped": {last: [dropped]} if dropped >= 0 and last in cameras else {},
             "hand_object_vertices": fit.hand_vertices, "object_vertices": map_v, "grey": map_grey,
             "splits": {p: cp.official_split(p, participant, obj) for p in cp.PROTOCOLS}}
 
 
 def write(out_dir, sequences: list, *, mano_dir=None, grasps: list | None = None, dropped_frame: int = 0,
           null_annotation_frame: int = 1, mismatched_contact_map: bool = False, null_mano_row: bool = False,
-          missing_camera: bool = False, marker: bool = False, seed: int = 0) -> list[dict]:
+          missing_camera: bool = False, marker: bool = False, seed: int = 0,
+          invalid_cameras: dict | None = None) -> list[dict]:
     """Write one grasp per sequence (``grasps``: (participant, intent, object) each; default training objects and
-    participants), then the awkward copies of the first sequence that the flags ask for."""
+    participants), then the awkward copies of the first sequence that the flags ask for. ``invalid_cameras``:
+    camera name -> the K written for it (None: ``K: null``), marked invalid in every grasp."""
     from hope_data.synth.world import standin_dir
 
     mano_dir = Path(mano_dir) if mano_dir is not None else standin_dir()
@@ -122,13 +129,13 @@ def write(out_dir, sequences: list, *, mano_dir=None, grasps: list | None = None
     for i, (seq, grasp) in enumerate(zip(sequences, grasps)):
         records.append(write_grasp(root, seq, grasp, i, mano_dir, dropped_frame=dropped_frame,
                                    null_annotation_frame=null_annotation_frame, marker=marker, seed=seed,
-                                   dense=first_dense if i == 0 else None))
+                                   dense=first_dense if i == 0 else None, invalid_cameras=invalid_cameras))
     asked = [c for c, flag in zip(AWKWARD_CASES, (mismatched_contact_map, null_mano_row, missing_camera)) if flag]
     for k, case in enumerate(asked):
         grasp = (_COPY_PARTICIPANTS[k], "use", grasps[0][2])
         records.append(write_grasp(root, sequences[0], grasp, 0, mano_dir, case=case, dropped_frame=dropped_frame,
                                    null_annotation_frame=null_annotation_frame, marker=marker, seed=seed,
-                                   dense=first_dense))
+                                   dense=first_dense, invalid_cameras=invalid_cameras))
     return records
 
 

@@ -352,19 +352,33 @@ def test_wrong_pca_count_and_degenerate_map_fail_naming_the_field(world, mano_di
 
 
 def test_float_colours_are_read_as_open3d_reads_them(tmp_path):
+    """open3d's PLY reader (FilePLY.cpp ReadColorCallback) stores value / 255 for every colour type: a float map
+    in 0..255 reads as 0..1, one in [0, 1] as 0..1/255; above 255 is not a colour open3d could read in [0, 1]."""
     from converters.contactpose.files import read_contact_map
 
     mesh = trimesh.creation.icosphere(1)
-    values = np.linspace(0, 1, len(mesh.vertices)).astype(np.float32)
-    header = ("ply\nformat ascii 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\n"
-              "property float red\nproperty float green\nproperty float blue\nelement face {}\n"
-              "property list uchar int vertex_indices\nend_header\n").format(len(mesh.vertices), len(mesh.faces))
-    rows = [f"{x} {y} {z} {c} {c} {c}" for (x, y, z), c in zip(mesh.vertices, values)]
-    rows += [f"3 {a} {b} {c}" for a, b, c in mesh.faces]
-    (tmp_path / "m.ply").write_text(header + "\n".join(rows) + "\n")
-    cmap = read_contact_map(tmp_path / "m.ply")
-    np.testing.assert_allclose(cmap.raw, values, atol=1e-7)
-    assert cmap.encoding == "float32" and cmap.raw[0] == 0.0
+
+    def write(values, kind="float"):
+        header = ("ply\nformat ascii 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\n"
+                  f"property {kind} red\nproperty {kind} green\nproperty {kind} blue\nelement face {{}}\n"
+                  "property list uchar int vertex_indices\nend_header\n").format(len(mesh.vertices), len(mesh.faces))
+        rows = [f"{x} {y} {z} {c} {c} {c}" for (x, y, z), c in zip(mesh.vertices, values)]
+        rows += [f"3 {a} {b} {c}" for a, b, c in mesh.faces]
+        (tmp_path / "m.ply").write_text(header + "\n".join(rows) + "\n")
+        return read_contact_map(tmp_path / "m.ply")
+
+    unit = np.linspace(0, 1, len(mesh.vertices)).astype(np.float32)
+    cmap = write(unit * 255)
+    np.testing.assert_allclose(cmap.raw, unit.astype(np.float64), atol=1e-6)
+    assert cmap.encoding == "float32/255" and cmap.raw[0] == 0.0 and cmap.raw[-1] == 1.0
+    np.testing.assert_allclose(write(unit).raw, unit / 255.0, atol=1e-9)
+    grey = np.arange(len(mesh.vertices)) % 256
+    cmap = write(grey, "uchar")
+    np.testing.assert_array_equal(cmap.raw, grey / 255.0)
+    assert cmap.encoding == "uint8/255"
+    with pytest.raises(HopeError, match=r"m.ply: field 'red' holds values outside \[0, 255\] \(or NaN\) for a "
+                                        r"float32 colour"):
+        write(np.where(np.arange(len(mesh.vertices)) == 3, 255.5, unit))
 
 
 def test_a_moving_hand_follows_hTo_and_gets_no_transfer_label(world, mano_dir, tmp_path):
