@@ -3,14 +3,16 @@ the projected wall time for the paper's 536k frames and the full releases on 16 
 
 Every registered source (converters.registry) is benchmarked, with its sizes and its release's figures
 from BENCH; a source with a benchmark of its own is named in SEPARATE, and one in neither gets a row
-saying it was not measured.
+saying it was not measured. A source with several releases has a BENCH key per release (arctic: full
+resolution; arctic_cropped: its cropped_images/, converted with --images cropped_images), each a row.
 Raw data: the source's synthetic dataset as hope-synth writes it (its synth module's PLAN and fixture
 writer, converters.synth_datasets; the sources that read a hand reconstructor's estimates get them) on
 the generated stand-in hand, then every JPEG replaced by a distinct photo-like JPEG of the release's
 size (a comment segment makes each frame's bytes unique, so only images the source itself shares are
-deduplicated). The converter is the one its `hope-convert` command builds from the dataset's command
-line. Per-core figures are CPU seconds: the parent's own CPU (the store writer and the pool) and its
-workers' (RUSAGE_CHILDREN) are measured apart.
+deduplicated; a release whose views differ in size, as ARCTIC's cropped one, gets each view's). The
+converter is the one its `hope-convert` command builds from the dataset's command line. Per-core figures
+are CPU seconds: the parent's own CPU (the store writer and the pool) and its workers' (RUSAGE_CHILDREN)
+are measured apart.
 
 Projection on 16 cores, per source: frames/s = min(15 workers / conversion CPU per frame,
 1 / writer CPU per frame, disk bandwidth / (raw bytes read + store bytes written) per frame), from
@@ -54,6 +56,12 @@ class SourceBench:
     release: str  # the release's size, as ../shared/formats states it
     release_count: int
     release_counts: str = "images"  # what release_count counts: images, or frames (hands x images)
+    source: str | None = None  # the registered source, where the key names one of its releases (else the key)
+    jpeg_sizes: tuple = ()  # ((glob, image), ...) where the release's image size differs by part of the tree
+    camera_size: tuple[int, int] = (640, 480)  # the synthetic cameras' (width, height): misc.json image_size, K
+    flags: tuple = ()  # the writer's flags, ((name, value), ...)
+    convert_args: tuple[str, ...] = ()  # hope-convert options after the dataset's own
+    drop: str | None = None  # a folder (glob under RAW) the release lacks, removed after writing
 
 
 # Release sizes from ../shared/formats (images; frames = images x hands per image, measured below). Images:
@@ -68,40 +76,60 @@ BENCH = {
                           "582k images: 10 subjects x 100 sequences x 8 cameras x ~72.7 frames", 582_000),
     # all 9 views, as the release: 1 egocentric (decoded, undistorted, re-encoded) to 8 allocentric (checked)
     "arctic": SourceBench(3, (8, 30), 9, (2000, 2800, 310), "**/images/**/*.jpg",
-                          "2.1M images, 9 views (649 GB full resolution)", 2_100_000),
+                          "2.1M images, 9 views (649 GB full resolution)", 2_100_000, camera_size=(2800, 2000)),
+    # the release most labs train on (formats/arctic.md 8): view 0 the whole frame resized by 0.3, views 1-8
+    # 1000 x 1000 crops; 116 GB / 2.1M = 55 KB a JPEG. The cameras are the full release's, as misc.json states
+    # them: the converter derives the cropped egocentric K from that size (int(0.3 W) x int(0.3 H) = 840 x 600)
+    "arctic_cropped": SourceBench(3, (8, 30), 9, (1000, 1000, 55), "**/cropped_images/**/*.jpg",
+                                  "2.1M images, 9 views (116 GB cropped_images)", 2_100_000, source="arctic",
+                                  jpeg_sizes=(("**/cropped_images/*/*/0/*.jpg", (600, 840, 55)),
+                                              ("**/cropped_images/*/*/[1-8]/*.jpg", (1000, 1000, 55))),
+                                  camera_size=(2800, 2000), flags=(("cropped_images", True),),
+                                  convert_args=("--images", "cropped_images"), drop="arctic_data/data/images"),
 }
 SEPARATE = {"mow": "bench_mow.py (single images: seconds per entry against HACO's labelling)",
             "contactpose": "bench_contactpose.py (its release holds PNGs, which this bench's JPEG swap does not fit)",
             "egopressure": "bench_egopressure.py (camera-frames per second and memory as sequences grow)"}
 
 
+def registry_source(key: str) -> str:
+    """The registered source a BENCH key converts (arctic_cropped: arctic)."""
+    return BENCH[key].source or key
+
+
 def benchmarked_sources() -> tuple[list[str], list[str]]:
-    """(the registered sources this bench converts, those it has no entry for), in registry order."""
+    """(the BENCH keys this bench converts, the registered sources it has no entry for), in registry order."""
     from converters.registry import NAMES
 
-    return [n for n in NAMES if n in BENCH], [n for n in NAMES if n not in BENCH and n not in SEPARATE]
+    keys = [key for name in NAMES for key in BENCH if registry_source(key) == name]
+    covered = {registry_source(key) for key in keys}
+    return keys, [n for n in NAMES if n not in covered and n not in SEPARATE]
 
 
-def _base_jpeg(source: str) -> bytes:
+def _base_jpeg(image: tuple[int, int, int]) -> bytes:
     from bench_store import _jpegs
 
-    h, w, kb = BENCH[source].image
+    h, w, kb = image
     return _jpegs(h, w, kb, count=1)[0]
 
 
 def replace_jpegs(raw: Path, source: str) -> int:
-    """Every JPEG the writer wrote under ``raw``, replaced by a distinct one of the release's size."""
+    """Every JPEG the writer wrote under ``raw``, replaced by a distinct one of the release's size (``source``: a
+    BENCH key; its jpeg_sizes, where given, size each part of the tree)."""
     from bench_store import distinct_jpeg
 
-    base, where, n = _base_jpeg(source), BENCH[source].jpegs, 0
-    if not where.startswith("hdf5:"):
-        for p in sorted(raw.glob(where)):
-            p.write_bytes(distinct_jpeg(base, str(p)))
-            n += 1
+    spec, n = BENCH[source], 0
+    if not spec.jpegs.startswith("hdf5:"):
+        for where, image in spec.jpeg_sizes or ((spec.jpegs, spec.image),):
+            base = _base_jpeg(image)
+            for p in sorted(raw.glob(where)):
+                p.write_bytes(distinct_jpeg(base, str(p)))
+                n += 1
         return n
     import h5py
 
-    _, files, name = where.split(":")
+    base = _base_jpeg(spec.image)
+    _, files, name = spec.jpegs.split(":")
     for path in sorted(raw.glob(files)):
         with h5py.File(path, "r+") as f:
             for clip in list(f["data"]):
@@ -118,16 +146,21 @@ def replace_jpegs(raw: Path, source: str) -> int:
 def write_raw(source: str, raw: Path, mano_dir: Path, quick: bool) -> list[str]:
     """The source's synthetic dataset under ``raw``, JPEGs replaced; returns its hope-convert argv (STORE: the
     output store)."""
+    import shutil
+
     from converters.registry import source as registered
     from converters.synth_datasets import make_sequences, write_dataset
 
-    spec = BENCH[source]
-    seqs = make_sequences(source, spec.sequences, spec.frames[0 if quick else 1], 0, mano_dir, render=False,
-                          num_cameras=spec.cameras)
-    estimates = "hope" if registered(source).reads_estimates else None  # else the release's own MANO fits
-    ds = write_dataset(source, raw, seqs, mano_dir, estimates=estimates)
+    spec, name = BENCH[source], registry_source(source)
+    width, height = spec.camera_size
+    seqs = make_sequences(name, spec.sequences, spec.frames[0 if quick else 1], 0, mano_dir, render=False,
+                          num_cameras=spec.cameras, width=width, height=height)
+    estimates = "hope" if registered(name).reads_estimates else None  # else the release's own MANO fits
+    ds = write_dataset(name, raw, seqs, mano_dir, estimates=estimates, flags=dict(spec.flags))
+    for folder in raw.glob(spec.drop) if spec.drop else ():
+        shutil.rmtree(folder)  # not read, and not counted as read: the release holds no such folder
     replace_jpegs(raw, source)
-    return ds.commands("STORE")[0]
+    return ds.commands("STORE")[0] + list(spec.convert_args)
 
 
 class _Built(Exception):

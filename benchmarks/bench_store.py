@@ -14,7 +14,8 @@ process; on a shared machine the CPU figures are the fairer ones.
   second thread instead of in line; `ratio_to_write_and_sha256` / `_blake3` compare with a
   plain write that also hashes every byte (the least a store that vouches for its bytes must do).
   Issue 36 (before: sha256; after: blake3, flat image-region files, no re-opened arrays): see
-  benchmarks/results_store_write.md.
+  benchmarks/results_store_write.md. `store_write_to_disk` times the store write and the plain write
+  until syncfs(2) returns (the bytes on the disk, as a release larger than the page cache meets them).
 - read amplification: bytes decompressed / bytes used for an epoch of T=10, stride-5 clips.
   Before: every clip read on its own from 256-frame chunks (the previous layout and reader: zarr
   decodes whole chunks), computed from the chunk geometry. After: tracks read whole through the
@@ -111,7 +112,47 @@ def write_store(out, tracks: int, frames: int, jpegs) -> tuple[float, int]:
     return time.perf_counter() - t0, nbytes
 
 
-def _plain_write(path: Path, tracks, checksum: str | None = None) -> tuple[float, float]:
+def _sync_file_system(path: Path) -> None:
+    """Flush the dirty pages of the file system holding `path` (syncfs(2); os.sync where libc lacks it)."""
+    import ctypes
+    import os
+
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        if ctypes.CDLL(None, use_errno=True).syncfs(fd) != 0:
+            os.sync()
+    except AttributeError:
+        os.sync()
+    finally:
+        os.close(fd)
+
+
+def _to_disk(write, folder: Path) -> float:
+    """Wall seconds of `write()` (it writes under `folder` and keeps what it wrote) plus the flush of its bytes
+    to the disk; the file system is flushed first, so no earlier write is counted."""
+    _sync_file_system(folder)
+    t0 = time.perf_counter()
+    write()
+    _sync_file_system(folder)
+    return time.perf_counter() - t0
+
+
+def _disk_rows(tmp: Path, ts, nbytes: int, reps: int) -> list[dict]:
+    """The store write and the plain write of the same bytes, each until its bytes are on the disk (what a
+    release larger than the page cache meets); turns and fastest rounds as in _store_write_rows."""
+    plain, store = [], []
+    for _ in range(reps):
+        plain.append(_to_disk(lambda: _plain_write(tmp / "plain.bin", ts, keep=True), tmp))
+        (tmp / "plain.bin").unlink()
+        store.append(_to_disk(lambda: _timed_store_write(tmp / "w", ts, hash_thread=False, keep=True), tmp))
+        shutil.rmtree(tmp / "w")
+    pw, sw, mb = min(plain), min(store), nbytes / 1e6
+    return [{"name": "store_write_to_disk", "value": mb / sw, "unit": "MB/s", "reference": mb / pw, "ratio": pw / sw,
+             "target": "ratio >= 0.5", "note": "both timed until syncfs(2) returns: the bytes are on the disk"},
+            {"name": "plain_file_write_to_disk", "value": mb / pw, "unit": "MB/s"}]
+
+
+def _plain_write(path: Path, tracks, checksum: str | None = None, keep: bool = False) -> tuple[float, float]:
     """(wall, cpu) seconds to write the tracks' bytes to one file (and hash them with `checksum`, sha256 or
     blake3: the least any store that vouches for its bytes must do)."""
     from hope_data.store.hashing import new_hasher
@@ -125,11 +166,13 @@ def _plain_write(path: Path, tracks, checksum: str | None = None) -> tuple[float
                 if h is not None:
                     h.update(buf)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    path.unlink()
+    if not keep:
+        path.unlink()
     return wall, cpu
 
 
-def _timed_store_write(out: Path, tracks, hash_thread: bool) -> tuple[float, float, float, float, float]:
+def _timed_store_write(out: Path, tracks, hash_thread: bool, keep: bool = False) -> tuple[float, float, float, float,
+                                                                                         float]:
     """(wall, cpu, worker wall, worker cpu, calling thread's cpu) seconds of one whole store write: every unit
     prepared (the worker's part, timed apart) and added, then published. cpu counts every thread; the calling
     thread's alone is what a write costs where the hash and chunk threads find a free core."""
@@ -145,7 +188,8 @@ def _timed_store_write(out: Path, tracks, hash_thread: bool) -> tuple[float, flo
             w.mark_unit_done(t.sequence, 1)
         w.publish()
     wall, cpu, main = time.perf_counter() - t0, time.process_time() - c0, time.thread_time() - m0
-    shutil.rmtree(out)  # before the next case: its dirty pages are never written back to slow that one down
+    if not keep:
+        shutil.rmtree(out)  # before the next case: its dirty pages are never written back to slow that one down
     return wall, cpu, t_prep, c_prep, main
 
 
@@ -294,6 +338,9 @@ def run(quick: bool) -> list[dict]:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         rows += _store_write_rows(tmp, tracks, frames, big, reps=2 if quick else 3)
+        ts = [_track(i, frames, big) for i in range(tracks)]
+        rows += _disk_rows(tmp, ts, _payload(ts), reps=2 if quick else 3)
+        del ts
         secs, nbytes = write_store(tmp / "full", tracks, frames, big)
         n = tracks * frames
         store = open_store(tmp / "full")
