@@ -178,11 +178,12 @@ class EgoPressureConverter(Converter):
 def written_summary(tracks) -> dict:
     """The manifest's `egopressure` entry: the UV labels against the pad projection pooled over the store's
     sequences (each once), the nominal-vs-released mesh offsets, frames, the camera-frames dropped for a bad JPEG
-    (over every track) and the split of each participant."""
+    (over every track) and the split of each participant (the sorted list of them where a per-sequence split file
+    puts its sequences in several)."""
     agreement, seen, offsets, counts, splits = Agreement(), set(), [], {}, {}
     bad_jpegs = 0
     for t in tracks:
-        splits.setdefault(t.meta.get("participant"), t.split)
+        splits.setdefault(t.meta.get("participant"), set()).add(t.split)
         bad_jpegs += int(t.meta.get("frames_dropped_bad_jpeg_count", 0))  # per camera: every track counts
         if t.sequence in seen:
             continue
@@ -197,4 +198,4 @@ def written_summary(tracks) -> dict:
     return {"pad_cross_check": agreement.summary(), "sequences": len(seen), **counts,
             "camera_frames_dropped_bad_jpeg": bad_jpegs,
             "nominal_to_released_mean_mm": float(np.mean(offsets)) if offsets else None,
-            "split_of_participant": dict(sorted(splits.items()))}
+            "split_of_participant": {p: next(iter(v)) if len(v) == 1 else sorted(v) for p, v in sorted(splits.items())}}

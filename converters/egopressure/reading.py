@@ -21,14 +21,16 @@ def _short(e: Exception) -> str:
 
 
 def open_shard(path: Path, columns: tuple[str, ...]):
-    """A pyarrow ParquetFile that holds `columns`; HopeError for a missing, truncated or other file."""
+    """A pyarrow ParquetFile that holds `columns`; HopeError for a missing, truncated or other file. Pages that
+    carry a CRC (Parquet's optional page checksum) are verified as they are read: a damaged page then fails its
+    row group instead of reading as changed values. A file written without checksums cannot be checked so."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     if not path.is_file():
         raise HopeError(f"{path}: file is missing")
     try:
-        shard = pq.ParquetFile(path)
+        shard = pq.ParquetFile(path, page_checksum_verification=True)
     except (pa.ArrowException, OSError) as e:
         raise HopeError(f"{path}: field 'footer': truncated or not a Parquet file ({_short(e)})") from None
     names = set(shard.schema_arrow.names)

@@ -149,3 +149,25 @@ def test_bad_jpegs_are_counted_beyond_the_listed_20(tmp_path, mano_dir):
     assert list(meta["cam-1"]["frames_dropped_bad_jpeg"])[:2] == ["3", "4"]
     assert meta["cam-d"]["frames_dropped_bad_jpeg_count"] == 0
     assert report.manifest["egopressure"]["camera_frames_dropped_bad_jpeg"] == 22
+
+
+@pytest.mark.attack("EgoPressure annotation.parquet written with page checksums, 256 bytes of a data page zeroed "
+                    "(the footer intact)", "that sequence fails with one line naming annotation.parquet: the page's "
+                    "CRC does not match; without checksums in the file the same damage is not detectable")
+def test_a_damaged_page_with_a_checksum_is_refused(tmp_path, mano_dir):
+    def damaged_page(folder):
+        path = folder / "annotation.parquet"
+        pq.write_table(pq.read_table(path), path, row_group_size=synth.ROW_GROUP, write_page_checksum=True,
+                       compression="none")
+        data = bytearray(path.read_bytes())
+        start = data.index(np.asarray(pq.read_table(path).column("vertices").to_pylist()[2][0],
+                                      np.float32).tobytes())  # frame 3's first vertex, inside a data page
+        data[start : start + 256] = bytes(256)
+        path.write_bytes(bytes(data))
+        assert pq.ParquetFile(path).read().num_rows == 3  # read without verification: no error, changed values
+
+    report, bad, good = _bad_beside_good(tmp_path, mano_dir, damaged_page)
+    path = tmp_path / "raw/data" / bad / "annotation.parquet"
+    message = report.failed[bad]
+    assert message.startswith(f"{path}: field ") and "damaged" in message and "CRC" in message, message
+    _assert_fails_alone(tmp_path, report, bad, good, message)

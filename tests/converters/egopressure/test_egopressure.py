@@ -294,6 +294,20 @@ def test_default_split_by_participant_and_split_file(tmp_path, mano_dir):
         EgoPressureConverter(tmp_path / "raw", mano_dir, mano_uv=tmp_path / "raw/mano_uv", split_file=split)
 
 
+def test_summary_lists_every_split_of_a_participant():
+    """A per-sequence split file can put one participant's sequences in two splits: the manifest says both."""
+    from types import SimpleNamespace
+
+    from converters.egopressure.converter import written_summary
+
+    def track(participant, sequence, split):
+        return SimpleNamespace(meta={"participant": participant}, sequence=sequence, split=split)
+
+    tracks = [track("p_001", "p_001/a", "train"), track("p_001", "p_001/a", "train"),
+              track("p_001", "p_001/b", "test"), track("p_002", "p_002/a", "val")]
+    assert written_summary(tracks)["split_of_participant"] == {"p_001": ["test", "train"], "p_002": "val"}
+
+
 def test_cli_converts_one_static_camera_and_the_head_camera(tmp_path, mano_dir):
     import typer
     from typer.testing import CliRunner
