@@ -51,11 +51,9 @@ def decode_jpeg_strict(data: bytes, *, grey: bool = False, eighth: bool = False)
     DCT (about a third of a full decode). EXIF orientation is ignored, as the raw pixels."""
     import simplejpeg
 
+    scale = {"min_height": 1, "min_width": 1, "min_factor": 8} if eighth else {}
     try:
-        if eighth:
-            return simplejpeg.decode_jpeg(data, "GRAY" if grey else "BGR", min_height=1, min_width=1, min_factor=8,
-                                          strict=True), ""
-        return simplejpeg.decode_jpeg(data, "GRAY" if grey else "BGR", strict=True), ""
+        return simplejpeg.decode_jpeg(data, "GRAY" if grey else "BGR", strict=True, **scale), ""
     except ValueError as e:  # libjpeg's error or warning, one line
         return None, " ".join(str(e).split())[:160]
 

@@ -17,14 +17,15 @@ def read_image(raw: Path, image_id: str) -> tuple[bytes, int, int, bool]:
     if not path.is_file():
         raise HopeError(f"{path}: image is missing (poses.json field 'image_id')")
     data = path.read_bytes()
-    if data[:3] == b"\xff\xd8\xff":  # libjpeg's warnings (damaged data) refuse the image, as check_jpeg does
+    is_jpeg = data[:3] == b"\xff\xd8\xff"
+    if is_jpeg:  # libjpeg's warnings (damaged data) refuse the image, as check_jpeg does
         img, why = decode_jpeg_strict(data)
     else:
         img, why = (cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None), ""
     if img is None:
         reason = f": {why}" if why else ""
         raise HopeError(f"{path}: image does not decode (poses.json field 'image_id' {image_id!r}){reason}")
-    if data[:3] != b"\xff\xd8\xff":  # the store holds JPEG: a PNG saved as .jpg is re-encoded
+    if not is_jpeg:  # the store holds JPEG: a PNG saved as .jpg is re-encoded
         return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes(), img.shape[0], img.shape[1], True
     return data, img.shape[0], img.shape[1], False
 
