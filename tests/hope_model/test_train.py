@@ -231,6 +231,9 @@ def _ddp_worker(rank, world, init_file, batch, out):
     dist.barrier()
     del model
     dist.destroy_process_group()
+    # gloo's threads can still abort in the C++ teardown at interpreter exit ("terminate called without an active
+    # exception", SIGABRT, about one full suite in five here): the work is done and saved, so leave without it
+    os._exit(0)
 
 
 def _ddp_config():
