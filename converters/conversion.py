@@ -270,30 +270,29 @@ def _convert_units(converter: Converter, writer: StoreWriter, units: list[str], 
             stop.unit_recorded()
         bar.update()
 
-    # started first: the workers start while the first unit converts here
-    pool, _ = start_pool(workers, converter) if workers > 1 and len(todo) > 1 else (None, [])
+    pool = None
+    if workers > 1 and len(todo) > 1:
+        pool, _ = start_pool(workers, converter, writer.image_chunk_bytes)
     try:
-        queue = iter(todo)
-        # In this process until the store has its layout (the first unit converted sets the chunk sizes).
-        while pool is None or writer.image_chunk_bytes is None:
-            unit = next(queue, None)
-            if unit is None:
-                break
-            consume(*convert_one(converter, unit, writer.attrs, writer.scratch, writer.image_chunk_bytes))
-        if pool:
-            # Results are written in unit order, with at most 2 x workers units in flight (bounded memory).
+        if pool is None:
+            for unit in todo:  # the first unit converted sets the store's chunk sizes
+                consume(*convert_one(converter, unit, writer.attrs, writer.scratch, writer.image_chunk_bytes))
+        else:
+            # Every unit to the pool, the first included (the workers settle the image chunk size among
+            # themselves); results are written in unit order, at most 2 x workers units in flight.
             job = partial(convert_one, converter, attrs=writer.attrs, scratch=writer.scratch,
                           image_chunk_bytes=writer.image_chunk_bytes)
+            queue = iter(enumerate(todo))
             pending: deque = deque()
-            for unit in queue:
-                pending.append(pool.submit(job, unit))
+            for index, unit in queue:
+                pending.append(pool.submit(job, unit, index=index))
                 if len(pending) >= 2 * workers:
                     break
             while pending:
                 consume(*pending.popleft().result())
                 nxt = next(queue, None)
                 if nxt is not None:
-                    pending.append(pool.submit(job, nxt))
+                    pending.append(pool.submit(job, nxt[1], index=nxt[0]))
     except BaseException:
         if pool:
             stop_pool(pool)

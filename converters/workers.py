@@ -7,6 +7,10 @@ workers are forked from multiprocessing's fork server, which imports what every 
 converter's module and, for a MANO source, `hope_data.mano` with torch: seconds per process) and holds
 no threads or open stores; elsewhere they are spawned and each imports those itself. What else a source
 needs for a unit (its image and mesh readers) loads with the worker's first unit.
+
+Every unit goes to the pool at once, the first one included, although the first unit to convert sets the
+store's image chunk size: the workers settle it among themselves (`ImageChunkChoice`), so that no core
+waits while one unit converts alone.
 """
 from __future__ import annotations
 
@@ -17,10 +21,11 @@ import pickle
 import sys
 import traceback
 from concurrent.futures import Future, ProcessPoolExecutor
+from functools import partial
 from pathlib import Path
 
 from hope_data.errors import HopeError
-from hope_data.store import PreparedUnit, StoreWriteError, prepare_unit
+from hope_data.store import IMAGE_CHUNK_BYTES, PreparedUnit, StoreWriteError, image_chunk_for, prepare_unit
 
 
 class ConversionStopped(HopeError):
@@ -28,15 +33,63 @@ class ConversionStopped(HopeError):
     unit boundary; every unit finished before it is durable and `--resume` continues after it."""
 
 
+class ImageChunkChoice:
+    """The store's image_bytes chunk size, settled among a pool's workers as one process would settle it:
+    the first unit in order that converts chooses it from its own JPEG bytes (image_chunk_for), or takes
+    IMAGE_CHUNK_BYTES when it has none, as the writer does; a unit that fails passes the turn to the next.
+
+    A unit whose turn has not come waits, once converted, before it writes its images; the unit holding
+    the turn never waits, and the pool hands units out in order, so the turn's holder is always running.
+    """
+
+    def __init__(self, context, known: int | None):
+        self._cond = context.Condition()
+        self._chunk = context.Value("q", known or 0, lock=False)  # 0: not chosen yet
+        self._turn = context.Value("q", 0, lock=False)  # index of the unit that chooses
+
+    def choose(self, index: int, unit_image_bytes: int) -> int:
+        with self._cond:
+            while not self._chunk.value and self._turn.value != index:
+                self._cond.wait()
+            if not self._chunk.value:
+                self._chunk.value = image_chunk_for(unit_image_bytes)
+                self._cond.notify_all()
+            return int(self._chunk.value)
+
+    def unit_done(self, index: int, converted: bool) -> None:
+        with self._cond:
+            if self._chunk.value or self._turn.value != index:
+                return
+            if converted:  # converted without a single image: the writer's default
+                self._chunk.value = IMAGE_CHUNK_BYTES
+            else:
+                self._turn.value = index + 1
+            self._cond.notify_all()
+
+
+_CHUNK_CHOICE: ImageChunkChoice | None = None  # this worker's share of the pool's choice (worker_init)
+
+
 def convert_one(converter, unit: str, attrs: dict, scratch: Path, image_chunk_bytes: int | None,
-                ) -> tuple[str, PreparedUnit | None, str | None]:
+                index: int | None = None) -> tuple[str, PreparedUnit | None, str | None]:
     """Convert and prepare one unit (checks, concatenation, image region); never raises, so one broken
-    sequence cannot stop the others."""
+    sequence cannot stop the others. index: the unit's place in the run, in a pool whose workers settle
+    the image chunk size (ImageChunkChoice) while `image_chunk_bytes` is None."""
+    choice = _CHUNK_CHOICE if index is not None and image_chunk_bytes is None else None
+    result = _convert_one(converter, unit, attrs, scratch, image_chunk_bytes,
+                          partial(choice.choose, index) if choice else image_chunk_for)
+    if choice:
+        choice.unit_done(index, result[1] is not None)
+    return result
+
+
+def _convert_one(converter, unit, attrs, scratch, image_chunk_bytes, choose_chunk):
     try:
         tracks = list(converter.convert_unit(unit))
         if not tracks:
             raise HopeError(f"{unit}: no track could be made")
-        return unit, prepare_unit(unit, tracks, attrs, scratch, image_chunk_bytes, converter.frame_arrays()), None
+        return unit, prepare_unit(unit, tracks, attrs, scratch, image_chunk_bytes, converter.frame_arrays(),
+                                  choose_chunk=choose_chunk), None
     except (StoreWriteError, ConversionStopped):  # the disk or a stop signal, not the unit: stop the run
         raise
     except HopeError as e:
@@ -46,12 +99,15 @@ def convert_one(converter, unit: str, attrs: dict, scratch: Path, image_chunk_by
         return unit, None, f"{unit}: {type(e).__name__}: {e} (at {Path(tb.filename).name}:{tb.lineno})"
 
 
-def worker_init() -> None:
+def worker_init(chunk_choice: ImageChunkChoice | None = None) -> None:
     """One thread per worker (the pool is the parallelism), and exit when the converting process dies (a
     killed conversion must not leave workers converting for nobody): its end of a pipe closes then, also
     for a worker forked by the fork server. Torch is configured if the worker has it (preloaded);
     OMP_NUM_THREADS is read where a converter imports it later."""
     import threading
+
+    global _CHUNK_CHOICE
+    _CHUNK_CHOICE = chunk_choice
 
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"
@@ -129,11 +185,15 @@ def worker_context(converter):
     return context
 
 
-def start_pool(workers: int, converter) -> tuple[ProcessPoolExecutor, list[Future]]:
+def start_pool(workers: int, converter, image_chunk_bytes: int | None = None,
+               ) -> tuple[ProcessPoolExecutor, list[Future]]:
     """A pool of `workers` processes, each sent the converter at once (`ready`): they start while the
     caller goes on, and each future is done when its worker can convert. The pool starts one process per
-    task while none is idle, so all `workers` start here, within `_worker_main_module`."""
-    pool = ProcessPoolExecutor(workers, mp_context=worker_context(converter), initializer=worker_init)
+    task while none is idle, so all `workers` start here, within `_worker_main_module`. While the store's
+    image chunk size is not known (`image_chunk_bytes` None) the workers settle it (ImageChunkChoice)."""
+    context = worker_context(converter)
+    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=worker_init,
+                               initargs=(ImageChunkChoice(context, image_chunk_bytes),))
     with _worker_main_module(converter):
         started = [pool.submit(ready, converter) for _ in range(workers)]
     return pool, started

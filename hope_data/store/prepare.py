@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import uuid
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,11 +60,14 @@ class PreparedUnit:
 
 def prepare_unit(unit: str, tracks: list[Track], attrs: dict, scratch: Path,
                  image_chunk_bytes: int | None = None,
-                 frame_arrays: dict[str, FrameArraySpec] | None = None, *, hash_thread: bool = False) -> PreparedUnit:
+                 frame_arrays: dict[str, FrameArraySpec] | None = None, *, hash_thread: bool = False,
+                 choose_chunk: Callable[[int], int] = image_chunk_for) -> PreparedUnit:
     """Check a unit's tracks, concatenate them and write their distinct JPEGs once (raises HopeError).
 
     Runs in the worker that converted the unit, so the writing process never touches image bytes.
     image_chunk_bytes: the store's image_bytes chunk (None: the store has none yet, choose one).
+    choose_chunk: what chooses it from the unit's distinct JPEG bytes (a pool's workers settle it among
+    themselves: converters.workers.ImageChunkChoice).
     frame_arrays: the per-frame arrays the converter declares; every track brings each in `extra`.
     hash_thread: hash the image chunks in a second thread while writing (write_image_region; off by default).
     Identical JPEG bytes within the unit (ARCTIC's two hands of one view, a frozen camera) are stored
@@ -103,8 +107,10 @@ def prepare_unit(unit: str, tracks: list[Track], attrs: dict, scratch: Path,
     for t in tracks:
         stats.add(t)
     stats.distinct_images, stats.distinct_image_bytes = len(order), pos
-    chunk = image_chunk_bytes or image_chunk_for(pos)
-    region = write_image_region(scratch, order, chunk, hash_thread=hash_thread) if order else None
+    region = None
+    if order:
+        chunk = image_chunk_bytes or choose_chunk(pos)
+        region = write_image_region(scratch, order, chunk, hash_thread=hash_thread)
     meta = [{"track_id": t.track_id, "sequence": t.sequence, "split": t.split, "side": t.side, "camera": t.camera,
              "meta": _plain(t.meta), "length": len(t.images)} for t in tracks]
     return PreparedUnit(unit, meta, frames, spans, region, stats.state(), concatenate_extra(tracks, frame_arrays))

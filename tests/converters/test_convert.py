@@ -16,7 +16,7 @@ import pytest
 
 from converters.conversion import Converter, in_part, run_conversion
 from hope_data.errors import HopeError
-from hope_data.store import MANIFEST, STAGING, Track, open_store
+from hope_data.store import IMAGE_CHUNK_BYTES, MANIFEST, STAGING, Track, open_store
 from hope_data.validate import validate_store
 
 THRESHOLD = 1.0
@@ -55,6 +55,15 @@ class ToyConverter(Converter):
         images = [_jpeg(unit, k) for k in range(n)] if self.arguments.get("images") else [b""] * n
         for cam in ("a", "b"):  # two cameras showing the same frames: each image is stored once
             yield Track(f"{unit}:{cam}", "train", "right", cam, unit, f, images)
+
+
+class SomeBlank(ToyConverter):
+    """The toy with unit ab_blank converted without images."""
+
+    def convert_unit(self, unit: str):
+        for t in super().convert_unit(unit):
+            yield t if unit != "ab_blank" else Track(t.track_id, t.split, t.side, t.camera, t.sequence, t.frames,
+                                                     [b""] * len(t.images))
 
 
 def _jpeg(unit: str, k: int) -> bytes:
@@ -171,6 +180,48 @@ def test_workers_give_the_same_store_as_one_process(tmp_path):
     assert validate_store(tmp_path / "two") == []
 
 
+def test_the_pool_converts_every_unit_while_the_first_sets_the_image_chunks(tmp_path):
+    """The first unit to convert chooses the store's image chunk size; the other units convert meanwhile
+    (none in the converting process), and the store equals one process's, also when the first unit fails
+    or has no image (the next converted unit chooses, or the writer's default, as in one process)."""
+    raw = _raw(tmp_path, n_units=4, bad=False)
+    big = ToyConverter(raw, {"images": True})
+    run_conversion(big, tmp_path / "one", progress=False)
+    (raw / "hold_seq00").write_text("")
+    started = []
+
+    def release() -> None:
+        end = time.monotonic() + 60
+        while time.monotonic() < end and not (raw / "pids" / "seq01").exists():
+            time.sleep(0.02)
+        started.append(sorted(p.name for p in (raw / "pids").iterdir() if not p.name.startswith(".")))
+        (raw / "hold_seq00").unlink()
+
+    import threading
+
+    for p in (raw / "pids").iterdir():
+        p.unlink()
+    releaser = threading.Thread(target=release)
+    releaser.start()
+    run_conversion(ToyConverter(raw, {"images": True}), tmp_path / "two", workers=2, progress=False)
+    releaser.join()
+    assert started == [["seq00", "seq01"]]  # the second worker took seq01 while seq00 was held
+    pids = {p.read_text() for p in (raw / "pids").iterdir() if not p.name.startswith(".")}
+    assert str(os.getpid()) not in pids
+    _same_store(tmp_path / "one", tmp_path / "two")
+
+    # the first unit broken, the second without images: one process takes the writer's default chunk,
+    # and so does the pool (its workers would choose a smaller one from their own few bytes)
+    np.save(raw / "aa_bad.npy", np.zeros((3, 5)))
+    np.save(raw / "ab_blank.npy", np.zeros((2, 778)))
+
+    run_conversion(SomeBlank(raw, {"images": True}), tmp_path / "one_b", progress=False)
+    report = run_conversion(SomeBlank(raw, {"images": True}), tmp_path / "two_b", workers=2, progress=False)
+    assert set(report.failed) == {"aa_bad"}
+    _same_store(tmp_path / "one_b", tmp_path / "two_b")
+    assert open_store(tmp_path / "two_b").array("image_bytes").chunks == (IMAGE_CHUNK_BYTES,)
+
+
 def test_parts_partition_the_units_and_open_as_one(tmp_path):
     raw = _raw(tmp_path, n_units=6, bad=False)
     for i in range(3):
@@ -285,6 +336,7 @@ def _same_store(a, b) -> None:
     for name in ("pressure", "contact", "source_frame", "track"):
         np.testing.assert_array_equal(sa.read(name), sb.read(name), err_msg=name)
     assert sa.images(0, sa.num_frames) == sb.images(0, sb.num_frames)
+    assert sa.array("image_bytes").chunks == sb.array("image_bytes").chunks  # the same layout, not only content
 
 
 @pytest.mark.attack("a second conversion into the OUT of a running one",
@@ -315,9 +367,13 @@ def test_killed_parent_stops_workers_and_resume_matches(tmp_path):
     run_conversion(ToyConverter(raw, {"images": True}), tmp_path / "ref", progress=False)
     for p in (raw / "pids").iterdir():
         p.unlink()
-    (raw / "hold").write_text("")  # units in worker processes wait
+    held = [f"seq{i:02d}" for i in range(1, 6)]
+    for unit in held:  # every unit but the first waits in its worker
+        (raw / f"hold_{unit}").write_text("")
     parent = _toy_cli(raw, tmp_path / "out", "--workers", 2, "--images", "--checkpoint", 0, wait=False)
     pids_dir = raw / "pids"
+    progress = tmp_path / "out" / STAGING / "progress.json"
+    _wait_for(lambda: progress.exists() and "seq00" in progress.read_text(), what="the first unit checkpointed")
 
     def worker_pids():
         if not pids_dir.is_dir():
@@ -337,7 +393,8 @@ def test_killed_parent_stops_workers_and_resume_matches(tmp_path):
         return state != "Z"
 
     _wait_for(lambda: not any(alive(p) for p in workers), timeout=15, what="the orphaned workers to exit")
-    (raw / "hold").unlink()
+    for unit in held:
+        (raw / f"hold_{unit}").unlink()
     report = run_conversion(ToyConverter(raw, {"images": True}), tmp_path / "out", resume=True, progress=False)
     assert report.units_skipped_resume == 1  # the unit converted before the kill was checkpointed
     _same_store(tmp_path / "out", tmp_path / "ref")

@@ -95,6 +95,6 @@ def test_a_converter_defined_in_the_main_script_still_runs_in_workers(tmp_path):
     seen = json.loads(res.stdout.strip().splitlines()[-1])
     assert seen["converted"] == 4
     assert seen["frames"] == 2 * sum(4 + i for i in range(4))  # two cameras of 4 + i frames each (test_convert._raw)
-    # the first unit converts in the parent (it sets the store's layout), the others in worker processes
-    assert seen["pids"]["seq00"] == seen["parent"]
-    assert all(pid != seen["parent"] for unit, pid in seen["pids"].items() if unit != "seq00")
+    # every unit converts in a worker process, the first one (which sets the store's layout) included
+    assert sorted(seen["pids"]) == [f"seq{i:02d}" for i in range(4)]
+    assert all(pid != seen["parent"] for pid in seen["pids"].values())
