@@ -179,8 +179,8 @@ def written_summary(tracks) -> dict:
     """The manifest's `egopressure` entry: the UV labels against the pad projection pooled over the store's
     sequences (each once), the nominal-vs-released mesh offsets, frames, the camera-frames dropped for a bad JPEG
     (over every track) and the split of each participant (the sorted list of them where a per-sequence split file
-    puts its sequences in several)."""
-    agreement, seen, offsets, counts, splits = Agreement(), set(), [], {}, {}
+    puts its sequences in several), and how much of the maps' pressure fell where the pad cannot sense it."""
+    agreement, seen, offsets, counts, sums, splits = Agreement(), set(), [], {}, {}, {}
     bad_jpegs = 0
     for t in tracks:
         splits.setdefault(t.meta.get("participant"), set()).add(t.split)
@@ -193,9 +193,16 @@ def written_summary(tracks) -> dict:
         if "nominal_to_released_mm" in s:
             offsets.append(s["nominal_to_released_mm"]["mean"])
         for k in ("frames", "frames_annotated", "frames_with_map", "frames_annotated_without_map",
-                  "negative_texels_clipped", "vertex_frames_valid", "vertex_frames_not_sensed"):
+                  "negative_texels_clipped", "vertex_frames_valid", "vertex_frames_not_sensed",
+                  "vertex_frames_pressed_not_sensed", "vertex_frames_in_contact_not_sensed",
+                  "frames_with_range_min_nonzero"):
             counts[k] = counts.get(k, 0) + int(s.get(k, 0))
+        for k in ("map_kpa_sum", "map_kpa_sum_not_sensed"):
+            sums[k] = sums.get(k, 0.0) + float(s.get(k, 0.0))
+    # the share of the UV maps' pressure on vertices the pad cannot sense (dropped, not stored)
+    share = sums.get("map_kpa_sum_not_sensed", 0.0) / sums["map_kpa_sum"] if sums.get("map_kpa_sum") else None
     return {"pad_cross_check": agreement.summary(), "sequences": len(seen), **counts,
+            "map_pressure_share_not_sensed": share,
             "camera_frames_dropped_bad_jpeg": bad_jpegs,
             "nominal_to_released_mean_mm": float(np.mean(offsets)) if offsets else None,
             "split_of_participant": {p: next(iter(v)) if len(v) == 1 else sorted(v) for p, v in sorted(splits.items())}}

@@ -172,6 +172,7 @@ class PressureBatch:
     force: np.ndarray  # (n, 105, 185) counts
     pressure_map: np.ndarray  # (n, 224, 224) normalised (uint8 exports divided by 255); NaN where null
     map_max: np.ndarray  # (n,) pressure_map_range[1]: map x this = counts; NaN where null
+    map_min: np.ndarray  # (n,) pressure_map_range[0], unused by the release's own de-normalisation; NaN where null
     negative_texels: int  # texels < 0 before clipping (the toolkit clips them)
 
 
@@ -218,7 +219,8 @@ def stream_pressure(path: Path) -> Iterator[PressureBatch]:
             raise HopeError(f"{path}: field 'pressure_map_range' is {rng[bad_range[0]].tolist()} at frame "
                             f"{frames[bad_range[0]]}, expected a finite maximum >= 0")
         negative = int(np.count_nonzero(maps[has_map] < 0))
-        yield PressureBatch(frames, force, maps, np.where(has_map, rng[:, 1], np.nan), negative)
+        yield PressureBatch(frames, force, maps, np.where(has_map, rng[:, 1], np.nan),
+                            np.where(has_map, rng[:, 0], np.nan), negative)
 
 
 COLOR_COLUMNS = ("frame", "image")

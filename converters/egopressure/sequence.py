@@ -80,6 +80,7 @@ def sequence_labels(annotation: Path, pressure: Path, side: str, mano_dir: str, 
     uv_kpa = np.full((n, 778), np.nan, np.float32)
     pad_kpa = np.full((n, 778), np.nan, np.float32)
     negative = maps = 0
+    range_low = []  # pressure_map_range[0] of the frames used: recorded, since its meaning is not known
     for batch in stream_pressure(pressure):
         rows, found = anno.rows_of(batch.frames)
         if not found.all():  # the annotation shard has a row for every released frame (has_annotation or not)
@@ -93,6 +94,7 @@ def sequence_labels(annotation: Path, pressure: Path, side: str, mano_dir: str, 
         uv_kpa[r] = sample_vertex_pressure(np.maximum(batch.pressure_map[use], 0), uv) * scale
         pad_kpa[r] = pad_projection_kpa(anno.vertices[r], batch.force[use])
         negative += batch.negative_texels
+        range_low.append(batch.map_min[use])
         maps += int(use.sum())
     valid = np.isfinite(uv_kpa) & sensed(np.nan_to_num(anno.vertices), palmar) & anno.annotated[:, None]
     pressure = np.where(valid, np.nan_to_num(uv_kpa), 0).astype(np.float32)
@@ -100,10 +102,19 @@ def sequence_labels(annotation: Path, pressure: Path, side: str, mano_dir: str, 
     agreement = Agreement()
     agreement.add(uv_kpa, pad_kpa, valid, CONTACT_KPA)
     with_map = np.isfinite(uv_kpa).any(1)
+    mapped = np.nan_to_num(uv_kpa)  # 0 where a frame has no map
+    dropped = ~valid & (mapped > 0)  # pressure the map puts where the pad cannot sense it: not stored
+    low = np.concatenate(range_low) if range_low else np.zeros(0)
     summary |= {"frames": n, "frames_with_map": maps,
                 "frames_annotated_without_map": int((anno.annotated & ~with_map).sum()),
                 "negative_texels_clipped": negative,
                 "vertex_frames_valid": int(valid.sum()),
                 "vertex_frames_not_sensed": int((with_map[:, None] & palmar[None] & ~valid).sum()),
+                "vertex_frames_pressed_not_sensed": int(dropped.sum()),
+                "vertex_frames_in_contact_not_sensed": int((dropped & (mapped > CONTACT_KPA)).sum()),
+                "map_kpa_sum": float(mapped.sum(dtype=np.float64)),
+                "map_kpa_sum_not_sensed": float(mapped[dropped].sum(dtype=np.float64)),
+                "frames_with_range_min_nonzero": int(np.count_nonzero(low)),
+                "range_min_extremes": [float(low.min()), float(low.max())] if low.size else None,
                 "pad_cross_check": agreement.state()}
     return SequenceLabels(anno, pressure, valid, contact, uv_kpa, pad_kpa, anno.annotated.copy(), summary)

@@ -135,8 +135,9 @@ def write_sequence_files(root: Path, participant: str, sequence: str, hand: dict
                          participant_meta: dict | None = None) -> str:
     """Write one sequence. `hand`: frames (N,), annotated (N,), side, vertices (N, 778, 3), normals,
     displacement (N, 778), betas (N, 10), full_pose (N, 48), transl (N, 3), ego_w2c (N, 4, 4) (all world = pad
-    frame, metres); `pressure`: force (N, 105, 185) counts, map (N, 224, 224) normalised, map_max (N,), has_map (N,);
-    `cameras`: dicts token, K, size (W, H), w2c (static: (4, 4) metres), frames, jpegs. Returns the unit id."""
+    frame, metres); `pressure`: force (N, 105, 185) counts, map (N, 224, 224) normalised, map_max (N,), has_map
+    (N,), optional map_min (N,) (pressure_map_range[0], else 0); `cameras`: dicts token, K, size (W, H), w2c
+    (static: (4, 4) metres), frames, jpegs. Returns the unit id."""
     import pyarrow as pa
 
     seq_dir = root / "data" / participant / sequence
@@ -150,7 +151,7 @@ def write_sequence_files(root: Path, participant: str, sequence: str, hand: dict
         "visible_vertices": list_column(np.ones((n, 7, 778)), ann),
         "ego_R": list_column(hand["ego_w2c"][:, :3, :3]), "ego_T": list_column(hand["ego_w2c"][:, :3, 3])})
     has_map = np.asarray(pressure["has_map"], bool)
-    ranges = np.stack([np.zeros(n), pressure["map_max"]], 1)
+    ranges = np.stack([pressure.get("map_min", np.zeros(n)), pressure["map_max"]], 1)
     write_shard(seq_dir / "pressure.parquet", {
         "frame": pa.array(frames), "force": list_column(pressure["force"]),
         "pressure_map": list_column(pressure["map"][..., None], has_map),

@@ -30,7 +30,7 @@ def _rot(axis, deg):
 
 
 def known_sequence(root, mano_dir, *, side="right", z=-0.03, mean_pose=False, mvm_in_metres=False,
-                   gesture="press_palm_low_x5", participant="p_001", num_frames=3):
+                   gesture="press_palm_low_x5", participant="p_001", num_frames=3, map_rest=0.0):
     """`num_frames` frames (1..n, default 3), frame 1 unannotated; camera 1 drops frame 2; the ego camera moves
     per frame."""
     from hope_data.mano import get_layer, load_mano_arrays, mano_vertices
@@ -62,8 +62,9 @@ def known_sequence(root, mano_dir, *, side="right", z=-0.03, mean_pose=False, mv
     counts[:, 40:60, 80:100] = 27.125  # 10 kPa
     pmap = np.zeros((n, 224, 224))
     pmap[:, :, :112] = 0.5  # the palmar chart (u < 0.5) at half the maximum
+    pmap[:, :, 112:] = map_rest  # the rest of the hand
     pressure = {"force": counts, "map": pmap, "map_max": np.full(n, 2.7125 * 8),
-                "has_map": annotated.copy()}
+                "map_min": np.where(np.arange(n) == 1, -0.25, 0.0), "has_map": annotated.copy()}
     K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
     static_frames = np.setdiff1d(np.arange(1, n + 1), [2])
     cams = [{"token": "d", "K": K, "size": (64, 48), "frames": np.arange(1, n + 1), "jpegs": [_jpeg()] * n},
@@ -189,6 +190,30 @@ def test_known_pressure_map_gives_known_vertex_kpa_and_contact(tmp_path, mano_di
     np.testing.assert_array_equal(contact, valid & (pressure > 1.0))
     np.testing.assert_allclose(pressure[valid], uv_kpa[valid])
     assert store.attrs["contact_rule"] == {"kind": "force", "threshold": 1.0, "unit": "kPa"}
+
+
+def test_pressure_the_pad_cannot_sense_is_counted_not_lost(tmp_path, mano_dir):
+    """The map presses every vertex (4 kPa on the palmar chart, 2 on the rest): what lands on vertices the pad
+    cannot sense (not palmar, or off its interior) is not stored, and the track and the manifest count it."""
+    known_sequence(tmp_path / "raw", mano_dir, map_rest=0.25)
+    _convert(tmp_path / "raw", mano_dir, tmp_path / "out")
+    store = open_store(tmp_path / "out")
+    t = next(t for t in store.tracks if t.camera == "cam-d")
+    valid = store.read("pressure_valid", t.start, t.start + t.length)
+    corners = _corners_from_obj(tmp_path / "raw/mano_uv/MANO_UV_right.obj")
+    kpa = np.array([4.0 if any(u < 0.5 for u, _ in corners[v]) else 2.0 for v in range(778)])  # max over corners
+    per_frame = np.zeros(valid.shape)
+    per_frame[1:] = kpa  # frame 1 has no map
+    dropped = (per_frame > 0) & ~valid
+    labels = t.meta["labels"]
+    assert 0 < dropped.sum() < (per_frame > 0).sum()
+    assert labels["vertex_frames_pressed_not_sensed"] == labels["vertex_frames_in_contact_not_sensed"] == dropped.sum()
+    np.testing.assert_allclose(labels["map_kpa_sum"], per_frame.sum(), rtol=1e-5)
+    np.testing.assert_allclose(labels["map_kpa_sum_not_sensed"], per_frame[dropped].sum(), rtol=1e-5)
+    np.testing.assert_allclose(store.manifest["egopressure"]["map_pressure_share_not_sensed"],
+                               per_frame[dropped].sum() / per_frame.sum(), rtol=1e-5)
+    # pressure_map_range[0] plays no part in the kPa (the release's own de-normalisation) and is recorded
+    assert labels["frames_with_range_min_nonzero"] == 1 and labels["range_min_extremes"] == [-0.25, 0.0]
 
 
 # ---------------------------------------------------------------- the synthetic world, end to end
