@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
-from converters.workers import ConversionStopped, convert_one, start_pool, stop_pool, warm_up
+from converters.workers import (ConversionStopped, ImageChunkChoice, convert_one, start_pool, stop_pool, warm_up,
+                               worker_context)
 from hope_data.errors import HopeError
 from hope_data.lock import exclusive_lock
 from hope_data.progress import progress as progress_bar
@@ -270,9 +271,10 @@ def _convert_units(converter: Converter, writer: StoreWriter, units: list[str], 
             stop.unit_recorded()
         bar.update()
 
-    pool = None
+    pool = choice = None
     if workers > 1 and len(todo) > 1:
-        pool, _ = start_pool(workers, converter, writer.image_chunk_bytes)
+        choice = ImageChunkChoice(worker_context(converter), writer.image_chunk_bytes)
+        pool, _ = start_pool(workers, converter, choice)
     try:
         if pool is None:
             for unit in todo:  # the first unit converted sets the store's chunk sizes
@@ -288,8 +290,11 @@ def _convert_units(converter: Converter, writer: StoreWriter, units: list[str], 
                 pending.append(pool.submit(job, unit, index=index))
                 if len(pending) >= 2 * workers:
                     break
+            consumed = 0
             while pending:
                 consume(*pending.popleft().result())
+                choice.consumed(consumed, writer.image_chunk_bytes)
+                consumed += 1
                 nxt = next(queue, None)
                 if nxt is not None:
                     pending.append(pool.submit(job, nxt[1], index=nxt[0]))

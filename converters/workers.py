@@ -25,7 +25,7 @@ from functools import partial
 from pathlib import Path
 
 from hope_data.errors import HopeError
-from hope_data.store import IMAGE_CHUNK_BYTES, PreparedUnit, StoreWriteError, image_chunk_for, prepare_unit
+from hope_data.store import PreparedUnit, StoreWriteError, image_chunk_for, prepare_unit
 
 
 class ConversionStopped(HopeError):
@@ -34,12 +34,14 @@ class ConversionStopped(HopeError):
 
 
 class ImageChunkChoice:
-    """The store's image_bytes chunk size, settled among a pool's workers as one process would settle it:
-    the first unit in order that converts chooses it from its own JPEG bytes (image_chunk_for), or takes
-    IMAGE_CHUNK_BYTES when it has none, as the writer does; a unit that fails passes the turn to the next.
+    """The store's image_bytes chunk size, settled among a pool's workers as one process settles it: the
+    first unit in order that converts chooses it from its own JPEG bytes (image_chunk_for), or, converted
+    without an image, leaves the writer's default (layout.IMAGE_CHUNK_BYTES); a unit that fails passes the
+    turn on.
 
-    A unit whose turn has not come waits, once converted, before it writes its images; the unit holding
-    the turn never waits, and the pool hands units out in order, so the turn's holder is always running.
+    A unit whose turn has not come waits, once converted, before it writes its images. The converting
+    process passes the turn (`consumed`) as it takes the results in unit order, so the unit it waits for
+    always holds the turn or finds the size chosen: no unit waits on one that waits.
     """
 
     def __init__(self, context, known: int | None):
@@ -48,6 +50,7 @@ class ImageChunkChoice:
         self._turn = context.Value("q", 0, lock=False)  # index of the unit that chooses
 
     def choose(self, index: int, unit_image_bytes: int) -> int:
+        """In a worker: the chunk size for unit `index`, chosen here when its turn has come."""
         with self._cond:
             while not self._chunk.value and self._turn.value != index:
                 self._cond.wait()
@@ -56,12 +59,14 @@ class ImageChunkChoice:
                 self._cond.notify_all()
             return int(self._chunk.value)
 
-    def unit_done(self, index: int, converted: bool) -> None:
+    def consumed(self, index: int, store_chunk: int | None) -> None:
+        """In the converting process, once unit `index`'s result is taken: the store's size if it has one
+        now (a unit without images sets the default), else the turn to the next unit."""
         with self._cond:
-            if self._chunk.value or self._turn.value != index:
+            if self._chunk.value:
                 return
-            if converted:  # converted without a single image: the writer's default
-                self._chunk.value = IMAGE_CHUNK_BYTES
+            if store_chunk:
+                self._chunk.value = store_chunk
             else:
                 self._turn.value = index + 1
             self._cond.notify_all()
@@ -76,14 +81,7 @@ def convert_one(converter, unit: str, attrs: dict, scratch: Path, image_chunk_by
     sequence cannot stop the others. index: the unit's place in the run, in a pool whose workers settle
     the image chunk size (ImageChunkChoice) while `image_chunk_bytes` is None."""
     choice = _CHUNK_CHOICE if index is not None and image_chunk_bytes is None else None
-    result = _convert_one(converter, unit, attrs, scratch, image_chunk_bytes,
-                          partial(choice.choose, index) if choice else image_chunk_for)
-    if choice:
-        choice.unit_done(index, result[1] is not None)
-    return result
-
-
-def _convert_one(converter, unit, attrs, scratch, image_chunk_bytes, choose_chunk):
+    choose_chunk = partial(choice.choose, index) if choice else image_chunk_for
     try:
         tracks = list(converter.convert_unit(unit))
         if not tracks:
@@ -185,15 +183,15 @@ def worker_context(converter):
     return context
 
 
-def start_pool(workers: int, converter, image_chunk_bytes: int | None = None,
+def start_pool(workers: int, converter, chunk_choice: ImageChunkChoice | None = None,
                ) -> tuple[ProcessPoolExecutor, list[Future]]:
     """A pool of `workers` processes, each sent the converter at once (`ready`): they start while the
     caller goes on, and each future is done when its worker can convert. The pool starts one process per
-    task while none is idle, so all `workers` start here, within `_worker_main_module`. While the store's
-    image chunk size is not known (`image_chunk_bytes` None) the workers settle it (ImageChunkChoice)."""
-    context = worker_context(converter)
-    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=worker_init,
-                               initargs=(ImageChunkChoice(context, image_chunk_bytes),))
+    task while none is idle, so all `workers` start here, within `_worker_main_module`. `chunk_choice`:
+    how the workers settle the store's image chunk size while it is not known (ImageChunkChoice, made
+    with worker_context(converter))."""
+    pool = ProcessPoolExecutor(workers, mp_context=worker_context(converter), initializer=worker_init,
+                               initargs=(chunk_choice,))
     with _worker_main_module(converter):
         started = [pool.submit(ready, converter) for _ in range(workers)]
     return pool, started

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -197,8 +198,6 @@ def test_the_pool_converts_every_unit_while_the_first_sets_the_image_chunks(tmp_
         started.append(sorted(p.name for p in (raw / "pids").iterdir() if not p.name.startswith(".")))
         (raw / "hold_seq00").unlink()
 
-    import threading
-
     for p in (raw / "pids").iterdir():
         p.unlink()
     releaser = threading.Thread(target=release)
@@ -211,12 +210,30 @@ def test_the_pool_converts_every_unit_while_the_first_sets_the_image_chunks(tmp_
     _same_store(tmp_path / "one", tmp_path / "two")
 
     # the first unit broken, the second without images: one process takes the writer's default chunk,
-    # and so does the pool (its workers would choose a smaller one from their own few bytes)
+    # and so does the pool (its workers would choose a smaller one from their own few bytes). The broken
+    # unit fails last, after the blank one has finished and seq00 waits for the choice.
     np.save(raw / "aa_bad.npy", np.zeros((3, 5)))
     np.save(raw / "ab_blank.npy", np.zeros((2, 778)))
-
     run_conversion(SomeBlank(raw, {"images": True}), tmp_path / "one_b", progress=False)
-    report = run_conversion(SomeBlank(raw, {"images": True}), tmp_path / "two_b", workers=2, progress=False)
+    for p in (raw / "pids").iterdir():
+        p.unlink()
+    (raw / "hold_aa_bad").write_text("")
+
+    def release_bad() -> None:
+        _wait_for(lambda: (raw / "pids" / "seq00").exists(), what="seq00 to start")
+        time.sleep(0.3)  # seq00 converted and waiting for the chunk size
+        (raw / "hold_aa_bad").unlink()
+
+    releaser = threading.Thread(target=release_bad)
+    releaser.start()
+    # a unit left waiting for the choice would hang the run: SIGTERM stops it (ConversionStopped) instead
+    watchdog = threading.Timer(60, os.kill, (os.getpid(), signal.SIGTERM))
+    watchdog.start()
+    try:
+        report = run_conversion(SomeBlank(raw, {"images": True}), tmp_path / "two_b", workers=2, progress=False)
+    finally:
+        watchdog.cancel()
+        releaser.join()
     assert set(report.failed) == {"aa_bad"}
     _same_store(tmp_path / "one_b", tmp_path / "two_b")
     assert open_store(tmp_path / "two_b").array("image_bytes").chunks == (IMAGE_CHUNK_BYTES,)
