@@ -10,8 +10,8 @@ frames, 270 images each (--quick: 4 of 2).
 
 Each worker count N in 1, 2, 4, 8, 16 (capped at os.cpu_count(); the rows say so) runs the real command,
 `hope-convert arctic ... --workers N --limit L` (OpenCV and OpenMP on one thread a process, so N workers use N
-cores), into a store of its own, twice: L = N (one sequence a worker)
-and L = 2N (two). The whole run's time holds fixed costs that a full release spreads over hours (the CLI, the
+cores), into a store of its own, with L = N (one sequence a worker) and L = 2N (two), each the faster of two
+runs. The whole run's time holds fixed costs that a full release spreads over hours (the CLI, the
 converter, the fork server's imports, the worker start-up, publishing: a few seconds, as long as a 30-frame
 sequence or longer), so the rate the release sees is the marginal one: the second run's extra frames over its
 extra wall time (`steady_frames_per_s`). Both are printed; speed-up and efficiency are of the steady rate
@@ -42,6 +42,7 @@ FULL_RELEASES_FRAMES = 3_000_000  # issue 36: the full releases of every source,
 TARGET_MINUTES = 30
 CORES = 16
 SIZES = {False: (32, 30), True: (4, 2)}  # (sequences, frames per sequence); runs take 1 and 2 a worker
+REPEATS = 2  # each run the faster of two
 
 
 def write_raw(raw: Path, mano_dir: Path, quick: bool, most_workers: int = CORES) -> list[str]:
@@ -82,10 +83,15 @@ def convert(argv: list[str], out: Path, workers: int, limit: int) -> dict:
 
 
 def measure(argv: list[str], tmp: Path, workers: int) -> dict:
-    """Two runs with N workers (one and two sequences a worker): the second's figures, and the steady rate,
-    its extra frames over its extra wall time (what is left once the fixed costs are paid)."""
-    one = convert(argv, tmp / f"store{workers}a", workers, workers)
-    two = convert(argv, tmp / f"store{workers}b", workers, 2 * workers)
+    """Two runs with N workers (one and two sequences a worker), each the faster of REPEATS: the second's
+    figures, and the steady rate, its extra frames over its extra wall time (what is left once the fixed
+    costs are paid). The steady rate is a difference of two walls, so one slowed run would swing it (94 to
+    280 frames/s for the same case on a shared 2-core machine); the faster of two runs damps that."""
+    def fastest(limit: int, name: str) -> dict:
+        return min((convert(argv, tmp / name, workers, limit) for _ in range(REPEATS)), key=lambda r: r["wall"])
+
+    one = fastest(workers, f"store{workers}a")
+    two = fastest(2 * workers, f"store{workers}b")
     extra_wall = two["wall"] - one["wall"]
     steady = (two["frames"] - one["frames"]) / extra_wall if extra_wall > 0 else float("nan")
     return {**two, "sequences": 2 * workers, "steady": steady, "fixed_s": one["wall"] - extra_wall}
