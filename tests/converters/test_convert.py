@@ -77,16 +77,13 @@ def _jpeg(unit: str, k: int) -> bytes:
 
 
 def _hold(raw: Path, unit: str) -> None:
-    """Test hooks in RAW: record which process converts each unit; wait while RAW/hold exists (in a worker
-    process only, or in any process with RAW/hold_all)."""
-    import multiprocessing
-
+    """Test hooks in RAW: record which process converts each unit; wait while RAW/hold_all or
+    RAW/hold_<unit> exists."""
     (raw / "pids").mkdir(exist_ok=True)
     tmp = raw / "pids" / f".{unit}.{os.getpid()}"
     tmp.write_text(str(os.getpid()))
     os.replace(tmp, raw / "pids" / unit)  # readers never see an empty file
-    in_worker = multiprocessing.parent_process() is not None
-    while ((raw / "hold").exists() and in_worker) or (raw / "hold_all").exists() or (raw / f"hold_{unit}").exists():
+    while (raw / "hold_all").exists() or (raw / f"hold_{unit}").exists():
         time.sleep(0.05)
 
 
@@ -186,8 +183,7 @@ def test_the_pool_converts_every_unit_while_the_first_sets_the_image_chunks(tmp_
     (none in the converting process), and the store equals one process's, also when the first unit fails
     or has no image (the next converted unit chooses, or the writer's default, as in one process)."""
     raw = _raw(tmp_path, n_units=4, bad=False)
-    big = ToyConverter(raw, {"images": True})
-    run_conversion(big, tmp_path / "one", progress=False)
+    run_conversion(ToyConverter(raw, {"images": True}), tmp_path / "one", progress=False)
     (raw / "hold_seq00").write_text("")
     started = []
 
