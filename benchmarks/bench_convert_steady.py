@@ -4,9 +4,8 @@ bench_convert divides a whole 1-worker run's CPU by its images. A run also pays 
 data: the first use of each reader and of the MANO layer, creating the store, publishing it. On its small
 datasets (PVDB: 180 images) those costs weigh as much as the images. Here each source is converted at two
 sizes, with bench_convert's datasets, JPEGs and converter, in one warm process, each conversion the faster of
-two. The steady rate is the extra images over the extra CPU seconds between the two sizes:
-`steady_images_per_s_per_core`. `small_images_per_s_per_core` is the small size's whole-run rate (warm),
-for comparison.
+two. The steady rate, each row's value, is the extra images over the extra CPU seconds between the two sizes;
+`small_images_per_s_per_core` is the small size's whole-run rate (warm), for comparison.
 """
 from __future__ import annotations
 
